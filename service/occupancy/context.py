@@ -13,24 +13,55 @@ import numpy as np
 from service.api.schemas import Scene
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicConfig, kinematic_heatmaps
+from service.occupancy.map_cache import BoundedCache, drivable_key
 from service.occupancy.networks.model import quantize_prior
 from service.occupancy.raster import rasterize_polygons
-from service.scene_arrays import ego_grid, scene_arrays
+from service.scene_arrays import SceneArrays, ego_grid, scene_arrays
 
 __all__ = ["drivable_channel", "kinematic_prior"]
 
+# Drivable rasters by (map content, grid and its frame): a hit is what a raster would give, and a
+# vehicle standing still (or a repeated request) asks for the same one. 32 x 147 KB at 192 x 192.
+_DRIVABLE: BoundedCache[tuple[bytes, GridSpec], np.ndarray] = BoundedCache(32)
 
-def drivable_channel(scene: Scene, grid: GridSpec) -> np.ndarray:
-    """float32 [rows, cols]: +1 inside a drivable area, -1 outside, 0 everywhere if the map has none."""
-    areas = scene.map.drivable_areas if scene.map is not None else []
-    if not areas:
-        return np.zeros((grid.rows, grid.cols), dtype=np.float32)
-    mask = rasterize_polygons(ego_grid(scene, grid), [a.polygon for a in areas])
-    return np.where(mask, 1.0, -1.0).astype(np.float32)
+
+def _frame_grid(scene: Scene, grid: GridSpec, arrays: SceneArrays | None) -> GridSpec:
+    if arrays is None:
+        return ego_grid(scene, grid)
+    # The ego's fitted state is the frame (what `ego_frame` would fit again).
+    return grid.with_frame(float(arrays.ego.x[0]), float(arrays.ego.y[0]), float(arrays.ego.heading[0]))
+
+
+def drivable_channel(scene: Scene, grid: GridSpec, arrays: SceneArrays | None = None) -> np.ndarray:
+    """float32 [rows, cols]: +1 inside a drivable area, -1 outside, 0 everywhere if the map has none.
+
+    Read-only (it may be shared with other requests through the cache); `arrays` when the caller
+    has the scene's `scene_arrays` already.
+    """
+    key = drivable_key(scene.map)
+    if not key:
+        out = np.zeros((grid.rows, grid.cols), dtype=np.float32)
+        out.setflags(write=False)
+        return out
+    g = _frame_grid(scene, grid, arrays)
+
+    def make() -> np.ndarray:
+        assert scene.map is not None
+        mask = rasterize_polygons(g, [a.polygon for a in scene.map.drivable_areas])
+        out = np.where(mask, 1.0, -1.0).astype(np.float32)
+        out.setflags(write=False)
+        return out
+
+    return _DRIVABLE.get_or_make((key, g), make)
 
 
 def kinematic_prior(
-    scene: Scene, grid: GridSpec, times_s: Sequence[float], config: KinematicConfig | None = None
+    scene: Scene,
+    grid: GridSpec,
+    times_s: Sequence[float],
+    config: KinematicConfig | None = None,
+    arrays: SceneArrays | None = None,
 ) -> np.ndarray:
     """uint8 [K, rows, cols]: the kinematic heatmaps, square-root quantised (`quantize_prior`)."""
-    return quantize_prior(kinematic_heatmaps(scene_arrays(scene), ego_grid(scene, grid), times_s, config))
+    arr = arrays if arrays is not None else scene_arrays(scene)
+    return quantize_prior(kinematic_heatmaps(arr, _frame_grid(scene, grid, arr), times_s, config))

@@ -25,7 +25,8 @@ import numpy as np
 
 from service.api.schemas import Participant, Scene
 from service.occupancy.grid import world_to_frame
-from service.scene_arrays import ego_frame
+from service.occupancy.map_cache import CROSSWALK, DRIVABLE, BoundedCache, polyline_sources
+from service.scene_arrays import SceneTracks, ego_frame, scene_tracks
 
 __all__ = [
     "F_POLY",
@@ -139,32 +140,44 @@ def _split_resample(poly: np.ndarray, n: int, max_len: float) -> np.ndarray:
     return np.stack([np.interp(q, s, poly[:, 0]), np.interp(q, s, poly[:, 1])], axis=-1).reshape(pieces, n, 2)
 
 
+# World-frame pieces of recently seen maps (a few hundred KB each at most).
+_PIECES: BoundedCache[tuple[bytes, int, float], tuple[np.ndarray, np.ndarray]] = BoundedCache(32)
+
+
+def _world_pieces(scene: Scene, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """Every polyline of the map cut and resampled in the world frame ([M, L, 2], kinds [M]); None without any."""
+    polys, kinds, key = polyline_sources(scene.map)
+    if not polys:
+        return None
+
+    def make() -> tuple[np.ndarray, np.ndarray]:
+        parts = []
+        for poly, kind in zip(polys, kinds, strict=True):
+            arr = np.asarray(poly, dtype=np.float64)
+            if kind in (DRIVABLE, CROSSWALK):
+                arr = np.concatenate([arr, arr[:1]])  # closed outlines
+            parts.append(_split_resample(arr, cfg.polyline_points, cfg.polyline_max_len_m))
+        kind_of = np.concatenate([np.full(len(pp), kind) for pp, kind in zip(parts, kinds, strict=True)])
+        pieces = np.concatenate(parts)
+        pieces.setflags(write=False)  # shared between requests
+        kind_of.setflags(write=False)
+        return pieces, kind_of
+
+    return _PIECES.get_or_make((key, cfg.polyline_points, cfg.polyline_max_len_m), make)
+
+
 def _polylines(
     scene: Scene, origin: tuple[float, float], yaw: float, cfg: FeatureConfig
 ) -> tuple[np.ndarray, np.ndarray]:
     n_pts, cap = cfg.polyline_points, cfg.max_polylines
     out = np.zeros((cap, n_pts, F_POLY), dtype=np.float32)
     mask = np.zeros(cap, dtype=bool)
-    raw: list[tuple[np.ndarray, int]] = []
-    m = scene.map
-    if m is not None:
-        for lane in m.lanes:
-            raw.append((np.asarray(lane.centerline, dtype=np.float64), 0))
-            for b in (lane.left_boundary, lane.right_boundary):
-                if b is not None and len(b) >= 2:
-                    raw.append((np.asarray(b, dtype=np.float64), 1))
-        for a in m.drivable_areas:
-            poly = np.asarray(a.polygon, dtype=np.float64)
-            raw.append((np.concatenate([poly, poly[:1]]), 2))
-        for cw in m.crosswalks:
-            poly = np.asarray(cw.polygon, dtype=np.float64)
-            raw.append((np.concatenate([poly, poly[:1]]), 3))
-    if not raw:
+    world = _world_pieces(scene, cfg)
+    if world is None:
         return out, mask
-    # Resampling commutes with the (rigid) frame change: cut in the world, transform all pieces at once.
-    parts = [_split_resample(poly, n_pts, cfg.polyline_max_len_m) for poly, _ in raw]
-    kinds = np.concatenate([np.full(len(pp), kind) for pp, (_, kind) in zip(parts, raw, strict=True)])
-    pieces = world_to_frame(np.concatenate(parts), origin, yaw)  # [M, n, 2]
+    # Resampling commutes with the (rigid) frame change: cut in the world (cached), transform all pieces at once.
+    pieces = world_to_frame(world[0], origin, yaw)  # [M, n, 2]
+    kinds = world[1]
     dist = np.hypot(pieces[..., 0], pieces[..., 1]).min(axis=1)
     near = np.flatnonzero(dist <= cfg.radius_m)
     # Nearest first; ties broken by geometry so the order is a pure function of the map content.
@@ -181,26 +194,84 @@ def _polylines(
     return out, mask
 
 
-def scene_features(scene: Scene, cfg: FeatureConfig | None = None) -> SceneFeatures:
-    """The model inputs of one scene (see the module docstring)."""
+def _track_tensors(
+    tracks: SceneTracks, t0: float, origin: tuple[float, float], yaw: float, cfg: FeatureConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """`_track_tensor` of every participant at once ([M, T, F_TRACK], [M, T]), the same arithmetic.
+
+    Tracks without heading or velocity at some state (their derivatives depend on which states
+    are kept) go through `_track_tensor` itself.
+    """
+    steps = cfg.history_steps
+    m = len(tracks.participants)
+    out = np.zeros((m, steps, F_TRACK), dtype=np.float32)
+    mask = np.zeros((m, steps), dtype=bool)
+    with np.errstate(invalid="ignore"):
+        idx_f = np.rint((t0 - tracks.t) / cfg.step_s)
+        idx = np.where(tracks.valid, idx_f, -1).astype(np.int64)
+        keep = (
+            tracks.valid
+            & tracks.complete[:, None]
+            & (idx >= 0)
+            & (idx < steps)
+            & (np.abs(t0 - tracks.t - idx * cfg.step_s) < 0.5 * cfg.step_s)
+        )
+    who, col = np.nonzero(keep)  # row-major: each participant's states in track order, as the loop assigns them
+    if who.size:
+        sel_idx = idx[who, col]
+        loc = world_to_frame(np.stack([tracks.x[who, col], tracks.y[who, col]], -1), origin, yaw)
+        hd_f = tracks.heading[who, col] - yaw
+        c, s = np.cos(yaw), np.sin(yaw)
+        vxf, vyf = tracks.vx[who, col], tracks.vy[who, col]
+        feet = np.array([p.footprint for p in tracks.participants], dtype=np.float64)
+        types = np.array([PARTICIPANT_TYPES.index(p.type) for p in tracks.participants], dtype=np.int64)
+        rows = steps - 1 - sel_idx
+        out[who, rows, 0] = loc[:, 0] / POS_SCALE_M
+        out[who, rows, 1] = loc[:, 1] / POS_SCALE_M
+        out[who, rows, 2] = np.cos(hd_f)
+        out[who, rows, 3] = np.sin(hd_f)
+        out[who, rows, 4] = (c * vxf + s * vyf) / SPEED_SCALE_MPS
+        out[who, rows, 5] = (-s * vxf + c * vyf) / SPEED_SCALE_MPS
+        out[who, rows, 6] = 1.0
+        out[who, rows, 7] = feet[who, 0] / SIZE_SCALE_M
+        out[who, rows, 8] = feet[who, 1] / SIZE_SCALE_M
+        out[who, rows, 9] = sel_idx * cfg.step_s
+        out[who, rows, 10 + types[who]] = 1.0
+        mask[who, rows] = True
+    for i in np.flatnonzero(~tracks.complete):
+        out[i], mask[i] = _track_tensor(tracks.participants[i], t0, origin, yaw, cfg)
+    return out, mask
+
+
+def scene_features(
+    scene: Scene,
+    cfg: FeatureConfig | None = None,
+    tracks: SceneTracks | None = None,
+    frame: tuple[float, float, float] | None = None,
+) -> SceneFeatures:
+    """The model inputs of one scene (see the module docstring).
+
+    `tracks` (`scene_tracks`) and `frame` (`ego_frame`) when the caller already has them, so a
+    served request reads and fits the scene once.
+    """
     cfg = cfg or FeatureConfig()
-    ox, oy, yaw = ego_frame(scene)
-    t0 = scene.t0
-    ego, ego_mask = _track_tensor(scene.ego, t0, (ox, oy), yaw, cfg)
-    tracks = []
-    for p in scene.others:
-        tr, mk = _track_tensor(p, t0, (ox, oy), yaw, cfg)
-        if not mk.any():
-            continue
-        last = tr[np.flatnonzero(mk)[-1]]
-        dist = float(np.hypot(last[0], last[1]) * POS_SCALE_M)
-        if dist <= cfg.radius_m:
-            tracks.append((dist, tr, mk))
-    tracks.sort(key=lambda t: t[0])
+    ox, oy, yaw = frame if frame is not None else ego_frame(scene)
+    tr = tracks if tracks is not None else scene_tracks(scene)
+    t0 = float(tr.t[0, tr.count[0] - 1])
+    all_tr, all_mk = _track_tensors(tr, t0, (ox, oy), yaw, cfg)
+    ego, ego_mask = all_tr[0], all_mk[0]
+    tr_o, mk_o = all_tr[1:], all_mk[1:]
+    seen = mk_o.any(axis=1)
+    # The last valid row is the state nearest t0; its distance in float32, as the features hold it.
+    last_row = cfg.history_steps - 1 - np.argmax(mk_o[:, ::-1], axis=1)
+    last = tr_o[np.arange(len(tr_o)), last_row]
+    dist = np.hypot(last[:, 0], last[:, 1]) * POS_SCALE_M
+    near = np.flatnonzero(seen & (dist <= cfg.radius_m))
+    order = near[np.argsort(dist[near], kind="stable")][: cfg.max_agents]
     agents = np.zeros((cfg.max_agents, cfg.history_steps, F_TRACK), dtype=np.float32)
     agent_mask = np.zeros((cfg.max_agents, cfg.history_steps), dtype=bool)
-    for i, (_, tr, mk) in enumerate(tracks[: cfg.max_agents]):
-        agents[i], agent_mask[i] = tr, mk
+    agents[: order.size] = tr_o[order]
+    agent_mask[: order.size] = mk_o[order]
     polylines, polyline_mask = _polylines(scene, (ox, oy), yaw, cfg)
     return SceneFeatures(ego, ego_mask, agents, agent_mask, polylines, polyline_mask)
 

@@ -23,6 +23,7 @@ from service.occupancy.features import collate, scene_features
 from service.occupancy.grid import GridSpec
 from service.occupancy.networks import ModelConfig, OccupancyNet
 from service.occupancy.networks.model import feature_tensors, prior_logits
+from service.scene_arrays import scene_arrays, scene_tracks
 
 __all__ = ["LearnedPredictor", "model_grid"]
 
@@ -48,6 +49,7 @@ class LearnedPredictor:
         self.version = version
         self.device = torch.device(device)
         self.manifest = manifest or {}
+        self._prior_lut: torch.Tensor | None = None
 
     @property
     def has_encoder(self) -> bool:
@@ -56,17 +58,32 @@ class LearnedPredictor:
     def _inputs(self, scenes: Sequence[Scene]) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
         cfg = self.cfg
         grid = model_grid(cfg)
-        feats = collate([scene_features(sc, cfg.features) for sc in scenes])
-        inputs = feature_tensors(feats, self.device)
+        times = [(k + 1) * cfg.dt_s for k in range(cfg.steps)]
+        feats, priors, drivable = [], [], []
+        for sc in scenes:
+            # The scene is read and fitted once; features, prior and raster share that.
+            tracks = scene_tracks(sc)
+            arrays = scene_arrays(sc, tracks)
+            frame = (float(arrays.ego.x[0]), float(arrays.ego.y[0]), float(arrays.ego.heading[0]))
+            feats.append(scene_features(sc, cfg.features, tracks, frame))
+            if cfg.prior == "kinematic":
+                priors.append(kinematic_prior(sc, grid, times, arrays=arrays))
+            drivable.append(drivable_channel(sc, grid, arrays))
+        inputs = feature_tensors(collate(feats), self.device)
         shape = (len(scenes), cfg.steps, cfg.rows, cfg.cols)
-        if cfg.prior == "kinematic":
-            times = [(k + 1) * cfg.dt_s for k in range(cfg.steps)]
-            q = torch.as_tensor(np.stack([kinematic_prior(sc, grid, times) for sc in scenes]), device=self.device)
-            prior = prior_logits(q, shape, cfg.prior_logit_clip)
+        if priors:
+            q = torch.as_tensor(np.stack(priors), device=self.device)
+            prior = self._prior_table()[q.long()]
         else:
             prior = prior_logits(None, shape, cfg.prior_logit_clip).to(self.device)
-        drivable = torch.as_tensor(np.stack([drivable_channel(sc, grid) for sc in scenes]), device=self.device)
-        return inputs, prior, drivable
+        return inputs, prior, torch.as_tensor(np.stack(drivable), device=self.device)
+
+    def _prior_table(self) -> torch.Tensor:
+        """`prior_logits` of each of the 256 quantised levels: a lookup instead of a logit per cell."""
+        if self._prior_lut is None:
+            levels = torch.arange(256, dtype=torch.uint8, device=self.device)
+            self._prior_lut = prior_logits(levels, (256,), self.cfg.prior_logit_clip)
+        return self._prior_lut
 
     def predict_trained(self, scenes: Sequence[Scene]) -> np.ndarray:
         """[B, K, rows, cols] on the trained grid and clock."""
