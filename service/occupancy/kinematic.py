@@ -104,18 +104,25 @@ def kinematic_heatmaps(
 
     # Row values are spread to cells with np.repeat (a plain copy, much cheaper than a gather);
     # the erf work runs in torch, whose vectorised erf is an order of magnitude faster than scipy's ndtr.
+    # Indices are int32 (half the memory traffic of int64) and the per-cell arithmetic runs in
+    # place, in the same order as the plain expression (so the same float32 numbers).
     w_row = wid[pair_of_row]
-    j = np.arange(int(w_row.sum()), dtype=np.int64) - np.repeat(np.cumsum(w_row) - w_row, w_row)
+    n_cells = int(w_row.sum())
+    index_dtype = np.int32 if k_len * rows * cols < 2**31 else np.int64
+    j = np.arange(n_cells, dtype=index_dtype)
+    np.subtract(j, np.repeat((np.cumsum(w_row) - w_row).astype(index_dtype), w_row), out=j)  # column in the row
     jf = torch.from_numpy(j.astype(np.float32))
     t = lambda a: torch.from_numpy(np.repeat(a, w_row))  # noqa: E731
     u = torch.addcmul(t(u0), t(du), jf)
     v = torch.addcmul(t(v0), t(dv), jf)
-    h_l, h_w = t(hl), t(hw)
-    p = (torch.erf(u + h_l) - torch.erf(u - h_l)).mul_(torch.erf(v + h_w) - torch.erf(v - h_w)).mul_(0.25)
-    flat = torch.from_numpy(np.repeat(base_flat, w_row) + j)
+    h_l = t(hl)
+    p = torch.add(u, h_l).erf_().sub_(u.sub_(h_l).erf_())  # erf(u + h_l) - erf(u - h_l)
+    h_w = t(hw)
+    p.mul_(torch.add(v, h_w).erf_().sub_(v.sub_(h_w).erf_())).mul_(0.25)
+    flat = np.add(j, np.repeat(base_flat.astype(index_dtype), w_row), out=j)  # j is spent: reuse it
     log_free = torch.zeros(k_len * rows * cols, dtype=torch.float32)
-    log_free.index_add_(0, flat, torch.log1p(-p.clamp_(max=1.0 - 1e-6)))
-    return (-torch.expm1(log_free)).reshape(k_len, rows, cols).numpy()
+    log_free.index_add_(0, torch.from_numpy(flat), p.clamp_(max=1.0 - 1e-6).neg_().log1p_())
+    return torch.expm1(log_free).neg_().reshape(k_len, rows, cols).numpy()
 
 
 class KinematicPredictor:

@@ -49,7 +49,7 @@ class LearnedPredictor:
         self.version = version
         self.device = torch.device(device)
         self.manifest = manifest or {}
-        self._prior_lut: torch.Tensor | None = None
+        self._prior_lut: np.ndarray | None = None
 
     @property
     def has_encoder(self) -> bool:
@@ -72,17 +72,17 @@ class LearnedPredictor:
         inputs = feature_tensors(collate(feats), self.device)
         shape = (len(scenes), cfg.steps, cfg.rows, cfg.cols)
         if priors:
-            q = torch.as_tensor(np.stack(priors), device=self.device)
-            prior = self._prior_table()[q.long()]
+            # np.take on the 256-entry table is the cheapest gather on the CPU (a quarter of the logit's time).
+            prior = torch.as_tensor(np.take(self._prior_table(), np.stack(priors)), device=self.device)
         else:
             prior = prior_logits(None, shape, cfg.prior_logit_clip).to(self.device)
         return inputs, prior, torch.as_tensor(np.stack(drivable), device=self.device)
 
-    def _prior_table(self) -> torch.Tensor:
+    def _prior_table(self) -> np.ndarray:
         """`prior_logits` of each of the 256 quantised levels: a lookup instead of a logit per cell."""
         if self._prior_lut is None:
-            levels = torch.arange(256, dtype=torch.uint8, device=self.device)
-            self._prior_lut = prior_logits(levels, (256,), self.cfg.prior_logit_clip)
+            levels = torch.arange(256, dtype=torch.uint8)
+            self._prior_lut = prior_logits(levels, (256,), self.cfg.prior_logit_clip).numpy()
         return self._prior_lut
 
     def predict_trained(self, scenes: Sequence[Scene]) -> np.ndarray:

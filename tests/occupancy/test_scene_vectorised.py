@@ -278,4 +278,10 @@ def test_the_prior_table_equals_the_logit_per_cell() -> None:
     pred = LearnedPredictor(OccupancyNet(ModelConfig()))
     q = torch.as_tensor(np.random.default_rng(0).integers(0, 256, (2, 6, 192, 192), dtype=np.uint8))
     want = prior_logits(q, tuple(q.shape), pred.cfg.prior_logit_clip)
-    torch.testing.assert_close(pred._prior_table()[q.long()], want, rtol=0, atol=0)
+    got = torch.from_numpy(np.take(pred._prior_table(), q.numpy()))
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # And through the served path: the network sees exactly the logits `prior_logits` gives.
+    sc = _random_scene(7)
+    _, prior, _ = pred._inputs([sc])
+    q_sc = torch.as_tensor(context.kinematic_prior(sc, GridSpec(), [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]))[None]
+    torch.testing.assert_close(prior, prior_logits(q_sc, tuple(q_sc.shape), pred.cfg.prior_logit_clip), rtol=0, atol=0)
