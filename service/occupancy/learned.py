@@ -18,6 +18,7 @@ import torch.nn.functional as F
 
 from service.api.schemas import Scene
 from service.errors import RequestError
+from service.occupancy.allocator import keep_freed_memory
 from service.occupancy.context import drivable_channel, kinematic_prior
 from service.occupancy.features import collate, scene_features
 from service.occupancy.grid import GridSpec
@@ -43,6 +44,7 @@ class LearnedPredictor:
         device: str = "cpu",
         manifest: dict[str, Any] | None = None,
     ):
+        keep_freed_memory()  # per-request arrays would otherwise be paged in afresh each time
         self.net = net.to(device).eval()
         self.cfg: ModelConfig = net.cfg
         self.name = name
