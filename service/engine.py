@@ -172,7 +172,7 @@ class Engine:
             timing["predict"] = (time.perf_counter() - t_pred) * 1e3
             array, geometry, times = pred.array, pred.geometry(), pred.times_s
             model = self.model_info(req.predictor)
-            initial_heading = ego_frame(req.scene)[2]
+            initial_heading = pred.grid.yaw  # the ego's heading at t0: the prediction's frame
 
         av, parts = self._dimensions(req)
         t_pora = time.perf_counter()
