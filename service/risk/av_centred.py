@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -120,6 +121,19 @@ def extent_counts(
     return np.where(np.isfinite(j_lo) & np.isfinite(j_hi), np.clip(j_hi - j_lo + 1, 0, None), 0.0)
 
 
+@numba.njit(cache=True, nogil=True)
+def _reach(cx: np.ndarray, cy: np.ndarray, position: np.ndarray, heading: np.ndarray) -> tuple[float, float, float]:
+    u_lo, u_hi, s_abs = np.inf, -np.inf, 0.0
+    for n in range(position.shape[0]):
+        for k in range(position.shape[1]):
+            c, s = math.cos(heading[n, k]), math.sin(heading[n, k])
+            for q in range(4):
+                dx, dy = cx[q] - position[n, k, 0], cy[q] - position[n, k, 1]
+                u, v = c * dx + s * dy, abs(-s * dx + c * dy)
+                u_lo, u_hi, s_abs = min(u_lo, u), max(u_hi, u), max(s_abs, v)
+    return u_lo, u_hi, s_abs
+
+
 def extent_reach(geometry: HeatmapGeometry, position: np.ndarray, heading: np.ndarray) -> tuple[float, float, float]:
     """The extent's corners projected on every candidate state's axes: (min u, max u, max |s|), padded a cell."""
     c, s_ = math.cos(geometry.yaw), math.sin(geometry.yaw)
@@ -128,10 +142,8 @@ def extent_reach(geometry: HeatmapGeometry, position: np.ndarray, heading: np.nd
     fy = np.array([geometry.y_min, geometry.y_min, geometry.y_min + h, geometry.y_min + h])
     cx = geometry.origin_x + c * fx - s_ * fy
     cy = geometry.origin_y + s_ * fx + c * fy
-    dx = cx - position[..., 0, None]  # [N, K, 4]
-    dy = cy - position[..., 1, None]
-    ch, sh = np.cos(heading)[..., None], np.sin(heading)[..., None]
-    u = ch * dx + sh * dy
-    v = -sh * dx + ch * dy
+    u_lo, u_hi, s_abs = _reach(
+        cx, cy, np.ascontiguousarray(position, dtype=np.float64), np.ascontiguousarray(heading, dtype=np.float64)
+    )
     pad = geometry.resolution_m
-    return float(u.min()) - pad, float(u.max()) + pad, float(np.abs(v).max()) + pad
+    return u_lo - pad, u_hi + pad, s_abs + pad

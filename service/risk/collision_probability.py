@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numba
 import numpy as np
 
 from service.risk.safety_box import BoxGeometry
@@ -57,18 +58,43 @@ def collision_probability(
     return np.where(in_big | in_small, p, 0.0)
 
 
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _u_fraction(u: np.ndarray, u_front: np.ndarray, lh: float, u_back: float, out: np.ndarray) -> None:
+    """d_u = max(front fraction, rear fraction) per (candidate-step m, lattice row i): [M, nu]."""
+    rear_band = -lh - u_back
+    for m in range(u_front.shape[0]):
+        band = u_front[m] - lh
+        inv = 1.0 / band if band > 0 else 0.0
+        for i in range(u.shape[0]):
+            front = (u[i] - lh) * inv
+            rear = (-lh - u[i]) / rear_band if rear_band > 0 else 0.0
+            d = front if front > rear else rear
+            out[m, i] = 0.0 if d < 0.0 else (1.0 if d > 1.0 else d)
+
+
+@numba.njit(cache=True, nogil=True)
+def _zero_beyond(w: np.ndarray, n_front: np.ndarray) -> None:
+    for m in range(w.shape[0]):
+        w[m, n_front[m] :] = 0.0
+
+
 def axis_weights(
     u: np.ndarray, s: np.ndarray, u_front: np.ndarray, box: BoxGeometry, weighting: str = "linear"
 ) -> tuple[np.ndarray, np.ndarray]:
     """P(C|O) in separable form: (w_u [..., nu], w_s [ns]) with P(C|O)(u_i, s_j) = min(w_u[i], w_s[j]).
 
-    `u` [nu] and `s` [ns] are lattice offsets inside Phi's rear and side edges; `u_front` [...]
-    is Phi_k's front edge per candidate and step. Offsets beyond the front edge get w_u = 0.
+    `u` [nu] (ascending) and `s` [ns] are lattice offsets inside Phi's rear and side edges;
+    `u_front` [...] is Phi_k's front edge per candidate and step. Offsets beyond the front edge
+    get w_u = 0. This runs on every PORA request, so the fractions are one compiled pass and
+    only `f` itself is applied by numpy (any registered weighting works).
     """
     f = WEIGHTINGS[weighting]
-    lh, wh = box.phi_u_half, box.phi_s_half
-    uf = np.asarray(u_front, dtype=np.float64)[..., None]
-    d_u = np.maximum(_fraction(u - lh, uf - lh), _fraction(-lh - u, -lh - box.u_back))
-    w_u = np.where(u <= uf + 1e-6, np.clip(f(d_u), 0.0, 1.0), 0.0)
-    w_s = np.clip(f(_fraction(np.abs(s) - wh, box.s_half - wh)), 0.0, 1.0)
-    return w_u.astype(np.float32), w_s.astype(np.float32)
+    uf = np.asarray(u_front, dtype=np.float64)
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    d = np.empty((uf.size, u.size), dtype=np.float32)
+    _u_fraction(u, uf.reshape(-1), box.phi_u_half, box.u_back, d)
+    w_u = np.asarray(f(d), dtype=np.float32)
+    np.clip(w_u, 0.0, 1.0, out=w_u)
+    _zero_beyond(w_u, np.searchsorted(u, uf.reshape(-1) + 1e-6, side="right"))
+    w_s = np.clip(f(_fraction(np.abs(s) - box.phi_s_half, box.s_half - box.phi_s_half)), 0.0, 1.0)
+    return w_u.reshape(*uf.shape, u.size), w_s.astype(np.float32)

@@ -14,14 +14,17 @@ the lattice sampled at step k-1. Offsets beyond Phi_k's front edge get P(C|O) = 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from service.risk.av_centred import HeatmapGeometry, extent_counts, extent_reach, sample_av_frame
 from service.risk.collision_probability import axis_weights
+from service.risk.pora_fused import lattice_max, lattice_points, summarise
 from service.risk.safety_box import BoxGeometry
 from service.risk.stopping_sight_distance import stopping_sight_distance
 
@@ -33,6 +36,7 @@ __all__ = [
     "collision_terms",
     "decide",
     "lattice",
+    "lattice_bounds",
     "pora",
 ]
 
@@ -66,14 +70,15 @@ def decide(score: float, abort_threshold: float = 0.65, brake_threshold: float =
     return "continue"
 
 
-def lattice(
+def lattice_bounds(
     box: BoxGeometry, u_front_max: float, res: float, reach: tuple[float, float, float] | None = None
-) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """AV-frame offsets u_i = i * res inside [Phi's rear, u_front_max], s_j = j * res, |s_j| <= w/2.
+) -> tuple[int, int, int]:
+    """Index bounds (i_lo, i_hi, j_hi) of the lattice u_i = i * res, s_j = j * res, |j| <= j_hi.
 
-    `reach` = (u_lo, u_hi, s_abs): how far the heatmap's extent can lie from any candidate state
-    along and across its heading. Offsets beyond it read 0 and cannot raise a score, so the lattice
-    stops there: a candidate at 200 m/s (a 6 km safety box) costs no more than one at 30 m/s.
+    It spans Phi's rear edge to `u_front_max` and Phi's half-width. `reach` = (u_lo, u_hi, s_abs):
+    how far the heatmap's extent can lie from any candidate state along and across its heading.
+    Offsets beyond it read 0 and cannot raise a score, so the lattice stops there: a candidate at
+    200 m/s (a 6 km safety box) costs no more than one at 30 m/s.
     """
     u_lo, u_hi, s_hi = box.u_back, u_front_max, box.s_half
     if reach is not None:
@@ -81,9 +86,25 @@ def lattice(
     i_lo = math.ceil(u_lo / res - 1e-9)
     i_hi = max(math.floor(u_hi / res + 1e-9), i_lo)
     j_hi = max(math.floor(s_hi / res + 1e-9), 0)
+    return i_lo, i_hi, j_hi
+
+
+def lattice(
+    box: BoxGeometry, u_front_max: float, res: float, reach: tuple[float, float, float] | None = None
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """The AV-frame offsets (u [nu], s [ns]) of `lattice_bounds`, and j_hi."""
+    i_lo, i_hi, j_hi = lattice_bounds(box, u_front_max, res, reach)
     u = torch.arange(i_lo, i_hi + 1, dtype=torch.float64) * res
     s = torch.arange(-j_hi, j_hi + 1, dtype=torch.float64) * res
     return u, s, j_hi
+
+
+def _phi_cells(box: BoxGeometry, u_front: np.ndarray, res: float) -> np.ndarray:
+    """Phi_k's lattice cell count [N, K], analytic: the lattice may stop short of Phi where the
+    heatmap's extent ends, and those cells count as outside it."""
+    i_back = math.ceil(box.u_back / res - 1e-9)
+    rows_phi = np.maximum(np.floor(u_front / res + 1e-9) - i_back + 1, 1)
+    return rows_phi * (2 * math.floor(box.s_half / res + 1e-9) + 1)
 
 
 @dataclass(frozen=True)
@@ -120,10 +141,7 @@ def collision_terms(
     u_np = u.numpy()
     in_front = u_np[None, None, :] <= u_front[..., None] + 1e-6  # [N, K, nu]
     inside = extent_counts(geometry, position, heading, u_np, j_hi, res)
-    i_back = math.ceil(box.u_back / res - 1e-9)
-    rows_phi = np.maximum(np.floor(u_front / res + 1e-9) - i_back + 1, 1)
-    cols_phi = 2 * math.floor(box.s_half / res + 1e-9) + 1
-    coverage = ((inside * in_front).sum(-1) / (rows_phi * cols_phi)).min(axis=1)
+    coverage = ((inside * in_front).sum(-1) / _phi_cells(box, u_front, res)).min(axis=1)
     return CollisionTerms(p_collision=p, h=h, u=u, s=s, coverage=coverage)
 
 
@@ -135,16 +153,98 @@ def pora(
     heading: np.ndarray,
     box: BoxGeometry,
     config: PoraConfig | None = None,
+    backend: str = "auto",
 ) -> PoraOutput:
     """PORA for N candidates at the K heatmap times.
 
     heatmaps: [K, rows, cols] in [0, 1]; position, velocity: [N, K, 2] in the world frame;
     heading: [N, K] (slow steps already resolved, see trajectory.resolve_headings).
-    Runs on `heatmaps.device` (CUDA when the caller put it there).
+    backend: "fused" (the one-pass CPU kernel, pora_fused.py), "torch" (batched tensor operations
+    on `heatmaps.device`, CUDA when the caller put it there), or "auto": fused on the CPU.
     """
     cfg = config or PoraConfig()
     if cfg.beta < 0:
         raise ValueError("beta must be >= 0")
+    if backend not in ("auto", "fused", "torch"):
+        raise ValueError(f"backend must be auto, fused or torch, not {backend!r}")
+    if backend == "fused" or (backend == "auto" and heatmaps.device.type == "cpu"):
+        return _pora_fused(heatmaps, geometry, position, velocity, heading, box, cfg)
+    return _pora_torch(heatmaps, geometry, position, velocity, heading, box, cfg)
+
+
+def _peak_world(
+    position: np.ndarray, heading: np.ndarray, peak_k: np.ndarray, pu: np.ndarray, ps: np.ndarray
+) -> np.ndarray:
+    """World position [N, 2] of AV-frame offsets (pu, ps) from each candidate's state at its peak step."""
+    idx = np.arange(position.shape[0])
+    hk, pos = heading[idx, peak_k], position[idx, peak_k]
+    return np.stack(
+        [pos[:, 0] + np.cos(hk) * pu - np.sin(hk) * ps, pos[:, 1] + np.sin(hk) * pu + np.cos(hk) * ps], axis=1
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def _flat_lattice(nu: int, ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j) of the flat lattice point p = j * nu + i, as floats (the kernels' layout)."""
+    p = np.arange(nu * ns)
+    fi, fj = (p % nu).astype(np.float64), (p // nu).astype(np.float64)
+    fi.flags.writeable = fj.flags.writeable = False
+    return fi, fj
+
+
+def _pora_fused(
+    heatmaps: torch.Tensor,
+    geometry: HeatmapGeometry,
+    position: np.ndarray,
+    velocity: np.ndarray,
+    heading: np.ndarray,
+    box: BoxGeometry,
+    cfg: PoraConfig,
+) -> PoraOutput:
+    res = cfg.resolution_m or geometry.resolution_m
+    speed = np.hypot(velocity[..., 0], velocity[..., 1])
+    u_front = box.u_front_base + stopping_sight_distance(speed, cfg.reaction_time_s, cfg.decel_mps2)  # [N, K]
+    i_lo, i_hi, j_hi = lattice_bounds(box, float(u_front.max()), res, extent_reach(geometry, position, heading))
+    u = np.arange(i_lo, i_hi + 1) * res
+    s = np.arange(-j_hi, j_hi + 1) * res
+    w_u, w_s = axis_weights(u, s, u_front, box, cfg.weighting)
+    n_front = np.searchsorted(u, u_front + 1e-6, side="right")  # rows with u <= Phi_k's front edge
+    n, k_len = u_front.shape
+    nu, ns = len(u), len(s)
+    # torch's allocator, not np.empty: numpy asks for huge pages on large arrays, and zeroing a
+    # fresh 2 MiB page on first touch cost more than writing the grid.
+    grid = torch.empty((k_len, 1, n * ns * nu, 2), dtype=torch.float32)
+    inside = np.empty((n, k_len), dtype=np.int64)
+    fi, fj = _flat_lattice(nu, ns)
+    g = geometry
+    lattice_points(
+        position, heading, g.origin_x, g.origin_y, g.yaw, u[0], s[0], res,
+        g.x_min, g.y_min, g.resolution_m, g.rows, g.cols, fi, fj, ns, n_front, grid.view(-1).numpy(), inside,
+    )  # fmt: skip
+    heat = heatmaps.detach().to(dtype=torch.float32)[:, None]
+    h = F.grid_sample(heat, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    best = np.empty((n, k_len))
+    best_i = np.empty((n, k_len), dtype=np.int64)
+    best_j = np.empty((n, k_len), dtype=np.int64)
+    beta = float(cfg.beta) if k_len > 1 else 0.0
+    lattice_max(h.numpy().reshape(k_len, n, ns, nu), w_u, w_s, beta, best, best_i, best_j)
+    score, peak_k, peak_xy, coverage = np.empty(n), np.empty(n, dtype=np.int64), np.empty((n, 2)), np.empty(n)
+    phi = _phi_cells(box, u_front, res)
+    summarise(
+        best, best_i, best_j, beta, position, heading, u[0], s[0], res, inside, phi, score, peak_k, peak_xy, coverage
+    )
+    return PoraOutput(per_step=best, score=score, peak_step=peak_k, peak_xy=peak_xy, coverage=coverage)
+
+
+def _pora_torch(
+    heatmaps: torch.Tensor,
+    geometry: HeatmapGeometry,
+    position: np.ndarray,
+    velocity: np.ndarray,
+    heading: np.ndarray,
+    box: BoxGeometry,
+    cfg: PoraConfig,
+) -> PoraOutput:
     terms = collision_terms(heatmaps, geometry, position, velocity, heading, box, cfg)
     p, h = terms.p_collision, terms.h
     n, k_len, nu, ns = p.shape
@@ -160,22 +260,12 @@ def pora(
     if cox:
         per_step[:, 1:] *= math.exp(-cfg.beta)
     score, peak_k = per_step.max(dim=1)
-    rows = torch.arange(n, device=dev)
-    cell = flat[rows, peak_k].argmax(dim=1)
-
-    per_step_np = per_step.cpu().numpy().astype(np.float64)
+    cell = flat[torch.arange(n, device=dev), peak_k].argmax(dim=1).cpu().numpy()
     peak_k_np = peak_k.cpu().numpy()
-    idx = np.arange(n)
-    cell_np = cell.cpu().numpy()
-    pu, ps = terms.u.numpy()[cell_np // ns], terms.s.numpy()[cell_np % ns]
-    hk, pos = heading[idx, peak_k_np], position[idx, peak_k_np]
-    peak_xy = np.stack(
-        [pos[:, 0] + np.cos(hk) * pu - np.sin(hk) * ps, pos[:, 1] + np.sin(hk) * pu + np.cos(hk) * ps], axis=1
-    )
     return PoraOutput(
-        per_step=per_step_np,
+        per_step=per_step.cpu().numpy().astype(np.float64),
         score=score.cpu().numpy().astype(np.float64),
         peak_step=peak_k_np,
-        peak_xy=peak_xy,
+        peak_xy=_peak_world(position, heading, peak_k_np, terms.u.numpy()[cell // ns], terms.s.numpy()[cell % ns]),
         coverage=terms.coverage,
     )

@@ -21,7 +21,22 @@ AV = (4.8, 1.9)
 PARTS = (4.6, 1.9)
 
 
-def fast(h, frame, x_min, y_min, pos, vel, init_heading=0.0, av=AV, parts=PARTS, beta=1.0, res=RES, weighting="linear"):
+def fast(
+    h,
+    frame,
+    x_min,
+    y_min,
+    pos,
+    vel,
+    init_heading=0.0,
+    av=AV,
+    parts=PARTS,
+    beta=1.0,
+    res=RES,
+    weighting="linear",
+    backend="auto",
+    lattice_res=None,
+):
     _, rows, cols = h.shape
     geo = HeatmapGeometry(res, x_min, y_min, rows, cols, *frame)
     heading = resolve_headings(vel, np.full(pos.shape[0], init_heading))
@@ -32,7 +47,8 @@ def fast(h, frame, x_min, y_min, pos, vel, init_heading=0.0, av=AV, parts=PARTS,
         vel,
         heading,
         BoxGeometry(*av, *parts),
-        PoraConfig(beta=beta, weighting=weighting),
+        PoraConfig(beta=beta, weighting=weighting, resolution_m=lattice_res),
+        backend=backend,
     )
 
 
@@ -67,12 +83,13 @@ def random_case(rng: np.random.Generator, n: int = 3, k: int = 4, rows: int = 60
     return h, frame, x_min, y_min, pos, vel
 
 
+@pytest.mark.parametrize("backend", ["fused", "torch"])
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("beta", [0.0, 1.0, 2.5])
-def test_fast_matches_reference(seed: int, beta: float) -> None:
+def test_fast_matches_reference(seed: int, beta: float, backend: str) -> None:
     rng = np.random.default_rng(seed)
     h, frame, x_min, y_min, pos, vel = random_case(rng)
-    out = fast(h, frame, x_min, y_min, pos, vel, init_heading=0.3, beta=beta)
+    out = fast(h, frame, x_min, y_min, pos, vel, init_heading=0.3, beta=beta, backend=backend)
     ref = reference_pora(h, frame, x_min, y_min, RES, pos, vel, 0.3, AV, PARTS, beta=beta)
     for i, r in enumerate(ref):
         np.testing.assert_allclose(out.per_step[i], r["per_step"], atol=1e-5)
@@ -243,3 +260,50 @@ def test_a_huge_safety_box_costs_no_more_than_the_heatmap_it_can_see() -> None:
         assert terms.u.numel() <= (96.0 * math.sqrt(2) + 2 * RES) / RES + 2
         out = fast(h, (0, 0, 0), -24, -48, pos, vel)
         assert np.all(out.coverage < 1.0) and np.all(out.score > 0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    beta=st.sampled_from([0.0, 0.5, 1.0, 4.0]),
+    speed_scale=st.sampled_from([0.2, 1.0, 4.0, 30.0]),
+    lattice_res=st.sampled_from([None, 0.35, 0.8]),
+    sparse=st.booleans(),
+)
+def test_fused_kernel_matches_the_batched_torch_form(
+    seed: int, beta: float, speed_scale: float, lattice_res: float | None, sparse: bool
+) -> None:
+    # The CPU kernel (branch and bound over lattice columns) and the device-generic torch form
+    # compute the same quantities: every score, step value and coverage agrees, whatever the
+    # speed (lattices clipped by the extent), resolution, beta and sparsity.
+    rng = np.random.default_rng(seed)
+    h, frame, x_min, y_min, pos, vel = random_case(rng, n=5, k=5)
+    pos = np.array(frame[:2]) + (pos - np.array(frame[:2])) * speed_scale
+    vel = vel * speed_scale
+    if sparse:
+        h = np.where(rng.random(h.shape) < 0.9, 0.0, h).astype(np.float32)
+    args = (h, frame, x_min, y_min, pos, vel)
+    kw = {"init_heading": 0.3, "beta": beta, "lattice_res": lattice_res}
+    fused = fast(*args, backend="fused", **kw)
+    ref = fast(*args, backend="torch", **kw)
+    np.testing.assert_allclose(fused.per_step, ref.per_step, atol=1e-5)  # both float32 sampling
+    np.testing.assert_allclose(fused.score, ref.score, atol=1e-5)
+    np.testing.assert_allclose(fused.coverage, ref.coverage, atol=1e-12)
+    np.testing.assert_array_equal(fused.peak_step[ref.score > 1e-4], ref.peak_step[ref.score > 1e-4])
+
+
+def test_fused_kernel_breaks_ties_like_torch_argmax() -> None:
+    # Uniform occupancy: every cell of phi ties at P(C|O) = 1; both forms report the first cell
+    # in the lattice's row-major order, so the explanation does not depend on the backend.
+    h = np.ones((4, 80, 80), np.float32)
+    pos, vel = straight(3, 2.0, k=4)
+    a = fast(h, (0, 0, 0), -20, -20, pos, vel, beta=0.0, backend="fused")
+    b = fast(h, (0, 0, 0), -20, -20, pos, vel, beta=0.0, backend="torch")
+    np.testing.assert_array_equal(a.peak_step, b.peak_step)
+    np.testing.assert_allclose(a.peak_xy, b.peak_xy, atol=1e-9)
+
+
+def test_unknown_backend_is_refused() -> None:
+    pos, vel = straight(1, 5.0)
+    with pytest.raises(ValueError, match="backend"):
+        fast(np.zeros((6, 40, 40), np.float32), (0, 0, 0), -10, -10, pos, vel, backend="cuda-magic")
