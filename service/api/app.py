@@ -167,7 +167,9 @@ class RequestMetrics:
 # ----------------------------------------------------------------------------- dependencies
 
 
-def _runtime(request: Request) -> Runtime:
+# Every dependency is `async def`: FastAPI runs a plain `def` one on a worker thread, a thread hop per
+# dependency per request (measured at about 0.3 ms each with a busy inference worker holding the GIL).
+async def _runtime(request: Request) -> Runtime:
     rt: Runtime = request.app.state.runtime
     return rt
 
@@ -177,7 +179,7 @@ _bearer = HTTPBearer(auto_error=False, description="an API key as a bearer token
 _api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="an API key")
 
 
-def _authorize(
+async def _authorize(
     rt: RuntimeDep,
     bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
     x_api_key: Annotated[str | None, Depends(_api_key)],
@@ -206,7 +208,7 @@ async def _admit(request: Request, rt: RuntimeDep) -> AsyncIterator[None]:
 Admitted = Annotated[None, Depends(_admit)]
 
 
-def _timeout(
+async def _timeout(
     x_request_timeout_ms: Annotated[
         float | None, Header(gt=0, description="this request's deadline in ms (at most the server's default)")
     ] = None,

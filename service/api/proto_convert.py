@@ -1,18 +1,23 @@
 """Conversion between the two halves of the contract: the pydantic bodies and the proto messages.
 
 Part of the contract (it imports only `service.api.schemas` and the generated stubs), so the
-server and the clients convert the same way. json_format does the bulk; the only shapes that
-differ are handled here: polylines (`[[x, y], ...]` vs `repeated Point`) and heatmap data
-(base64 or nested JSON vs packed floats, copied as numpy arrays, never as Python lists).
+server and the clients convert the same way. Field for field the messages mirror the JSON
+bodies, so one walk per direction, planned once per message type from its descriptor, does
+what json_format would (the tests check against json_format) at a fraction of its cost on
+a planner request's thousands of states. The shapes that differ: polylines (`[[x, y], ...]`
+vs `repeated Point`) and heatmap data (base64 or nested JSON vs packed floats, copied as
+numpy arrays, never as Python lists).
 """
 
 from __future__ import annotations
 
 import base64
+import operator
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, TypeVar, get_args
 
 import numpy as np
-from google.protobuf import json_format
 from google.protobuf.descriptor import Descriptor
 from google.protobuf.message import Message
 from pydantic import BaseModel
@@ -31,66 +36,141 @@ __all__ = [
 M = TypeVar("M", bound=BaseModel)
 P = TypeVar("P", bound=Message)
 
-_POLYLINE_KEYS = ("centerline", "left_boundary", "right_boundary", "polygon")
+
+@dataclass(frozen=True)
+class _Field:
+    name: str
+    is_msg: bool
+    is_map: bool
+    repeated: bool
+    presence: bool
+    points: bool  # repeated Point: JSON [[x, y], ...]
+    leaf: bool  # a message field whose type has scalar fields only (states, params, ...)
 
 
-# One plan per message type: (name, is_message, is_map, repeated, has_presence, is_point_list).
-_Plan = list[tuple[str, bool, bool, bool, bool, bool]]
+@dataclass(frozen=True)
+class _Plan:
+    """How to walk one message type, worked out once from its descriptor."""
+
+    fields: tuple[_Field, ...]
+    names: frozenset[str]
+    leaf: bool  # scalar fields only: converted with one C-level attrgetter call, no per-field Python
+    plain: tuple[str, ...]  # scalar fields without presence (always in the JSON shape)
+    optional: tuple[str, ...]  # proto3 `optional` scalars: in the JSON shape only when set
+    get_plain: Callable[[Message], tuple[Any, ...]]
+
+
 _PLANS: dict[str, _Plan] = {}
 _OPTIONAL_POLYLINES = ("left_boundary", "right_boundary")
+
+
+def _is_leaf(desc: Descriptor) -> bool:
+    return all(f.message_type is None and not f.is_repeated for f in desc.fields)
 
 
 def _plan(desc: Descriptor) -> _Plan:
     plan = _PLANS.get(desc.full_name)
     if plan is None:
-        plan = []
+        fields = []
         for f in desc.fields:
             is_msg = f.message_type is not None
             is_map = is_msg and f.message_type.GetOptions().map_entry
             repeated = bool(f.is_repeated)
             points = repeated and is_msg and f.message_type.full_name.endswith(".Point")
-            plan.append((f.name, is_msg, is_map, repeated, f.has_presence, points))
+            leaf = is_msg and not is_map and _is_leaf(f.message_type)
+            fields.append(_Field(f.name, is_msg, is_map, repeated, f.has_presence, points, leaf))
+        plain = tuple(f.name for f in fields if not f.presence)
+        getter = operator.attrgetter(*plain) if plain else (lambda m: ())
+        get_plain = getter if len(plain) != 1 else (lambda m, g=getter: (g(m),))
+        plan = _Plan(
+            fields=tuple(fields),
+            names=frozenset(f.name for f in fields),
+            leaf=_is_leaf(desc),
+            plain=plain,
+            optional=tuple(f.name for f in fields if f.presence),
+            get_plain=get_plain,
+        )
         _PLANS[desc.full_name] = plan
     return plan
+
+
+def _leaf_to_dict(msg: Message, plan: _Plan) -> dict[str, Any]:
+    out = dict(zip(plan.plain, plan.get_plain(msg)))  # noqa: B905  (same length by construction)
+    for name in plan.optional:
+        if msg.HasField(name):
+            out[name] = getattr(msg, name)
+    return out
 
 
 def _message_to_dict(msg: Message) -> dict[str, Any]:
     """Proto -> the JSON body's shape: every field without presence, present optional ones, Points as [x, y].
 
     Hand-rolled rather than json_format.MessageToDict, which is several times slower on the
-    thousands of track and candidate states a planner request carries.
+    thousands of track and candidate states a planner request carries; those (scalar-only
+    messages) take the leaf path, one attrgetter call each.
     """
+    plan = _plan(msg.DESCRIPTOR)
+    if plan.leaf:
+        return _leaf_to_dict(msg, plan)
     out: dict[str, Any] = {}
-    for name, is_msg, is_map, repeated, presence, points in _plan(msg.DESCRIPTOR):
-        value = getattr(msg, name)
-        if points:
-            if value or name not in _OPTIONAL_POLYLINES:  # an empty boundary is an absent one
-                out[name] = [[p.x, p.y] for p in value]
-        elif is_map:
-            out[name] = dict(value)
-        elif repeated:
-            out[name] = [_message_to_dict(v) for v in value] if is_msg else list(value)
-        elif presence:
-            if msg.HasField(name):
-                out[name] = _message_to_dict(value) if is_msg else value
+    for f in plan.fields:
+        value = getattr(msg, f.name)
+        if f.points:
+            if value or f.name not in _OPTIONAL_POLYLINES:  # an empty boundary is an absent one
+                out[f.name] = [[p.x, p.y] for p in value]
+        elif f.is_map:
+            out[f.name] = dict(value)
+        elif f.repeated:
+            if not f.is_msg:
+                out[f.name] = list(value)
+            elif f.leaf and value:
+                sub = _plan(value[0].DESCRIPTOR)
+                out[f.name] = [_leaf_to_dict(v, sub) for v in value]
+            else:
+                out[f.name] = [_message_to_dict(v) for v in value]
+        elif f.presence:
+            if msg.HasField(f.name):
+                out[f.name] = _message_to_dict(value) if f.is_msg else value
         else:
-            out[name] = value
+            out[f.name] = value
     return out
 
 
-def _points_from_pairs(node: Any) -> Any:
-    """JSON shape -> proto dict: [x, y] pairs become {x, y} Points."""
-    if isinstance(node, list):
-        return [_points_from_pairs(v) for v in node]
-    if not isinstance(node, dict):
-        return node
-    out: dict[str, Any] = {}
-    for key, val in node.items():
-        if key in _POLYLINE_KEYS and isinstance(val, list):
-            out[key] = [{"x": p[0], "y": p[1]} for p in val]
+def _fill(msg: Message, data: dict[str, Any]) -> None:
+    """The JSON body's shape -> `msg`, in place: the inverse of `_message_to_dict` (None means absent).
+
+    Replaces json_format.ParseDict, which costs tens of milliseconds on a planner request:
+    scalar-only messages are added with one `add(**fields)` call each, done in C.
+    """
+    plan = _plan(msg.DESCRIPTOR)
+    unknown = data.keys() - plan.names
+    if unknown:
+        raise ValueError(f"{msg.DESCRIPTOR.full_name} has no field(s) {sorted(unknown)}")
+    for f in plan.fields:
+        value = data.get(f.name)
+        if value is None:
+            continue
+        if f.points:
+            target = getattr(msg, f.name)
+            for x, y in value:
+                target.add(x=x, y=y)
+        elif f.is_map:
+            getattr(msg, f.name).update(value)
+        elif f.repeated and f.is_msg:
+            target = getattr(msg, f.name)
+            for item in value:
+                if f.leaf:
+                    target.add(**item)  # model_dump(exclude_none=True) left no None inside
+                else:
+                    _fill(target.add(), item)
+        elif f.repeated:
+            getattr(msg, f.name).extend(value)
+        elif f.is_msg:
+            sub = getattr(msg, f.name)
+            sub.SetInParent()  # present even when every field is at its default
+            _fill(sub, value)
         else:
-            out[key] = _points_from_pairs(val)
-    return out
+            setattr(msg, f.name, value)
 
 
 def _f32_base64(values: Any) -> str:
@@ -121,10 +201,10 @@ def to_proto(body: BaseModel, message: type[P]) -> P:
         return heatmaps_response_to_proto(body)
     heatmaps = getattr(body, "heatmaps", None)
     exclude = {"heatmaps": {"data", "encoding"}} if isinstance(heatmaps, s.HeatmapSet) else None
-    d = _points_from_pairs(body.model_dump(mode="json", exclude_none=True, exclude=exclude))
+    d = body.model_dump(mode="json", exclude_none=True, exclude=exclude)
     d.pop("encoding", None)  # HeatmapsRequest.encoding: gRPC always sends packed floats
     out = message()
-    json_format.ParseDict(d, out)
+    _fill(out, d)
     if isinstance(heatmaps, s.HeatmapSet):
         out.heatmaps.data.extend(heatmaps.array().ravel())
     return out
@@ -163,7 +243,7 @@ def from_proto(msg: Message, model: type[M]) -> M:
 def heatmaps_response_to_proto(resp: s.HeatmapsResponse) -> pb.HeatmapsResponse:
     d = resp.model_dump(mode="json", exclude_none=True, exclude={"data", "encoding"})
     out = pb.HeatmapsResponse()
-    json_format.ParseDict(d, out)
+    _fill(out, d)
     out.data.extend(resp.array().ravel())
     return out
 

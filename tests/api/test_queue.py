@@ -79,7 +79,10 @@ def test_deadlines_504_and_deadline_exceeded(make_server) -> None:
     assert codes[0] == 504 and codes[1:] == [200, 200, 200], codes
     with grpc.insecure_channel(srv.ports.grpc_target) as ch:
         stub = pora_pb2_grpc.PoraServiceStub(ch)
-        busy = [stub.ScorePora.future(to_message(slow, pb.PoraRequest), timeout=60) for _ in range(3)]
+        # Converted once, before any is sent: converting here per call took longer than the server needs to
+        # answer one, so the queue never held two.
+        slow_msg = to_message(slow, pb.PoraRequest)
+        busy = [stub.ScorePora.future(slow_msg, timeout=60) for _ in range(3)]
         asyncio.run(_until(lambda: srv.runtime.core.depth >= 2))
         with pytest.raises(grpc.RpcError) as err:
             stub.ScorePora(to_message(pora_body(1), pb.PoraRequest), timeout=0.05)
