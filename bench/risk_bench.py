@@ -102,6 +102,12 @@ def main(args: argparse.Namespace) -> int:
             return pora(h_t, geo, pos, vel, hd, box)
 
         results[f"pora_{n}"] = time_call(run_pora, args.repeats, 10)
+        if n == 64:  # the device-generic batched torch form (what runs on CUDA), on this CPU for scale
+
+            def run_torch(pos: np.ndarray = pos, vel: np.ndarray = vel, hd: np.ndarray = hd) -> object:
+                return pora(h_t, geo, pos, vel, hd, box, backend="torch")
+
+            results["pora_64_torch"] = time_call(run_torch, args.repeats, 10)
     pos, vel, _ = pora_inputs(1)
     ref = time_call(
         lambda: reference_pora(heat, (0, 0, 0), grid.x_min, grid.y_min, 0.5, pos, vel, 0.0, (4.8, 1.9), (4.6, 1.9)),

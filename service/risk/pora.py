@@ -192,6 +192,9 @@ def _flat_lattice(nu: int, ns: int) -> tuple[np.ndarray, np.ndarray]:
     return fi, fj
 
 
+_CHUNK_POINTS = 1 << 15  # lattice points per pass of the CPU path (256 KiB of grid: it stays in L2)
+
+
 def _pora_fused(
     heatmaps: torch.Tensor,
     geometry: HeatmapGeometry,
@@ -211,23 +214,31 @@ def _pora_fused(
     n_front = np.searchsorted(u, u_front + 1e-6, side="right")  # rows with u <= Phi_k's front edge
     n, k_len = u_front.shape
     nu, ns = len(u), len(s)
-    # torch's allocator, not np.empty: numpy asks for huge pages on large arrays, and zeroing a
-    # fresh 2 MiB page on first touch cost more than writing the grid.
-    grid = torch.empty((k_len, 1, n * ns * nu, 2), dtype=torch.float32)
     inside = np.empty((n, k_len), dtype=np.int64)
-    fi, fj = _flat_lattice(nu, ns)
-    g = geometry
-    lattice_points(
-        position, heading, g.origin_x, g.origin_y, g.yaw, u[0], s[0], res,
-        g.x_min, g.y_min, g.resolution_m, g.rows, g.cols, fi, fj, ns, n_front, grid.view(-1).numpy(), inside,
-    )  # fmt: skip
-    heat = heatmaps.detach().to(dtype=torch.float32)[:, None]
-    h = F.grid_sample(heat, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     best = np.empty((n, k_len))
     best_i = np.empty((n, k_len), dtype=np.int64)
     best_j = np.empty((n, k_len), dtype=np.int64)
     beta = float(cfg.beta) if k_len > 1 else 0.0
-    lattice_max(h.numpy().reshape(k_len, n, ns, nu), w_u, w_s, beta, best, best_i, best_j)
+    fi, fj = _flat_lattice(nu, ns)
+    g = geometry
+    heat = heatmaps.detach().to(dtype=torch.float32)[:, None]
+    # Candidates in chunks, so that a chunk's grid and samples stay in the cache between the passes.
+    chunk = max(1, _CHUNK_POINTS // (k_len * ns * nu))
+    for c0 in range(0, n, chunk):
+        c1 = min(n, c0 + chunk)
+        m = c1 - c0
+        # torch's allocator, not np.empty: numpy asks for huge pages on large arrays, and zeroing
+        # a fresh 2 MiB page on first touch cost more than writing the grid.
+        grid = torch.empty((k_len, 1, m * ns * nu, 2), dtype=torch.float32)
+        lattice_points(
+            position[c0:c1], heading[c0:c1], g.origin_x, g.origin_y, g.yaw, u[0], s[0], res,
+            g.x_min, g.y_min, g.resolution_m, g.rows, g.cols, fi, fj, ns, n_front[c0:c1], grid.view(-1).numpy(),
+            inside[c0:c1],
+        )  # fmt: skip
+        h = F.grid_sample(heat, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        lattice_max(
+            h.numpy().reshape(k_len, m, ns, nu), w_u[c0:c1], w_s, beta, best[c0:c1], best_i[c0:c1], best_j[c0:c1]
+        )
     score, peak_k, peak_xy, coverage = np.empty(n), np.empty(n, dtype=np.int64), np.empty((n, 2)), np.empty(n)
     phi = _phi_cells(box, u_front, res)
     summarise(

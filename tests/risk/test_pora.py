@@ -307,3 +307,22 @@ def test_unknown_backend_is_refused() -> None:
     pos, vel = straight(1, 5.0)
     with pytest.raises(ValueError, match="backend"):
         fast(np.zeros((6, 40, 40), np.float32), (0, 0, 0), -10, -10, pos, vel, backend="cuda-magic")
+
+
+def test_fused_kernel_over_many_candidates_matches_torch() -> None:
+    # 64 candidates on the benchmark's grid: the CPU path runs them in several cache-sized chunks.
+    rng = np.random.default_rng(3)
+    h = (rng.random((6, 192, 192)) ** 4).astype(np.float32)
+    n = 64
+    heading = rng.uniform(-0.6, 0.6, n)[:, None] * np.ones(6)
+    speed = rng.uniform(2.0, 20.0, n)[:, None]
+    t = (np.arange(6) + 1) * 0.5
+    pos = np.stack([speed * t * np.cos(heading), speed * t * np.sin(heading)], -1)
+    vel = np.stack([speed * np.cos(heading), speed * np.sin(heading)], -1)
+    a = fast(h, (0, 0, 0), -24, -48, pos, vel, backend="fused")
+    b = fast(h, (0, 0, 0), -24, -48, pos, vel, backend="torch")
+    # Cell-scale noise on a 192-cell grid: grid_sample's float32 index (ulp 1.5e-5 cells near 192)
+    # moves each form by up to ~1e-5 from the exact value, so the two may differ by twice that.
+    np.testing.assert_allclose(a.per_step, b.per_step, atol=3e-5)
+    np.testing.assert_allclose(a.coverage, b.coverage, atol=1e-12)
+    np.testing.assert_allclose(a.peak_xy, b.peak_xy, atol=1e-6)
