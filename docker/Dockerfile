@@ -30,6 +30,9 @@ COPY bench bench
 COPY docs/examples docs/examples
 RUN .venv/bin/pip install --no-deps -c constraints.txt -e . \
  && .venv/bin/python -m service.api.protogen
+# Score the example once: numba compiles PORA's CPU kernels into service/risk/__pycache__, so a
+# container is ready in seconds instead of compiling them on its first start.
+RUN .venv/bin/pora score docs/examples/pora_request.json > /dev/null
 
 # ----------------------------------------------------------------------------- run
 FROM ${PYTHON} AS run
