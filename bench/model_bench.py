@@ -4,13 +4,16 @@ The model is the store's `production` one (or `--model NAME/VERSION`; an untrain
 the default architecture when the store is empty, said so in the output). Inputs come from a
 congested held-out test scene (`tests/occupancy/fixtures/heldout-mini`), repeated to fill the
 batch. Also timed: encoder + decoder together at batch 1 (target <= 15 ms) and the whole served
-`predict` (features, kinematic prior, drivable raster, network). Beside each, the paper's
-single-threaded CPU medians: encoder 38.1 ms, decoder 85.3 ms (whole heatmap model 123.4 ms).
+`predict` (features, kinematic prior, drivable raster, network), on that scene and on the scene
+of `pora bench serve`'s /pora request (32 participants, no map), with the served predict's
+stages one by one at batch 1. Beside each, the paper's single-threaded CPU medians: encoder
+38.1 ms, decoder 85.3 ms (whole heatmap model 123.4 ms).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -33,6 +36,57 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=50, help="timed calls per case (after 5 warm-up calls)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (the targets are single-threaded)")
     p.add_argument("--scene", type=Path, default=SCENE, help="an Argoverse 2 sample folder to take the scene from")
+
+
+def _serve_scene() -> Any:
+    """The scene of `pora bench serve`'s /pora request: the AV and 31 others, no map."""
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the tests' scene builders
+
+    from bench.risk_bench import _scene
+    from service.api.schemas import Scene
+
+    return Scene.model_validate(_scene(np.random.default_rng(0), m=31))
+
+
+def _stages(pred: Any, scene: Any) -> dict[str, Callable[[], object]]:
+    """The served predict's stages at batch 1, each on its own (what `LearnedPredictor._inputs` chains)."""
+    import numpy as np
+
+    from service.occupancy import context
+    from service.occupancy.context import drivable_channel, kinematic_prior
+    from service.occupancy.features import collate, scene_features
+    from service.occupancy.learned import model_grid
+    from service.occupancy.networks.model import feature_tensors
+    from service.scene_arrays import scene_arrays, scene_tracks
+
+    cfg = pred.cfg
+    grid = model_grid(cfg)
+    times = [(k + 1) * cfg.dt_s for k in range(cfg.steps)]
+    tracks = scene_tracks(scene)
+    arrays = scene_arrays(scene, tracks)
+    frame = (float(arrays.ego.x[0]), float(arrays.ego.y[0]), float(arrays.ego.heading[0]))
+    q = kinematic_prior(scene, grid, times, arrays=arrays)[None]
+    inputs, prior, drivable = pred._inputs([scene])
+
+    def raster_new_frame() -> object:
+        context._DRIVABLE.clear()  # a frame not seen before: the raster is drawn
+        return drivable_channel(scene, grid, arrays)
+
+    def network() -> object:
+        with torch.inference_mode():
+            return torch.sigmoid(pred.net(inputs, prior, drivable))
+
+    return {
+        "stage: scene read + motion fit": lambda: scene_arrays(scene, scene_tracks(scene)),
+        "stage: features": lambda: feature_tensors(collate([scene_features(scene, cfg.features, tracks, frame)])),
+        "stage: kinematic prior": lambda: kinematic_prior(scene, grid, times, arrays=arrays),
+        "stage: prior logits": lambda: torch.as_tensor(np.take(pred._prior_table(), q)),
+        "stage: drivable raster (cached)": lambda: drivable_channel(scene, grid, arrays),
+        "stage: drivable raster (new frame)": raster_new_frame,
+        "stage: network + sigmoid": network,
+    }
 
 
 def main(args: argparse.Namespace) -> int:
@@ -90,6 +144,14 @@ def main(args: argparse.Namespace) -> int:
             return pred.predict(scenes, grid, times)
 
         cases["served predict"] = served
+        if batch == 1:
+            serve_scene = _serve_scene()
+
+            def served_serve(sc: Any = serve_scene, grid: GridSpec = grid, times: list[float] = times) -> object:
+                return pred.predict([sc], grid, times)
+
+            cases["served predict, /pora scene (32, no map)"] = served_serve
+            cases.update(_stages(pred, scene))
         for name, fn in cases.items():
             reps = args.repeats if batch == 1 else max(5, args.repeats // 5)
             r = time_call(fn, repeats=reps, warmup=3)
