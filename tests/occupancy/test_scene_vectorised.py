@@ -285,3 +285,16 @@ def test_the_prior_table_equals_the_logit_per_cell() -> None:
     _, prior, _ = pred._inputs([sc])
     q_sc = torch.as_tensor(context.kinematic_prior(sc, GridSpec(), [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]))[None]
     torch.testing.assert_close(prior, prior_logits(q_sc, tuple(q_sc.shape), pred.cfg.prior_logit_clip), rtol=0, atol=0)
+
+
+def test_a_lone_ego_and_a_given_frame() -> None:
+    sc = Scene.model_validate(
+        {"ego_id": "av", "participants": [{"id": "av", "track": _track(np.random.default_rng(1), 3.0)}]}
+    )
+    ref = _reference_features(sc, FeatureConfig())
+    arr = scene_arrays(sc)
+    assert arr.other_ids == [] and arr.others.x.shape == (0,)
+    frame = (float(arr.ego.x[0]), float(arr.ego.y[0]), float(arr.ego.heading[0]))
+    for got in (scene_features(sc), scene_features(sc, tracks=scene_tracks(sc), frame=frame)):
+        for name in ("ego", "ego_mask", "agents", "agent_mask", "polylines", "polyline_mask"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
