@@ -14,6 +14,7 @@ from service.occupancy.training.evaluate import evaluate_predictors
 REPO = Path(__file__).resolve().parents[2]
 STORE = ModelStore(REPO / "model_store" / "models")
 
+
 def test_production_verifies_and_is_small() -> None:
     # A trained default model ships in the repository; its absence is a failure, never a skip.
     assert "production" in STORE.aliases(), "no production model in model_store/models"
