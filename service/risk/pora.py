@@ -220,25 +220,23 @@ def _pora_fused(
     best_j = np.empty((n, k_len), dtype=np.int64)
     beta = float(cfg.beta) if k_len > 1 else 0.0
     fi, fj = _flat_lattice(nu, ns)
-    g = geometry
     heat = heatmaps.detach().to(dtype=torch.float32)[:, None]
-    # Candidates in chunks, so that a chunk's grid and samples stay in the cache between the passes.
+    g = geometry
+    frame = np.array(
+        [g.origin_x, g.origin_y, g.yaw, u[0], s[0], res, g.x_min, g.y_min, g.resolution_m, g.rows, g.cols],
+        dtype=np.float64,
+    )
+    # Candidates in chunks, so that a chunk's grid and samples stay in the cache between the passes;
+    # one grid buffer serves every chunk (torch's allocator: numpy would ask for huge pages, and
+    # zeroing a fresh 2 MiB page on first touch costs more than writing the grid).
     chunk = max(1, _CHUNK_POINTS // (k_len * ns * nu))
+    grid = torch.empty((k_len, 1, min(chunk, n) * ns * nu, 2), dtype=torch.float32)
     for c0 in range(0, n, chunk):
         c1 = min(n, c0 + chunk)
-        m = c1 - c0
-        # torch's allocator, not np.empty: numpy asks for huge pages on large arrays, and zeroing
-        # a fresh 2 MiB page on first touch cost more than writing the grid.
-        grid = torch.empty((k_len, 1, m * ns * nu, 2), dtype=torch.float32)
-        lattice_points(
-            position[c0:c1], heading[c0:c1], g.origin_x, g.origin_y, g.yaw, u[0], s[0], res,
-            g.x_min, g.y_min, g.resolution_m, g.rows, g.cols, fi, fj, ns, n_front[c0:c1], grid.view(-1).numpy(),
-            inside[c0:c1],
-        )  # fmt: skip
-        h = F.grid_sample(heat, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        lattice_max(
-            h.numpy().reshape(k_len, m, ns, nu), w_u[c0:c1], w_s, beta, best[c0:c1], best_i[c0:c1], best_j[c0:c1]
-        )
+        gc = grid if c1 - c0 == grid.shape[2] // (ns * nu) else torch.empty((k_len, 1, (c1 - c0) * ns * nu, 2))
+        lattice_points(position, heading, frame, fi, fj, ns, n_front, c0, c1, gc.numpy().reshape(-1), inside)
+        h = F.grid_sample(heat, gc, mode="bilinear", padding_mode="zeros", align_corners=False)
+        lattice_max(h.numpy().reshape(k_len, c1 - c0, ns, nu), w_u, w_s, beta, best, best_i, best_j, c0)
     score, peak_k, peak_xy, coverage = np.empty(n), np.empty(n, dtype=np.int64), np.empty((n, 2)), np.empty(n)
     phi = _phi_cells(box, u_front, res)
     summarise(

@@ -34,25 +34,32 @@ __all__ = ["lattice_max", "lattice_points", "summarise"]
 def lattice_points(
     position: np.ndarray,  # [N, K, 2] candidate positions, world
     heading: np.ndarray,  # [N, K] world
-    origin_x: float,  # the heatmap frame's origin and yaw in the world
-    origin_y: float,
-    yaw: float,
-    u0: float,  # offset of lattice row 0 along the heading, m
-    s0: float,  # offset of lattice column 0 to the left, m
-    res: float,  # lattice spacing, m
-    x_min: float,  # the heatmap extent's lower corner in its frame, m
-    y_min: float,
-    cell: float,  # the heatmap's resolution, m
-    rows: int,
-    cols: int,
+    frame: np.ndarray,  # [11]: origin_x, origin_y, yaw (the heatmap frame in the world), u0, s0 (offsets
+    #   of lattice row and column 0, m), res (lattice spacing, m), x_min, y_min (the extent's lower
+    #   corner in its frame, m), cell (the heatmap's resolution, m), rows, cols
     fi: np.ndarray,  # [ns * nu] float64: i of the flat lattice point p = j * nu + i
     fj: np.ndarray,  # [ns * nu] float64: its j
     ns: int,
     n_front: np.ndarray,  # [N, K] int64: lattice rows with u <= Phi_k's front edge
-    grid: np.ndarray,  # out [K * N * ns * nu * 2] float32: grid_sample's normalised (x, y) pairs
+    c0: int,  # the chunk of candidates c0 <= n < c1 this call covers
+    c1: int,
+    grid: np.ndarray,  # out [K * (c1 - c0) * ns * nu * 2] float32: grid_sample's normalised (x, y) pairs
     inside: np.ndarray,  # out [N, K] int64: lattice points of Phi_k inside the heatmap's extent
 ) -> None:
-    n_cand, k_len = heading.shape
+    origin_x, origin_y, yaw, u0, s0, res, x_min, y_min, cell = (
+        frame[0],
+        frame[1],
+        frame[2],
+        frame[3],
+        frame[4],
+        frame[5],
+        frame[6],
+        frame[7],
+        frame[8],
+    )
+    rows, cols = int(frame[9]), int(frame[10])
+    k_len = heading.shape[1]
+    n_cand = c1 - c0
     n_pts = fi.shape[0]
     cy_, sy_ = math.cos(yaw), math.sin(yaw)
     # In cell-centre index units (grid_sample's align_corners=False) the lattice point (i, j) is
@@ -60,7 +67,8 @@ def lattice_points(
     step = res / cell
     lo, hi_x, hi_y = -0.5 - 1e-7, cols - 0.5 + 1e-7, rows - 0.5 + 1e-7
     for k in range(k_len):
-        for n in range(n_cand):
+        for q in range(n_cand):
+            n = c0 + q
             px, py = position[n, k, 0] - origin_x, position[n, k, 1] - origin_y
             bx, by = cy_ * px + sy_ * py, -sy_ * px + cy_ * py  # the state in the heatmap frame
             c, s = math.cos(heading[n, k] - yaw), math.sin(heading[n, k] - yaw)
@@ -68,7 +76,7 @@ def lattice_points(
             cy0 = (by + u0 * s + s0 * c - y_min) / cell - 0.5
             cxi, cyi, cxj, cyj = step * c, step * s, -step * s, step * c
             gx, gy = 2.0 / cols, 2.0 / rows
-            o = 2 * (k * n_cand + n) * n_pts
+            o = 2 * (k * n_cand + q) * n_pts
             count = 0
             ox, oy = (cx0 + 0.5) * gx - 1.0, (cy0 + 0.5) * gy - 1.0
             xi, yi, xj, yj = cxi * gx, cyi * gy, cxj * gx, cyj * gy
@@ -103,9 +111,10 @@ def lattice_points(
 @numba.njit(cache=True, nogil=True, boundscheck=False, fastmath=True)
 def _column_bounds(
     h: np.ndarray,
-    w_u: np.ndarray,
+    w_u: np.ndarray,  # [N, K, nu] float32
     w_s: np.ndarray,
-    n: int,
+    n: int,  # the candidate's index in h
+    nw: int,  # ... in w_u
     k: int,
     kp: int,
     c_up: np.float32,  # chord slopes of exp(beta dP): (e^beta - 1) on [0, 1]
@@ -126,7 +135,7 @@ def _column_bounds(
             # exp is convex, so it lies under its chords: exp(beta dP) <= 1 + dP * slope on each
             # side of 0 (four chords bound tighter but their selects cost more than they save).
             lin = one + dp * (c_up if dp > 0 else c_down)
-            w = w_u[n, k, i]
+            w = w_u[nw, k, i]
             bound[o + i] = (w if w < ws else ws) * hi * lin * inflate
         m = np.int32(0)
         for i in range(nu):
@@ -138,9 +147,10 @@ def _column_bounds(
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def _search(
     h: np.ndarray,
-    w_u: np.ndarray,
+    w_u: np.ndarray,  # [N, K, nu] float32
     w_s: np.ndarray,
-    n: int,
+    n: int,  # the candidate's index in h
+    nw: int,  # ... in w_u
     k: int,
     kp: int,
     beta: float,
@@ -175,7 +185,7 @@ def _search(
             if step == first or bound[o + i] < top:
                 continue
             hi = h[k, n, j, i]
-            w = w_u[n, k, i]
+            w = w_u[nw, k, i]
             t = float(w if w < ws else ws) * hi
             v = t * math.exp(beta * (hi - h[kp, n, j, i])) if cox else t
             if v > top or (v == top and v > 0.0 and i * ns + j < top_i * ns + top_j):
@@ -191,6 +201,7 @@ def lattice_max(
     best: np.ndarray,  # out [N, K] float64: max over the lattice of P_k(C) * exp(beta * dP_k)
     best_i: np.ndarray,  # out [N, K] int64: lattice row of that maximum
     best_j: np.ndarray,  # out [N, K] int64: its column (ties: the smallest i * ns + j, as torch's argmax)
+    c0: int,  # h holds candidates c0, c0 + 1, ...
 ) -> None:
     """Branch and bound over the lattice columns of each candidate and step."""
     k_len, n_cand, ns, nu = h.shape
@@ -203,8 +214,10 @@ def lattice_max(
             kp = k - 1 if cox else k
             c_up = np.float32(math.expm1(beta) if cox else 0.0)
             c_down = np.float32(-math.expm1(-beta) if cox else 0.0)
-            _column_bounds(h, w_u, w_s, n, k, kp, c_up, c_down, bound, col_bits)
-            best[n, k], best_i[n, k], best_j[n, k] = _search(h, w_u, w_s, n, k, kp, beta, cox, bound, col_bits, top_box)
+            _column_bounds(h, w_u, w_s, n, c0 + n, k, kp, c_up, c_down, bound, col_bits)
+            best[c0 + n, k], best_i[c0 + n, k], best_j[c0 + n, k] = _search(
+                h, w_u, w_s, n, c0 + n, k, kp, beta, cox, bound, col_bits, top_box
+            )
 
 
 @numba.njit(cache=True, nogil=True)
