@@ -8,7 +8,6 @@ second time on the loop; `response_model` still documents it in /openapi.json.
 
 from __future__ import annotations
 
-import asyncio
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Annotated, Any, TypeVar
@@ -218,9 +217,6 @@ async def _timeout(
 
 Timeout = Annotated[float | None, Depends(_timeout)]
 
-# Bodies up to this size parse on the loop (a thread hop costs more); larger ones on a thread,
-# so a 16 MiB heatmap upload never stalls the loop, and with it every gRPC stream.
-INLINE_PARSE_BYTES = 64 * 1024
 B = TypeVar("B", bound=BaseModel)
 
 
@@ -233,9 +229,8 @@ def _parse(model: type[B], raw: bytes) -> B:
 def _body(model: type[B]) -> Callable[[Request], Awaitable[B]]:
     async def parse(request: Request) -> B:
         raw = await request.body()
-        if len(raw) <= INLINE_PARSE_BYTES:
-            return _parse(model, raw)
-        return await asyncio.to_thread(_parse, model, raw)
+        rt: Runtime = request.app.state.runtime
+        return await rt.convert(_parse, len(raw), model, raw)
 
     return parse
 

@@ -22,7 +22,6 @@ from google.protobuf.message import Message
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from service.api.app import INLINE_PARSE_BYTES
 from service.api.faults import fault_for
 from service.api.grpc_stubs import pora_pb2 as pb
 from service.api.grpc_stubs import pora_pb2_grpc as pb_grpc
@@ -79,11 +78,9 @@ def _refusal(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
     return grpc.unary_unary_rpc_method_handler(deny_unary, **kw)
 
 
-async def _convert(msg: Message, body_type: type[Any]) -> Any:
-    """Proto -> pydantic (validation included); large messages on a thread so the loop never stalls."""
-    if msg.ByteSize() <= INLINE_PARSE_BYTES:
-        return request_from_proto(msg, body_type)
-    return await asyncio.to_thread(request_from_proto, msg, body_type)
+async def _convert(rt: Runtime, msg: Message, body_type: type[Any]) -> Any:
+    """Proto -> pydantic (validation included); large messages on the runtime's parsing thread."""
+    return await rt.convert(request_from_proto, msg.ByteSize(), msg, body_type)
 
 
 def _deadline(context: grpc.aio.ServicerContext) -> float | None:
@@ -107,7 +104,7 @@ class PoraServicer(pb_grpc.PoraServiceServicer):
         code = grpc.StatusCode.OK
         try:
             with self.rt.admission():
-                body = await _convert(msg, body_type)
+                body = await _convert(self.rt, msg, body_type)
                 reply: P = await self.rt.execute(body, lambda resp: to_proto(resp, reply_type), _deadline(context))
             return reply
         except Exception as exc:
@@ -174,7 +171,7 @@ class PoraServicer(pb_grpc.PoraServiceServicer):
         t0 = time.perf_counter()
         try:
             with self.rt.admission():
-                body = await _convert(frame.request, PoraRequest)
+                body = await _convert(self.rt, frame.request, PoraRequest)
                 response = await self.rt.execute(body, lambda resp: to_proto(resp, pb.PoraResponse), _deadline(context))
             status = "OK"
             return pb.StreamReply(frame_id=frame.frame_id, response=response)

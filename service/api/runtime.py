@@ -8,6 +8,8 @@ JSON bytes, a PNG, or a proto message) runs on the inference core's threads.
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import contextlib
 import logging
 from collections.abc import Callable, Iterator
@@ -32,11 +34,13 @@ from service.api.schemas import (
 )
 from service.api.settings import ServerSettings
 
-__all__ = ["Request", "Runtime", "warmup_request"]
+__all__ = ["INLINE_PARSE_BYTES", "Request", "Runtime", "warmup_request"]
 
 log = logging.getLogger("pora.server")
 T = TypeVar("T")
 Request = PoraRequest | SurrogatesRequest | HeatmapsRequest | EncodeRequest
+# Bodies up to this size convert on the loop (a thread hop costs more); larger ones on the parsing thread.
+INLINE_PARSE_BYTES = 64 * 1024
 
 
 def _with_batch_timing(resp: PoraResponse | SurrogatesResponse, share: Batched) -> None:
@@ -65,6 +69,11 @@ class Runtime:
             default_timeout_s=settings.request_timeout_s,
             stats=self.metrics.core_stats(),
         )
+        # One thread converts large bodies for both transports, in arrival order. Converting holds the GIL
+        # throughout (pydantic-core, protobuf), so more threads would not convert faster: under load six of
+        # asyncio's default pool did it at once and each took the GIL from the inference worker between
+        # its torch calls (c=32: 23 requests/s against 33 with one thread, measured here).
+        self.parser = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="pora-parse")
         self.keys = ApiKeys(load_keys(settings.api_keys, settings.api_key_file))
         self.limits = settings.limits()
         self.ready = False
@@ -100,6 +109,12 @@ class Runtime:
             yield
         finally:
             self.in_flight -= 1
+
+    async def convert(self, fn: Callable[..., T], size: int, *args: Any) -> T:
+        """`fn(*args)`: a body's parse or conversion, on the loop when small, else on the parsing thread."""
+        if size <= INLINE_PARSE_BYTES:
+            return fn(*args)
+        return await asyncio.get_running_loop().run_in_executor(self.parser, fn, *args)
 
     def set_ready(self, ready: bool) -> None:
         self.ready = ready

@@ -92,6 +92,9 @@ class _Model(BaseModel):
 
 
 def _strictly_increasing(times: list[float], what: str) -> None:
+    # Sorted and distinct, checked in C (a request carries thousands of states); the loop only names the pair.
+    if times == sorted(times) and len(set(times)) == len(times):
+        return
     for i in range(1, len(times)):
         if not times[i] > times[i - 1]:
             raise ValueError(

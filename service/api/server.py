@@ -147,6 +147,7 @@ async def _shutdown(
     http.should_exit = True
     await asyncio.gather(grpc_srv.server.stop(settings.shutdown_grace_s), http_task, return_exceptions=True)
     await asyncio.to_thread(rt.core.stop)
+    rt.parser.shutdown(wait=False)
     log.info("stopped")
 
 

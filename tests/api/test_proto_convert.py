@@ -1,0 +1,82 @@
+"""`proto_convert` walks messages itself (json_format was too slow on planner requests); it must
+build exactly the messages json_format builds, and read them back into equal bodies."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from google.protobuf import json_format
+from pydantic import BaseModel
+
+from service.api.grpc_stubs import pora_pb2 as pb
+from service.api.model_loader import load_model
+from service.api.proto_convert import from_proto, request_from_proto, to_proto
+from service.api.schemas import (
+    HeatmapSet,
+    HeatmapsRequest,
+    PoraRequest,
+    PoraResponse,
+    SurrogatesRequest,
+    SurrogatesResponse,
+)
+from tests.api.bodies import heatmaps_body, pora_body, surrogates_body
+from tests.api.protobodies import to_message
+
+
+def _with_heatmaps() -> dict:
+    body = pora_body(2)
+    del body["scene"]
+    arr = np.linspace(0.0, 1.0, 2 * 4 * 5, dtype=np.float32).reshape(2, 4, 5)
+    hm = HeatmapSet.from_array(arr, times_s=[2.5, 3.0], resolution_m=0.5, x_min=-1.0, y_min=-1.0)
+    body["heatmaps"] = hm.model_dump(mode="json")
+    body["av"] = {"length_m": 4.8, "width_m": 1.9}
+    body["participants"] = {"max_length_m": 4.6, "min_width_m": 1.9}
+    return body
+
+
+CASES: list[tuple[str, dict, type[BaseModel], type]] = [
+    ("pora with a map", pora_body(3, params={"beta": 0.5, "weighting": "linear"}), PoraRequest, pb.PoraRequest),
+    ("pora on heatmaps", _with_heatmaps(), PoraRequest, pb.PoraRequest),
+    ("surrogates", surrogates_body(2, metrics=["ttc1", "density"]), SurrogatesRequest, pb.SurrogatesRequest),
+    ("heatmaps", heatmaps_body(steps=3, grid={"rows": 64, "cols": 32}), HeatmapsRequest, pb.HeatmapsRequest),
+]
+
+
+@pytest.mark.parametrize(("name", "body", "model", "message"), CASES, ids=[c[0] for c in CASES])
+def test_requests_match_json_format_both_ways(name: str, body: dict, model: type[BaseModel], message: type) -> None:
+    parsed = model.model_validate(body)
+    ours = to_proto(parsed, message)
+    reference = to_message(json.loads(parsed.model_dump_json(exclude_none=True)), message)
+    assert ours == reference
+    # Compared as JSON: a heatmap set's decoded array (a private numpy attribute) defeats ==.
+    assert request_from_proto(reference, model).model_dump_json() == parsed.model_dump_json()
+
+
+def test_absent_optional_state_fields_stay_absent() -> None:
+    body = pora_body(1)
+    for state in body["scene"]["participants"][0]["track"]:
+        state.pop("heading", None)
+        state.pop("vx", None)
+        state.pop("vy", None)
+    parsed = PoraRequest.model_validate(body)
+    msg = to_proto(parsed, pb.PoraRequest)
+    assert not msg.scene.participants[0].track[0].HasField("vx")
+    back = request_from_proto(msg, PoraRequest)
+    assert back.scene is not None and back.scene.participants[0].track[0].vx is None
+    assert back == parsed
+
+
+def test_responses_match_json_format_both_ways() -> None:
+    engine = load_model("kinematic").engine
+    pora = engine.pora(PoraRequest.model_validate(pora_body(3)))
+    surrogates = engine.surrogates(SurrogatesRequest.model_validate(surrogates_body(2)))
+    for resp, message, model in (
+        (pora, pb.PoraResponse, PoraResponse),
+        (surrogates, pb.SurrogatesResponse, SurrogatesResponse),
+    ):
+        ours = to_proto(resp, message)
+        reference = json_format.ParseDict(json.loads(resp.model_dump_json(exclude_none=True)), message())
+        assert ours == reference
+        assert from_proto(ours, model) == resp
