@@ -3,10 +3,18 @@
 The server is `pora serve` in its own process (so its RSS is its own); the load comes from
 this process on loopback. The request is a scene of 32 participants with 64 candidates
 (K = 6 on the default 192 x 192 grid). The reference is the same `Engine.pora` call made
-in-process in the same run, so `overhead_ms` (REST or gRPC p50 at concurrency 1 minus the
-in-process p50) is what the transport, parsing and queueing add. The client and the server
-share this machine's cores: at high concurrency the client's own CPU is part of what is
-measured, so the figures are a lower bound on what the server alone would do.
+in-process on the already parsed request, so `overhead_ms` (REST or gRPC p50 at concurrency
+1 minus the in-process p50) is everything the transport adds: the client, the wire, parsing
+and validating the body, queueing and rendering the answer. Two more references do the
+conversions too, from the JSON bytes to the JSON answer (what `pora score` and the REST
+route do) and from the proto bytes to the proto answer (what the gRPC route does), so the
+overhead can also be told apart from the cost of converting the body.
+
+Concurrency 1 is measured paired: one call of each case per round, in a shuffled order, so
+the reference and the transports see the same machine (its speed drifts by tens of percent
+within a minute here when others work on it). The client and the server share this
+machine's cores: at high concurrency the client's own CPU is part of what is measured, so
+the figures are a lower bound on what the server alone would do.
 """
 
 from __future__ import annotations
@@ -272,38 +280,84 @@ async def _stream(target: str, msg: Any, hz: float, seconds: float) -> dict[str,
     }
 
 
-def _in_process(
-    req_body: dict[str, Any], raw: bytes, model: str, threads: int | None, seconds: float
+def _paired_c1(
+    server: _Server, req_body: dict[str, Any], raw: bytes, msg: Any, args: argparse.Namespace
 ) -> list[dict[str, Any]]:
-    """The reference, two ways: `Engine.pora` on a parsed request, and from the JSON bytes to the JSON
-    answer (what `pora score` does: the same parse and serialisation the REST route does)."""
+    """Concurrency 1: the in-process references and both transports, one call each per round.
+
+    In a shuffled order each round, for `5 x seconds` in all, so that a change in the machine's
+    speed shows in every case alike and the differences are the transport's.
+    """
+    import grpc
+    import httpx
     import torch
 
+    from service.api.grpc_stubs import pora_pb2 as pb
+    from service.api.grpc_stubs import pora_pb2_grpc
     from service.api.model_loader import load_model
+    from service.api.proto_convert import request_from_proto, to_proto
     from service.api.schemas import PoraRequest
+    from service.api.server import GC_THRESHOLDS
 
-    torch.set_num_threads(threads or len(os.sched_getaffinity(0)))
-    engine = load_model(model).engine
+    torch.set_num_threads(args.threads or len(os.sched_getaffinity(0)))
+    engine = load_model(args.model).engine
     req = PoraRequest.model_validate(req_body)
-    gc.collect()
-    gc.freeze()  # as the server does once warmed up, so both sides pay the same for garbage collection
-    cases = {
+    wire = msg.SerializeToString()
+    http = httpx.Client(base_url=server.url, timeout=60)
+    channel = grpc.insecure_channel(server.target)
+    stub = pora_pb2_grpc.PoraServiceStub(channel)
+    headers = {"content-type": "application/json"}
+
+    def rest() -> None:
+        http.post("/pora", content=raw, headers=headers).raise_for_status()
+
+    def via_proto() -> bytes:
+        parsed = request_from_proto(pb.PoraRequest.FromString(wire), PoraRequest)
+        out: bytes = to_proto(engine.pora(parsed), pb.PoraResponse).SerializeToString()
+        return out
+
+    cases: dict[str, Any] = {
         "in-process": lambda: engine.pora(req),
         "in-process+json": lambda: engine.pora(PoraRequest.model_validate_json(raw)).model_dump_json(),
+        "in-process+proto": via_proto,
+        "rest": rest,
+        "grpc": lambda: stub.ScorePora(msg, timeout=60),
     }
-    out = []
-    for name, fn in cases.items():
-        for _ in range(5):
-            fn()
-        samples = []
-        stop_at = time.perf_counter() + seconds / 2
+    samples: dict[str, list[float]] = {name: [] for name in cases}
+    rng = np.random.default_rng(args.seed)
+    names = list(cases)
+    try:
+        for _ in range(3):
+            for fn in cases.values():
+                fn()
+        gc.collect()
+        gc.freeze()  # as the server does once warmed up, with its collector thresholds: both pay alike
+        gc.set_threshold(*GC_THRESHOLDS)
+        before = {k: _server_buckets(server.url).get(k, []) for k in (("rest", "/pora"), ("grpc", "ScorePora"))}
+        stop_at = time.perf_counter() + 5 * args.seconds
         while time.perf_counter() < stop_at:
-            t0 = time.perf_counter()
-            fn()
-            samples.append((time.perf_counter() - t0) * 1e3)
-        row = _stats(samples, seconds / 2, {"200": len(samples)})
-        out.append({"transport": name, "concurrency": 1, **row, "torch_threads": torch.get_num_threads()})
-    return out
+            for name in rng.permutation(names):
+                t0 = time.perf_counter()
+                cases[name]()
+                samples[name].append((time.perf_counter() - t0) * 1e3)
+        after = _server_buckets(server.url)
+    finally:
+        http.close()
+        channel.close()
+    rows = []
+    for name, xs in samples.items():
+        row = _stats(xs, sum(xs) / 1e3, {"OK": len(xs)})  # closed loop at c=1: throughput is 1 / latency
+        if name in ("rest", "grpc"):
+            key = ("rest", "/pora") if name == "rest" else ("grpc", "ScorePora")
+            row.update(_server_quantiles(before[key], after.get(key, [])))
+        else:
+            row["torch_threads"] = torch.get_num_threads()
+        rows.append({"transport": name, "concurrency": 1, "overload": False, **row})
+    return rows
+
+
+def _c1_line(rows: list[dict[str, Any]]) -> str:
+    return "c=1 paired: " + ", ".join(f"{r['transport']} {r['p50_ms']:.1f} ms" for r in rows)
 
 
 # ----------------------------------------------------------------------------- main
@@ -321,12 +375,13 @@ def main(args: argparse.Namespace) -> int:
     print(f"request: 32 participants, 64 candidates, {len(body_bytes) / 1024:.0f} KiB JSON", file=sys.stderr)
 
     load_before = os.getloadavg()
-    refs = _in_process(body, body_bytes, args.model, args.threads, args.seconds)
-    inproc, inproc_json = refs
     server = _Server(args)
-    rows: list[dict[str, Any]] = list(refs)
+    rows: list[dict[str, Any]] = []
     try:
-        levels = list(args.concurrency) + ([args.overload] if args.overload else [])
+        if 1 in args.concurrency:
+            rows += _paired_c1(server, body, body_bytes, msg, args)
+            print(_c1_line(rows), file=sys.stderr)
+        levels = [c for c in args.concurrency if c != 1] + ([args.overload] if args.overload else [])
         for transport in ("rest", "grpc"):
             for c in levels:
                 backoff = args.refusal_backoff_ms / 1e3
@@ -352,12 +407,17 @@ def main(args: argparse.Namespace) -> int:
 
     summary: dict[str, Any] = {}
     c_lo, c_hi = min(args.concurrency), max(args.concurrency)
-    for t in ("rest", "grpc"):
+    inproc = level("in-process", 1)
+    for t, conv in (("rest", "in-process+json"), ("grpc", "in-process+proto")):
         lo, hi = level(t, c_lo), level(t, c_hi)
         summary[t] = {
+            # The headline: everything the transport adds over the engine's work on a parsed request.
             "overhead_p50_ms": lo["p50_ms"] - inproc["p50_ms"],
             "overhead_ratio_p50": lo["p50_ms"] / inproc["p50_ms"],
-            "overhead_vs_json_p50_ms": lo["p50_ms"] - inproc_json["p50_ms"],
+            # What is left once converting the body and the answer (parse, validate, render) is counted as work.
+            "conversion_reference": conv,
+            "conversion_p50_ms": level(conv, 1)["p50_ms"] - inproc["p50_ms"],
+            "overhead_beyond_conversion_p50_ms": lo["p50_ms"] - level(conv, 1)["p50_ms"],
             f"throughput_c{c_hi}_over_c{c_lo}": hi["throughput_rps"] / lo["throughput_rps"],
         }
     machine_info: dict[str, Any] = {
@@ -395,7 +455,8 @@ def main(args: argparse.Namespace) -> int:
     for t, s in summary.items():
         print(
             f"{t}: overhead p50 {s['overhead_p50_ms']:.2f} ms (x{s['overhead_ratio_p50']:.2f} of in-process; "
-            f"{s['overhead_vs_json_p50_ms']:.2f} ms over in-process from JSON), "
+            f"converting body and answer {s['conversion_p50_ms']:.2f} ms of it, "
+            f"{s['overhead_beyond_conversion_p50_ms']:.2f} ms beyond), "
             f"throughput c{c_hi}/c{c_lo} x{s[f'throughput_c{c_hi}_over_c{c_lo}']:.2f}"
         )
     over = [r for r in rows if r.get("overload")]
