@@ -53,6 +53,9 @@ def machine() -> dict[str, Any]:
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "python": platform.python_version(),
+        # When and how busy: this VM's speed drifts with whatever else runs on it.
+        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "load_avg_1_5_15": list(os.getloadavg()),
         "platform": platform.platform(),
     }
 
