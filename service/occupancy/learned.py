@@ -73,9 +73,9 @@ class LearnedPredictor:
             drivable.append(drivable_channel(sc, grid, arrays))
         inputs = feature_tensors(collate(feats), self.device)
         shape = (len(scenes), cfg.steps, cfg.rows, cfg.cols)
-        if priors:
+        if cfg.prior == "kinematic":
             # np.take on the 256-entry table is the cheapest gather on the CPU (a quarter of the logit's time).
-            prior = torch.as_tensor(np.take(self._prior_table(), np.stack(priors)), device=self.device)
+            prior = torch.from_numpy(np.take(self._prior_table(), np.stack(priors))).to(self.device)
         else:
             prior = prior_logits(None, shape, cfg.prior_logit_clip).to(self.device)
         return inputs, prior, torch.as_tensor(np.stack(drivable), device=self.device)
