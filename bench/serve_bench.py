@@ -296,8 +296,8 @@ def _paired_c1(
     from service.api.grpc_stubs import pora_pb2_grpc
     from service.api.model_loader import load_model
     from service.api.proto_convert import request_from_proto, to_proto
+    from service.api.runtime import collector_paused
     from service.api.schemas import PoraRequest
-    from service.api.server import GC_THRESHOLDS
 
     torch.set_num_threads(args.threads or len(os.sched_getaffinity(0)))
     engine = load_model(args.model).engine
@@ -311,14 +311,18 @@ def _paired_c1(
     def rest() -> None:
         http.post("/pora", content=raw, headers=headers).raise_for_status()
 
+    def via_json() -> str:
+        # Parsed as the server parses (collector paused), so the reference pays what the server pays.
+        return engine.pora(collector_paused(PoraRequest.model_validate_json, raw)).model_dump_json()
+
     def via_proto() -> bytes:
-        parsed = request_from_proto(pb.PoraRequest.FromString(wire), PoraRequest)
+        parsed = collector_paused(request_from_proto, pb.PoraRequest.FromString(wire), PoraRequest)
         out: bytes = to_proto(engine.pora(parsed), pb.PoraResponse).SerializeToString()
         return out
 
     cases: dict[str, Any] = {
         "in-process": lambda: engine.pora(req),
-        "in-process+json": lambda: engine.pora(PoraRequest.model_validate_json(raw)).model_dump_json(),
+        "in-process+json": via_json,
         "in-process+proto": via_proto,
         "rest": rest,
         "grpc": lambda: stub.ScorePora(msg, timeout=60),
@@ -331,8 +335,7 @@ def _paired_c1(
             for fn in cases.values():
                 fn()
         gc.collect()
-        gc.freeze()  # as the server does once warmed up, with its collector thresholds: both pay alike
-        gc.set_threshold(*GC_THRESHOLDS)
+        gc.freeze()  # as the server does once warmed up, so both pay the same for garbage collection
         before = {k: _server_buckets(server.url).get(k, []) for k in (("rest", "/pora"), ("grpc", "ScorePora"))}
         stop_at = time.perf_counter() + 5 * args.seconds
         while time.perf_counter() < stop_at:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import gc
 import logging
 from collections.abc import Callable, Iterator
 from typing import Any, NoReturn, TypeVar
@@ -34,13 +35,32 @@ from service.api.schemas import (
 )
 from service.api.settings import ServerSettings
 
-__all__ = ["INLINE_PARSE_BYTES", "Request", "Runtime", "warmup_request"]
+__all__ = ["INLINE_PARSE_BYTES", "Request", "Runtime", "collector_paused", "warmup_request"]
 
 log = logging.getLogger("pora.server")
 T = TypeVar("T")
 Request = PoraRequest | SurrogatesRequest | HeatmapsRequest | EncodeRequest
 # Bodies up to this size convert on the loop (a thread hop costs more); larger ones on the parsing thread.
 INLINE_PARSE_BYTES = 64 * 1024
+
+
+def collector_paused(fn: Callable[..., T], *args: Any) -> T:
+    """`fn(*args)` with the cyclic collector off: for parsing a body into its pydantic objects.
+
+    A planner request parses into ~10,000 objects (a state is a model and its dict), all alive
+    until the answer is sent, so every young collection during the parse (CPython starts one
+    each 700 allocations) scans and promotes them for nothing: ~15 of them, 1.7 ms of a 6 ms
+    parse, measured here. Paused, the next collection sees them once. Raising the thresholds
+    instead did the same for parsing but let refused requests' garbage pile up between
+    collections (+270 MiB RSS under overload, measured).
+    """
+    if not gc.isenabled():
+        return fn(*args)
+    gc.disable()
+    try:
+        return fn(*args)
+    finally:
+        gc.enable()
 
 
 def _with_batch_timing(resp: PoraResponse | SurrogatesResponse, share: Batched) -> None:
@@ -113,8 +133,8 @@ class Runtime:
     async def convert(self, fn: Callable[..., T], size: int, *args: Any) -> T:
         """`fn(*args)`: a body's parse or conversion, on the loop when small, else on the parsing thread."""
         if size <= INLINE_PARSE_BYTES:
-            return fn(*args)
-        return await asyncio.get_running_loop().run_in_executor(self.parser, fn, *args)
+            return collector_paused(fn, *args)
+        return await asyncio.get_running_loop().run_in_executor(self.parser, collector_paused, fn, *args)
 
     def set_ready(self, ready: bool) -> None:
         self.ready = ready

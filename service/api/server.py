@@ -30,11 +30,6 @@ from service.api.settings import ServerSettings
 __all__ = ["BackgroundServer", "Ports", "serve"]
 
 log = logging.getLogger("pora.server")
-# A planner request parses into ~10,000 objects (a state is a model and its dict) that live until the
-# answer is sent. At CPython's default first threshold (700 allocations) each parse ran ~15 young
-# collections over them and promoted them all, 1.7 ms of a 6 ms parse (measured here); at 50,000 a
-# request's objects are usually freed by reference counting before a collection ever sees them.
-GC_THRESHOLDS = (50_000, 20, 10)
 
 
 @dataclass(frozen=True)
@@ -123,7 +118,6 @@ async def serve(
         # the collector's reach, or each full collection scans it all (spikes of ~100 ms measured here).
         gc.collect()
         gc.freeze()
-        gc.set_threshold(*GC_THRESHOLDS)
         await grpc_srv.set_serving(True)
         rt.set_ready(True)
         log.info("ready: REST on %s, gRPC on %s (model %s)", ports.http_url, ports.grpc_target, rt.engine.model_info())
