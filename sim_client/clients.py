@@ -8,16 +8,25 @@ Retries: connection failures (refused, reset, a server restarting) and 503 / UNA
 are retried with exponential backoff and jitter up to `retries` times; 429 /
 RESOURCE_EXHAUSTED too, since the server refuses at once and asks the client to come back.
 Anything else (422, 401, 504, ...) is raised at once as `PoraError` with the status and body.
+
+`PoraClient.start_json` / `post_json` take a body the caller already serialised (the RL
+environment builds its scene JSON once and sends it in every request of a decision step)
+and split a call into sending and collecting, so the caller can work while the server
+computes. They run over the standard library's keep-alive connections (one per request in
+flight, TCP_NODELAY, headers and body in one write); a first attempt that fails to connect or
+is refused with a retryable status continues in the retrying path above.
 """
 
 from __future__ import annotations
 
 import asyncio
+import http.client
 import random
+import socket
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 import grpc
 import httpx
@@ -39,6 +48,7 @@ from service.api.schemas import (
 
 __all__ = [
     "AsyncPoraClient",
+    "PendingCall",
     "PoraClient",
     "PoraError",
     "PoraGrpcClient",
@@ -87,7 +97,54 @@ def _raise_for(resp: httpx.Response) -> None:
     raise PoraError(resp.status_code, message, body)
 
 
+def _error(status: int, content: bytes) -> PoraError:
+    """The PoraError of a refused response, as `_raise_for` builds it from an httpx response."""
+    text = content.decode("utf-8", "replace")
+    try:
+        body = httpx.Response(status, content=content).json()
+        message = body.get("message", text) if isinstance(body, dict) else text
+    except ValueError:
+        body, message = None, text
+    return PoraError(status, message, body)
+
+
 _CONNECTION_ERRORS = (httpx.ConnectError, httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError)
+# What a stdlib connection raises when the server is gone, restarting or closed an idle keep-alive.
+_RAW_ERRORS = (OSError, http.client.HTTPException)
+
+
+class PendingCall(Generic[M]):
+    """A request sent and not yet collected; `result()` reads the answer (retrying as `PoraClient` does)."""
+
+    def __init__(
+        self,
+        client: PoraClient,
+        path: str,
+        body: bytes,
+        model: type[M],
+        conn: http.client.HTTPConnection | None,
+    ):
+        self._client, self._path, self._body, self._model, self._conn = client, path, body, model, conn
+
+    def result(self) -> M:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            try:
+                resp = conn.getresponse()
+                content = resp.read()
+            except _RAW_ERRORS:
+                conn.close()
+            else:
+                if resp.status < 400:
+                    self._client._idle.append(conn)
+                    return self._model.model_validate_json(content)
+                conn.close()
+                if resp.status not in _RETRY_STATUS:
+                    raise _error(resp.status, content)
+        # The first attempt failed or was refused for now: the retrying path takes over.
+        resp2 = self._client._request("POST", self._path, content=self._body, headers=self._client._json())
+        return self._model.model_validate_json(resp2.content)
+
 
 # ----------------------------------------------------------------------------- REST, sync
 
@@ -101,9 +158,44 @@ class PoraClient:
         self.retry = retry or Retry()
         self.timeout_s = timeout_s
         self._http = httpx.Client(base_url=base_url, headers=_auth_headers(api_key), timeout=timeout_s)
+        url = httpx.URL(base_url)
+        self._raw_https = url.scheme == "https"
+        self._raw_host = url.host
+        self._raw_port = url.port or (443 if self._raw_https else 80)
+        self._raw_prefix = url.path.rstrip("/")
+        self._raw_headers = {**_auth_headers(api_key), **self._json()}
+        self._idle: list[http.client.HTTPConnection] = []  # keep-alive connections not in use
 
     def close(self) -> None:
         self._http.close()
+        while self._idle:
+            self._idle.pop().close()
+
+    def _connection(self) -> http.client.HTTPConnection:
+        if self._idle:
+            return self._idle.pop()
+        cls = http.client.HTTPSConnection if self._raw_https else http.client.HTTPConnection
+        conn = cls(self._raw_host, self._raw_port, timeout=self.timeout_s)
+        conn.connect()
+        # Requests are small and answered at once: no Nagle wait for an ACK the server delays.
+        conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return conn
+
+    def start_json(self, path: str, body: bytes, model: type[M]) -> PendingCall[M]:
+        """POST an already serialised JSON body and return at once; collect with `.result()`."""
+        conn: http.client.HTTPConnection | None = None
+        try:
+            conn = self._connection()
+            conn.request("POST", self._raw_prefix + path, body=body, headers=self._raw_headers)
+        except _RAW_ERRORS:
+            if conn is not None:
+                conn.close()
+            conn = None  # collected through the retrying path
+        return PendingCall(self, path, body, model, conn)
+
+    def post_json(self, path: str, body: bytes, model: type[M]) -> M:
+        """POST an already serialised JSON body and wait for the answer."""
+        return self.start_json(path, body, model).result()
 
     def __enter__(self) -> PoraClient:
         return self

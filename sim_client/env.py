@@ -21,13 +21,14 @@ footprint overlap) or when the AV leaves the road, and is truncated at the time 
 
 from __future__ import annotations
 
+import json
 import math
 import random
 import tempfile
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, cast
+from typing import Any, Literal
 
 import gymnasium as gym
 import libsumo
@@ -35,18 +36,16 @@ import numpy as np
 import sumolib
 
 from service.api.schemas import (
-    Candidate,
-    CandidateState,
     EncodeRequest,
+    EncodeResponse,
     Participant,
-    ParticipantType,
-    PoraRequest,
+    PoraResponse,
     Scene,
     SurrogateMetric,
-    SurrogatesRequest,
+    SurrogatesResponse,
     TrackState,
 )
-from sim_client.clients import PoraClient, PoraError, Retry
+from sim_client.clients import PendingCall, PoraClient, PoraError, Retry
 from sim_client.runner import SessionConfig, StepStates, SumoSession, footprint_overlaps
 from sim_client.sumo_map import NetMap
 
@@ -138,6 +137,9 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.session: SumoSession | None = None
         self._tmp = tempfile.TemporaryDirectory(prefix="pora-env-")
         self._history: deque[StepStates] = deque(maxlen=round(config.history_s / config.sumo_step_s) + 1)
+        # The scene JSON of the present state: the observation at the end of a step and the
+        # reward's requests at the start of the next read the same history and position.
+        self._scene_cache: tuple[tuple[object, ...], bytes] | None = None
 
     # ------------------------------------------------------------------ set-up
 
@@ -220,6 +222,15 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.route, self.route_margins = self._route_polyline(edges, libsumo.vehicle.getLaneIndex(AV_ID))
         seg = np.diff(self.route, axis=0)
         self.route_s = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
+        # The route's segments as contiguous columns, once per episode: the nearest-point search
+        # runs about 40 times a decision step (the 3 s plan is 30 bicycle steps).
+        a = self.route[:-1]
+        self._seg_ax, self._seg_ay = a[:, 0].copy(), a[:, 1].copy()
+        self._seg_dx, self._seg_dy = seg[:, 0].copy(), seg[:, 1].copy()
+        self._seg_len2 = np.maximum(self._seg_dx * self._seg_dx + self._seg_dy * self._seg_dy, 1e-9)
+        self._route_x, self._route_y = self.route[:, 0].copy(), self.route[:, 1].copy()
+        self._route_end = float(self.route_s[-1])
+        self._scene_cache = None
         self.t_start = self.session.time
         self.steps = 0
         self.episode_return = 0.0
@@ -270,32 +281,35 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _route_progress(self, x: float, y: float) -> tuple[float, float, float]:
         """(arc length s, signed lateral offset (left +), route direction) of the nearest route point."""
-        a, b = self.route[:-1], self.route[1:]
-        d = b - a
-        seg_len2 = np.maximum((d * d).sum(1), 1e-9)
-        t = np.clip(((np.array([x, y]) - a) * d).sum(1) / seg_len2, 0.0, 1.0)
-        proj = a + d * t[:, None]
-        dist = np.hypot(proj[:, 0] - x, proj[:, 1] - y)
+        # Per segment [a, a + d]: the projection parameter t, the projection and its distance;
+        # the same float64 operations in the same order as on [N, 2] arrays, column by column.
+        ax, ay, dx, dy, seg_len2 = self._seg_ax, self._seg_ay, self._seg_dx, self._seg_dy, self._seg_len2
+        t = np.minimum(np.maximum(((x - ax) * dx + (y - ay) * dy) / seg_len2, 0.0), 1.0)
+        px, py = ax + dx * t, ay + dy * t
+        dist = np.hypot(px - x, py - y)
         i = int(np.argmin(dist))
-        direction = math.atan2(d[i, 1], d[i, 0])
-        side = math.copysign(1.0, d[i, 0] * (y - proj[i, 1]) - d[i, 1] * (x - proj[i, 0]))
+        dxi, dyi = float(dx[i]), float(dy[i])
+        direction = math.atan2(dyi, dxi)
+        side = math.copysign(1.0, dxi * (y - float(py[i])) - dyi * (x - float(px[i])))
         return float(self.route_s[i] + t[i] * math.sqrt(seg_len2[i])), side * float(dist[i]), direction
 
     def _margins_at(self, s: float) -> tuple[float, float]:
         i = int(np.clip(np.searchsorted(self.route_s, s), 0, len(self.route_s) - 1))
         return float(self.route_margins[i, 0]), float(self.route_margins[i, 1])
 
-    def _route_point(self, s: float) -> np.ndarray:
-        s = min(max(s, 0.0), float(self.route_s[-1]))
-        return np.array([np.interp(s, self.route_s, self.route[:, 0]), np.interp(s, self.route_s, self.route[:, 1])])
+    def _route_point(self, s: float) -> tuple[float, float]:
+        s = min(max(s, 0.0), self._route_end)
+        return float(np.interp(s, self.route_s, self._route_x)), float(np.interp(s, self.route_s, self._route_y))
 
-    def _bicycle(self, state: tuple[float, float, float, float], action: np.ndarray, dt: float) -> tuple[float, ...]:
+    def _bicycle(
+        self, state: tuple[float, float, float, float], action: tuple[float, float], dt: float
+    ) -> tuple[float, float, float, float, float]:
         """One integration step: pure pursuit of a point beside the route, heading rate-limited."""
         x, y, heading, speed = state
-        a = float(action[0]) * (self.cfg.max_accel_mps2 if action[0] >= 0 else self.cfg.max_decel_mps2)
+        a = action[0] * (self.cfg.max_accel_mps2 if action[0] >= 0 else self.cfg.max_decel_mps2)
         s, _lat, direction = self._route_progress(x, y)
         target = self._route_point(s + max(8.0, 1.5 * speed))
-        off = float(action[1]) * self.cfg.max_lateral_offset_m
+        off = action[1] * self.cfg.max_lateral_offset_m
         tx, ty = target[0] - math.sin(direction) * off, target[1] + math.cos(direction) * off
         desired = math.atan2(ty - y, tx - x)
         err = (desired - heading + math.pi) % (2 * math.pi) - math.pi
@@ -303,10 +317,11 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         speed = min(max(speed + a * dt, 0.0), self.cfg.max_speed_mps)
         return x + speed * math.cos(heading) * dt, y + speed * math.sin(heading) * dt, heading, speed, a
 
-    def _planned(self, action: np.ndarray) -> Candidate:
-        """The current action held over the horizon (SUMO's driver: its current velocity held)."""
+    def _planned(self, action: tuple[float, float]) -> dict[str, Any]:
+        """The current action held over the horizon (SUMO's driver: its current velocity held),
+        as the request's candidate (a Candidate's fields)."""
         if self.cfg.control == "sumo":
-            action = np.array([0.0, 0.0])
+            action = (0.0, 0.0)
         state = (self.x, self.y, self.heading, self.speed)
         t0 = self._history[-1].time_s
         out = []
@@ -314,21 +329,23 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         for i in range(1, round(self.cfg.plan_horizon_s / dt) + 1):
             x, y, h, v, _a = self._bicycle(state, action, dt)
             state = (x, y, h, v)
-            out.append(CandidateState(t_s=t0 + i * dt, x=x, y=y, vx=v * math.cos(h), vy=v * math.sin(h), heading=h))
-        return Candidate(id="plan", states=out)
+            out.append({"t_s": t0 + i * dt, "x": x, "y": y, "vx": v * math.cos(h), "vy": v * math.sin(h), "heading": h})
+        return {"id": "plan", "states": out}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         assert self.session is not None, "call reset() first"
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        clipped = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        act = (float(clipped[0]), float(clipped[1]))
         w = self.cfg.weights
-        plan = self._planned(action)
-        risk, conflict = self._risk(plan)
+        # The reward's requests read the scene before this step's motion: send them now and let
+        # the server compute while SUMO steps (same requests, same answers, collected after).
+        pending = self._send_risk(self._planned(act))
         collided = off_road = arrived = removed = False
         n_sub = round(self.cfg.decision_dt_s / self.cfg.sumo_step_s)
         for _ in range(n_sub):
             if self.cfg.control == "agent":
                 self.x, self.y, self.heading, self.speed, self.accel = self._bicycle(
-                    (self.x, self.y, self.heading, self.speed), action, self.cfg.sumo_step_s
+                    (self.x, self.y, self.heading, self.speed), act, self.cfg.sumo_step_s
                 )
                 fx = self.x + 0.5 * self.cfg.av_length_m * math.cos(self.heading)
                 fy = self.y + 0.5 * self.cfg.av_length_m * math.sin(self.heading)
@@ -349,7 +366,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 arrived = AV_ID in libsumo.simulation.getArrivedIDList()
                 removed = not arrived
                 break
-            if any(AV_ID in pair for pair in footprint_overlaps(st, shrink=OVERLAP_SHRINK_M)):
+            if footprint_overlaps(st, shrink=OVERLAP_SHRINK_M, of=AV_ID):
                 collided = True
             s, lat, _ = self._route_progress(self.x, self.y)
             right, left = self._margins_at(s)
@@ -357,6 +374,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
             arrived = s >= self.route_s[-1] - 3.0
             if collided or off_road or arrived:
                 break
+        risk, conflict = self._collect_risk(*pending)
         self.steps += 1
         elapsed = self.session.time - self.t_start
         reward = -w.alpha * self.cfg.decision_dt_s - w.delta * conflict - w.gamma * risk
@@ -389,59 +407,78 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def scene(self) -> Scene:
         """The AV's scene: every vehicle within radius over the last history_s, and the map around."""
-        last = self._history[-1]
-        centre = np.array([self.x, self.y])
-        near = {
-            vid
-            for vid, xy in zip(last.ids, last.xy, strict=True)
-            if vid == AV_ID or float(np.hypot(*(xy - centre))) <= self.cfg.radius_m
-        }
-        tracks: dict[str, list[TrackState]] = {}
+        return Scene.model_validate_json(self._scene_json())
+
+    def _scene_json(self) -> bytes:
+        """The scene as the requests carry it, built once per state: JSON straight from the step
+        arrays (the server validates it), the map's JSON cached by the elements it crops."""
+        hist = self._history
+        last = hist[-1]
+        key = (last, hist[0], len(hist), self.x, self.y)
+        if self._scene_cache is not None and self._scene_cache[0] == key:
+            return self._scene_cache[1]
+        cx, cy = self.x, self.y
+        dist = np.hypot(last.xy[:, 0] - cx, last.xy[:, 1] - cy)
+        near = {vid for vid, d in zip(last.ids, dist.tolist(), strict=True) if vid == AV_ID or d <= self.cfg.radius_m}
+        tracks: dict[str, list[dict[str, float]]] = {}
         meta: dict[str, tuple[str, float, float]] = {}
-        for st in self._history:
-            vel = st.velocity
-            for i, vid in enumerate(st.ids):
-                if vid not in near:
-                    continue
+        for st in hist:
+            idx = [i for i, vid in enumerate(st.ids) if vid in near]
+            if not idx:
+                continue
+            t = round(st.time_s, 3)
+            vel = st.velocity[idx].tolist()
+            xy = st.xy[idx].tolist()
+            heading = st.heading[idx].tolist()
+            length = st.length[idx].tolist()
+            width = st.width[idx].tolist()
+            for k, i in enumerate(idx):
+                vid = st.ids[i]
                 tracks.setdefault(vid, []).append(
-                    TrackState(
-                        t_s=round(st.time_s, 3),
-                        x=float(st.xy[i, 0]),
-                        y=float(st.xy[i, 1]),
-                        heading=float(st.heading[i]),
-                        vx=float(vel[i, 0]),
-                        vy=float(vel[i, 1]),
-                    )
+                    {"t_s": t, "x": xy[k][0], "y": xy[k][1], "heading": heading[k], "vx": vel[k][0], "vy": vel[k][1]}
                 )
-                meta[vid] = (st.types[i], float(st.length[i]), float(st.width[i]))
+                meta[vid] = (st.types[i], length[k], width[k])
         parts = [
-            Participant(
-                id=vid, type=cast(ParticipantType, meta[vid][0]), length_m=meta[vid][1], width_m=meta[vid][2], track=tr
-            )
+            {"id": vid, "type": meta[vid][0], "length_m": meta[vid][1], "width_m": meta[vid][2], "track": tr}
             for vid, tr in tracks.items()
         ]
         r = self.cfg.radius_m
-        bbox = np.array([centre[0] - r, centre[1] - r, centre[0] + r, centre[1] + r])
-        return Scene(
-            scene_id=f"{self.cfg.scenario_dir.name}@{last.time_s:.1f}",
-            ego_id=AV_ID,
-            participants=parts,
-            map=self.netmap.spec_map(bbox),
-        )
+        bbox = np.array([cx - r, cy - r, cx + r, cy + r])
+        head = {"scene_id": f"{self.cfg.scenario_dir.name}@{last.time_s:.1f}", "ego_id": AV_ID, "participants": parts}
+        text = json.dumps(head, separators=(",", ":"), allow_nan=False)
+        body = (text[:-1] + ',"map":' + self.netmap.spec_map_json(bbox) + "}").encode()
+        self._scene_cache = (key, body)
+        return body
 
-    def _risk(self, plan: Candidate) -> tuple[float, bool]:
-        sc = self.scene()
+    def _send_risk(
+        self, plan: dict[str, Any]
+    ) -> tuple[PendingCall[SurrogatesResponse], PendingCall[PoraResponse] | None]:
+        """Send the reward's requests for the planned trajectory: /surrogates (TTC-2 for the
+        conflict, and the metric when it is a surrogate) and, for PORA, /pora."""
+        sc = self._scene_json()
+        cand = json.dumps(plan, separators=(",", ":"), allow_nan=False).encode()
         metrics: list[SurrogateMetric] = ["ttc2"]
         if self.cfg.metric == "ttc1" or self.cfg.metric == "density":
             metrics.append(self.cfg.metric)
-        sur = self.client.surrogates(SurrogatesRequest(scene=sc, candidates=[plan], metrics=metrics))
-        res = sur.results[0]
+        sur_body = b'{"scene":' + sc + b',"candidates":[' + cand + b'],"metrics":' + json.dumps(metrics).encode() + b"}"
+        sur = self.client.start_json("/surrogates", sur_body, SurrogatesResponse)
+        pora = None
+        if self.cfg.metric == "pora":
+            pora = self.client.start_json("/pora", b'{"scene":' + sc + b',"candidates":[' + cand + b"]}", PoraResponse)
+        return sur, pora
+
+    def _collect_risk(
+        self, sur_call: PendingCall[SurrogatesResponse], pora_call: PendingCall[PoraResponse] | None
+    ) -> tuple[float, bool]:
+        res = sur_call.result().results[0]
+        pora = pora_call.result() if pora_call is not None else None
         ttc2 = res.ttc2
         conflict = ttc2 is not None and ttc2.ttc_s is not None and ttc2.ttc_s < self.cfg.weights.conflict_ttc_s
         if self.cfg.metric is None:
             risk = 0.0
         elif self.cfg.metric == "pora":
-            risk = self.client.pora(PoraRequest(scene=sc, candidates=[plan])).results[0].score
+            assert pora is not None
+            risk = pora.results[0].score
         elif self.cfg.metric == "density":
             risk = res.density.value if res.density else 0.0
         else:
@@ -468,7 +505,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _observe(self) -> np.ndarray:
         if self.cfg.observation == "latent":
-            z = np.asarray(self.client.encode(EncodeRequest(scene=self.scene())).latent, dtype=np.float32)
+            enc = self.client.post_json("/encode", b'{"scene":' + self._scene_json() + b"}", EncodeResponse)
+            z = np.asarray(enc.latent, dtype=np.float32)
         else:
             z = self._neighbour_features()
         return np.concatenate([z, self._own_state()]).astype(np.float32)

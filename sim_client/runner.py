@@ -11,6 +11,7 @@ process, or in parallel across processes.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import math
 import os
@@ -89,8 +90,9 @@ class StepStates:
     lane: list[str]  # SUMO lane id ("" when unknown)
     lane_pos: np.ndarray  # [N] distance of the front bumper along the lane
 
-    @property
+    @functools.cached_property
     def velocity(self) -> np.ndarray:
+        # Cached: every scene built over the history reads each step's velocities again.
         return np.stack([self.speed * np.cos(self.heading), self.speed * np.sin(self.heading)], axis=-1)
 
 
@@ -260,29 +262,21 @@ class SumoSession:
     def _states(self, t: float) -> StepStates:
         res = libsumo.vehicle.getAllSubscriptionResults()
         vp, va, vs, vacc, vl, vlp = self._vars
-        ids = [v for v in res if v in self._static]
-        n = len(ids)
-        front = np.empty((n, 2))
-        angle = np.empty(n)
-        speed = np.empty(n)
-        accel = np.empty(n)
-        lane_pos = np.empty(n)
-        length = np.empty(n)
-        width = np.empty(n)
-        types: list[str] = []
-        lanes: list[str] = []
-        for i, vid in enumerate(ids):
-            r = res[vid]
-            front[i] = r[vp]
-            angle[i] = r[va]
-            speed[i] = r[vs]
-            accel[i] = r[vacc]
-            lane_pos[i] = r[vlp]
-            lanes.append(r[vl])
-            ln, wd, ty = self._static[vid]
-            length[i] = ln
-            width[i] = wd
-            types.append(ty)
+        static = self._static
+        ids = [v for v in res if v in static]
+        rows = [res[v] for v in ids]
+        meta = [static[v] for v in ids]
+        # Whole columns at once: one array per variable instead of an element store per vehicle
+        # and variable (the same float64 values either way).
+        front = np.array([r[vp] for r in rows], dtype=np.float64).reshape(len(ids), 2)
+        angle = np.array([r[va] for r in rows], dtype=np.float64)
+        speed = np.array([r[vs] for r in rows], dtype=np.float64)
+        accel = np.array([r[vacc] for r in rows], dtype=np.float64)
+        lane_pos = np.array([r[vlp] for r in rows], dtype=np.float64)
+        lanes = [r[vl] for r in rows]
+        length = np.array([m[0] for m in meta], dtype=np.float64)
+        width = np.array([m[1] for m in meta], dtype=np.float64)
+        types = [m[2] for m in meta]
         heading = sumo_angle_to_heading(angle)
         centre = front - 0.5 * length[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
         return StepStates(t, ids, centre, heading, speed, accel, length, width, types, lanes, lane_pos)
@@ -309,14 +303,24 @@ def _rects_overlap(a: np.ndarray, b: np.ndarray) -> bool:
     return True
 
 
-def footprint_overlaps(states: StepStates, shrink: float = 0.0) -> list[tuple[str, str]]:
-    """Pairs of vehicles whose oriented footprints (each shrunk by `shrink` m per side) overlap."""
+def footprint_overlaps(states: StepStates, shrink: float = 0.0, of: str | None = None) -> list[tuple[str, str]]:
+    """Pairs of vehicles whose oriented footprints (each shrunk by `shrink` m per side) overlap;
+    with `of`, only the pairs that vehicle is in (what a caller watching one vehicle needs, at
+    O(N) instead of O(N^2))."""
     n = len(states.ids)
     if n < 2:
         return []
-    d = np.linalg.norm(states.xy[:, None, :] - states.xy[None, :, :], axis=-1)
     reach = 0.5 * np.hypot(states.length, states.width)
-    near = np.argwhere(np.triu(d < reach[:, None] + reach[None, :], k=1))
+    if of is None:
+        d = np.linalg.norm(states.xy[:, None, :] - states.xy[None, :, :], axis=-1)
+        near = np.argwhere(np.triu(d < reach[:, None] + reach[None, :], k=1)).tolist()
+    else:
+        if of not in states.ids:
+            return []
+        k = states.ids.index(of)
+        # The same distances and sums as the all-pairs form (|a - b| = |b - a|, a + b = b + a).
+        d_k = np.linalg.norm(states.xy - states.xy[k], axis=-1)
+        near = [[min(k, j), max(k, j)] for j in np.flatnonzero(d_k < reach + reach[k]).tolist() if j != k]
     out: list[tuple[str, str]] = []
     for i, j in near:
         ci = _corners(states.xy[i], states.heading[i], states.length[i] - 2 * shrink, states.width[i] - 2 * shrink)

@@ -84,6 +84,7 @@ class NetMap:
         self._lane_boxes = np.array([e.bbox for e in self.lanes]).reshape(-1, 4)
         self._area_boxes = np.array([e.bbox for e in self.areas]).reshape(-1, 4)
         self._cross_boxes = np.array([e.bbox for e in self.crossings]).reshape(-1, 4)
+        self._spec_json: dict[tuple[tuple[int, ...], ...], str] = {}
 
     # -- building
     def _build(self, net: Any) -> None:
@@ -184,15 +185,18 @@ class NetMap:
 
     # -- cropping
     @staticmethod
-    def _select(elements: list[_Element], boxes: np.ndarray, bbox: np.ndarray | None) -> list[_Element]:
+    def _hits(boxes: np.ndarray, bbox: np.ndarray) -> list[int]:
+        if not len(boxes):
+            return []
+        hit = (boxes[:, 0] <= bbox[2]) & (boxes[:, 2] >= bbox[0]) & (boxes[:, 1] <= bbox[3]) & (boxes[:, 3] >= bbox[1])
+        out: list[int] = np.flatnonzero(hit).tolist()
+        return out
+
+    @classmethod
+    def _select(cls, elements: list[_Element], boxes: np.ndarray, bbox: np.ndarray | None) -> list[_Element]:
         if bbox is None:
             return elements
-        hit = (
-            ((boxes[:, 0] <= bbox[2]) & (boxes[:, 2] >= bbox[0]) & (boxes[:, 1] <= bbox[3]) & (boxes[:, 3] >= bbox[1]))
-            if len(boxes)
-            else np.zeros(0, bool)
-        )
-        return [elements[i] for i in np.flatnonzero(hit)]
+        return [elements[i] for i in cls._hits(boxes, bbox)]
 
     def archive_json(self, bbox: np.ndarray | None = None) -> str:
         """The log map archive (JSON text) of the elements touching bbox [xmin, ymin, xmax, ymax]."""
@@ -217,6 +221,21 @@ class NetMap:
     def spec_map(self, bbox: np.ndarray | None = None) -> MapData:
         """The SPEC map (lanes, drivable areas, crosswalks) of the elements touching bbox."""
         return map_to_spec(self.archive(bbox))
+
+    def spec_map_json(self, bbox: np.ndarray) -> str:
+        """`spec_map(bbox)` as JSON (None fields left out, as a request body carries it), cached
+        by the elements the box touches: a moving vehicle's consecutive scenes crop the same ones."""
+        key = (
+            tuple(self._hits(self._area_boxes, bbox)),
+            tuple(self._hits(self._lane_boxes, bbox)),
+            tuple(self._hits(self._cross_boxes, bbox)),
+        )
+        text = self._spec_json.get(key)
+        if text is None:
+            if len(self._spec_json) >= 1024:  # bounded: a long drive over a large network
+                self._spec_json.clear()
+            text = self._spec_json[key] = self.spec_map(bbox).model_dump_json(exclude_none=True)
+        return text
 
     def lane_ids_by_sumo(self) -> dict[str, int]:
         return {json.loads(e.text)["sumo_lane_id"]: int(e.key) for e in self.lanes}

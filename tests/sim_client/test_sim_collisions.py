@@ -114,3 +114,33 @@ def test_save_and_load_state_restores_the_vehicles(catalogue: dict[str, Scenario
         # the session keeps yielding every restored vehicle
         st = sess.step()
         assert set(saved) <= set(st.ids) | set(libsumo.simulation.getArrivedIDList())
+
+
+def test_overlaps_of_one_vehicle_are_its_pairs_among_all(catalogue: dict[str, Scenario], tmp_path: Path) -> None:
+    # The environment watches only the AV (`of=`); it must see exactly the pairs the all-pairs check finds.
+    scen = catalogue["gen-priority-4way"]
+    routes = _crossing_routes(tmp_path / "crash.rou.xml")
+    cfg = SessionConfig(scen.net_file, [routes], seed=0, collision_action="warn", check_junctions=True)
+    seen = 0
+    with SumoSession(cfg) as sess:
+        for i in range(400):
+            st = sess.step()
+            if i == 0:  # the collision course of test_junction_collision_caught_by_sumo_and_overlap
+                e, n = st.ids.index("east"), st.ids.index("north")
+                d_east = st.xy[n, 0] - st.xy[e, 0]
+                d_north = st.xy[e, 1] - st.xy[n, 1]
+                for vid, speed in (("east", 10.0), ("north", 10.0 * d_north / d_east)):
+                    libsumo.vehicle.setSpeedMode(vid, 0)
+                    libsumo.vehicle.setSpeed(vid, speed)
+            every = footprint_overlaps(st, shrink=0.05)
+            for vid in ("east", "north", "absent"):
+                mine = footprint_overlaps(st, shrink=0.05, of=vid)
+                assert sorted(mine) == sorted(p for p in every if vid in p)
+                seen += len(mine)
+    assert seen, "no overlap happened: the test checked nothing"
+    # and in dense traffic, where most vehicles have neighbours within reach but no overlap
+    with SumoSession(SessionConfig(scen.net_file, [scen.route_file("congested")], seed=1)) as sess:
+        for st in sess.run(200):
+            every = footprint_overlaps(st, shrink=0.05)
+            for vid in st.ids[:10]:
+                assert sorted(footprint_overlaps(st, shrink=0.05, of=vid)) == sorted(p for p in every if vid in p)
