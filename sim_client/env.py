@@ -140,6 +140,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         # The scene JSON of the present state: the observation at the end of a step and the
         # reward's requests at the start of the next read the same history and position.
         self._scene_cache: tuple[tuple[object, ...], bytes] | None = None
+        self._state_json: dict[int, tuple[StepStates, dict[str, str]]] = {}  # id(state) -> its track entries
 
     # ------------------------------------------------------------------ set-up
 
@@ -420,33 +421,46 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         cx, cy = self.x, self.y
         dist = np.hypot(last.xy[:, 0] - cx, last.xy[:, 1] - cy)
         near = {vid for vid, d in zip(last.ids, dist.tolist(), strict=True) if vid == AV_ID or d <= self.cfg.radius_m}
-        tracks: dict[str, list[dict[str, float]]] = {}
+        tracks: dict[str, list[str]] = {}
         meta: dict[str, tuple[str, float, float]] = {}
+        live: dict[int, tuple[StepStates, dict[str, str]]] = {}
         for st in hist:
+            # A state's track entries are written once and reused by the next scenes that hold it
+            # (a 2 s history at 10 Hz spans four decision steps); repr is the float text json writes.
+            entry = self._state_json.get(id(st))
+            if entry is None or entry[0] is not st:
+                entry = (st, {})
+            live[id(st)] = entry
+            written = entry[1]
             idx = [i for i, vid in enumerate(st.ids) if vid in near]
-            if not idx:
-                continue
-            t = round(st.time_s, 3)
-            vel = st.velocity[idx].tolist()
-            xy = st.xy[idx].tolist()
-            heading = st.heading[idx].tolist()
-            length = st.length[idx].tolist()
-            width = st.width[idx].tolist()
-            for k, i in enumerate(idx):
+            new = [i for i in idx if st.ids[i] not in written]
+            if new:
+                t = round(st.time_s, 3)
+                vel = st.velocity[new].tolist()
+                xy = st.xy[new].tolist()
+                heading = st.heading[new].tolist()
+                for k, i in enumerate(new):
+                    written[st.ids[i]] = (
+                        f'{{"t_s":{t!r},"x":{xy[k][0]!r},"y":{xy[k][1]!r},"heading":{heading[k]!r},'
+                        f'"vx":{vel[k][0]!r},"vy":{vel[k][1]!r}}}'
+                    )
+            for i in idx:
                 vid = st.ids[i]
-                tracks.setdefault(vid, []).append(
-                    {"t_s": t, "x": xy[k][0], "y": xy[k][1], "heading": heading[k], "vx": vel[k][0], "vy": vel[k][1]}
-                )
-                meta[vid] = (st.types[i], length[k], width[k])
-        parts = [
-            {"id": vid, "type": meta[vid][0], "length_m": meta[vid][1], "width_m": meta[vid][2], "track": tr}
+                tracks.setdefault(vid, []).append(written[vid])
+                meta[vid] = (st.types[i], float(st.length[i]), float(st.width[i]))
+        self._state_json = live
+        parts = ",".join(
+            f'{{"id":{json.dumps(vid)},"type":{json.dumps(meta[vid][0])},"length_m":{meta[vid][1]!r},'
+            f'"width_m":{meta[vid][2]!r},"track":[{",".join(tr)}]}}'
             for vid, tr in tracks.items()
-        ]
+        )
         r = self.cfg.radius_m
         bbox = np.array([cx - r, cy - r, cx + r, cy + r])
-        head = {"scene_id": f"{self.cfg.scenario_dir.name}@{last.time_s:.1f}", "ego_id": AV_ID, "participants": parts}
-        text = json.dumps(head, separators=(",", ":"), allow_nan=False)
-        body = (text[:-1] + ',"map":' + self.netmap.spec_map_json(bbox) + "}").encode()
+        scene_id = json.dumps(f"{self.cfg.scenario_dir.name}@{last.time_s:.1f}")
+        body = (
+            f'{{"scene_id":{scene_id},"ego_id":{json.dumps(AV_ID)},"participants":[{parts}],'
+            f'"map":{self.netmap.spec_map_json(bbox)}}}'
+        ).encode()
         self._scene_cache = (key, body)
         return body
 
