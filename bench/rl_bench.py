@@ -5,6 +5,9 @@ Starts its own `pora serve` on free loopback ports (the model given by --model) 
 scenario catalogue in a temporary folder. A decision step is 0.5 s of simulated time (five
 SUMO steps) plus the server calls its reward needs (/surrogates for the conflict's TTC-2, and
 /pora for the PORA metric); the "state" observation is used unless --observation latent.
+Per metric it also reports where a step's time goes (the client's CPU, the time spent waiting
+for answers, the server's own compute from `timing_ms`), the same step with the latent
+observation (one more call, /encode) and two environments in SB3 subprocesses.
 """
 
 from __future__ import annotations
@@ -75,43 +78,126 @@ def _start_server(model: str) -> tuple[subprocess.Popen[bytes], str]:
     raise RuntimeError("the server did not become ready")
 
 
+class _Waits:
+    """Wraps an environment's client: time spent waiting for answers, and the server's own compute."""
+
+    def __init__(self, client: Any) -> None:
+        self.wait_s = 0.0
+        self.server_ms = 0.0
+        self.predict_ms = 0.0
+        start = client.start_json
+
+        def start_json(path: str, body: bytes, model: Any) -> Any:
+            call = start(path, body, model)
+            collect = call.result
+
+            def result() -> Any:
+                t = time.perf_counter()
+                resp = collect()
+                self.wait_s += time.perf_counter() - t
+                timing = getattr(resp, "timing_ms", {})  # /encode reports none
+                self.server_ms += float(timing.get("total", 0.0))
+                self.predict_ms += float(timing.get("predict", 0.0))
+                return resp
+
+            call.result = result
+            return call
+
+        client.start_json = start_json  # post_json goes through it too
+
+
+def _env_steps(cfg: Any, steps: int) -> dict[str, float]:
+    """One environment, the zero action: steps/s over `steps` decision steps and per-step costs (ms)."""
+    from sim_client.env import PoraDrivingEnv
+
+    env = PoraDrivingEnv(cfg)
+    try:
+        env.reset(seed=0)
+        for _ in range(5):
+            env.step(np.zeros(2, np.float32))
+        waits = _Waits(env.client)
+        t, cpu = time.perf_counter(), time.process_time()
+        for _ in range(steps):
+            _, _, term, trunc, _ = env.step(np.zeros(2, np.float32))
+            if term or trunc:
+                env.reset(seed=1)
+        wall = time.perf_counter() - t
+        cpu = time.process_time() - cpu
+    finally:
+        env.close()
+    return {
+        "steps_per_s": steps / wall,
+        "wall_ms": 1e3 * wall / steps,
+        "client_cpu_ms": 1e3 * cpu / steps,  # this process: SUMO, the env, serialising, sockets
+        "wait_ms": 1e3 * waits.wait_s / steps,  # blocked on the server after the SUMO substeps
+        "server_ms": waits.server_ms / steps,  # the server's timing_ms totals (/surrogates, /pora)
+        "server_predict_ms": waits.predict_ms / steps,  # of which the model's predict (PORA, density)
+    }
+
+
+def _vec_steps(cfg: Any, steps: int, n_envs: int = 2) -> float:
+    """Decision steps/s of n_envs environments in SB3 subprocesses (all of them together)."""
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    from sim_client.rl import make_env
+
+    vec = SubprocVecEnv([make_env([cfg], i) for i in range(n_envs)], start_method="spawn")
+    try:
+        vec.reset()
+        zero = np.zeros((n_envs, 2), np.float32)
+        for _ in range(5):
+            vec.step(zero)
+        t = time.perf_counter()
+        for _ in range(steps):
+            vec.step(zero)
+        return n_envs * steps / (time.perf_counter() - t)
+    finally:
+        vec.close()
+
+
 def main(args: argparse.Namespace) -> int:
-    from sim_client.env import METRICS, EnvConfig, PoraDrivingEnv
+    from sim_client.env import METRICS, EnvConfig
     from sim_client.rl import EpisodeTask, evaluate_episodes
     from sim_client.scenarios import build_catalogue
 
     proc, url = _start_server(args.model)
     rows: list[dict[str, Any]] = []
     results: dict[str, Any] = {"decision_steps": {}, "episodes": {}}
+    started = machine()
     try:
         with tempfile.TemporaryDirectory() as tmp:
             scen = build_catalogue(Path(tmp), seed=7, only=[args.scenario], duration_s=600.0)[0].path
             for metric in METRICS:
-                env = PoraDrivingEnv(
-                    EnvConfig(
+
+                def cfg(observation: str, metric: str = metric) -> EnvConfig:
+                    return EnvConfig(
                         scenario_dir=scen,
                         server_url=url,
-                        metric=metric,
-                        observation=args.observation,
+                        metric=metric,  # type: ignore[arg-type]
+                        observation=observation,  # type: ignore[arg-type]
                         warmup_s=30.0,
                         max_episode_s=1e9,
                     )
-                )
-                env.reset(seed=0)
-                for _ in range(5):
-                    env.step(np.zeros(2, np.float32))
-                t = time.perf_counter()
-                for _ in range(args.steps):
-                    _, _, term, trunc, _ = env.step(np.zeros(2, np.float32))
-                    if term or trunc:
-                        env.reset(seed=1)
-                rate = args.steps / (time.perf_counter() - t)
-                env.close()
-                results["decision_steps"][metric] = {"steps_per_s": rate}
+
+                one = _env_steps(cfg(args.observation), args.steps)
+                other = "latent" if args.observation == "state" else "state"
+                one[f"{other}_steps_per_s"] = _env_steps(cfg(other), args.steps)["steps_per_s"]
+                one["subproc_2_envs_steps_per_s"] = _vec_steps(cfg(args.observation), args.steps // 2)
+                results["decision_steps"][metric] = one
+                rate = one["steps_per_s"]
                 target = TARGET_STEPS_PER_S_PER_CORE[metric]
                 rows.append(
                     {"case": f"env steps/s, metric {metric}", "value": rate, "target": target, "meets": rate >= target}
                 )
+                for key, label in (
+                    ("client_cpu_ms", "client CPU ms/step"),
+                    ("wait_ms", "waiting for the server ms/step"),
+                    ("server_ms", "server compute ms/step"),
+                    ("server_predict_ms", "  of which the model predict"),
+                    (f"{other}_steps_per_s", f"env steps/s, {other} observation"),
+                    ("subproc_2_envs_steps_per_s", "env steps/s, 2 envs in subprocesses"),
+                ):
+                    rows.append({"case": f"  {metric}: {label}", "value": one[key]})
             tasks = [
                 EpisodeTask(
                     controller="cruise",
@@ -138,13 +224,16 @@ def main(args: argparse.Namespace) -> int:
     rows.append({"case": "eval speed-up, 2 vs 1 local workers", "value": ratio})
     payload = {
         "benchmark": "rl",
-        "machine": machine(),
+        "machine": started,
+        "load_avg_1_5_15_at_end": list(os.getloadavg()),
         "model": args.model,
         "observation": args.observation,
         "results": results,
         "targets_steps_per_s_per_core": TARGET_STEPS_PER_S_PER_CORE,
-        "notes": "10 s episodes of the cruise policy (zero action) after 30 s warm-up; Ray timings include "
-        "starting a local cluster.",
+        "notes": "Decision steps: the zero action after 30 s warm-up, one environment and the server on a "
+        "shared 2-core machine (load in machine and at the end); client_cpu_ms is the environment process's CPU, "
+        "wait_ms the time it blocked on answers after its SUMO substeps, server_ms the server's timing_ms totals. "
+        "Episodes: 10 s of the cruise policy; Ray timings include starting a local cluster.",
     }
     path = write_results("rl", payload)
     print_table(rows, ["case", "value", "target", "meets"])

@@ -295,7 +295,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         return float(self.route_s[i] + t[i] * math.sqrt(seg_len2[i])), side * float(dist[i]), direction
 
     def _margins_at(self, s: float) -> tuple[float, float]:
-        i = int(np.clip(np.searchsorted(self.route_s, s), 0, len(self.route_s) - 1))
+        i = min(max(int(np.searchsorted(self.route_s, s)), 0), len(self.route_s) - 1)
         return float(self.route_margins[i, 0]), float(self.route_margins[i, 1])
 
     def _route_point(self, s: float) -> tuple[float, float]:
