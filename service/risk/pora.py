@@ -204,6 +204,11 @@ def _pora_fused(
     box: BoxGeometry,
     cfg: PoraConfig,
 ) -> PoraOutput:
+    # One memory layout and dtype in, so each kernel has one compiled (and disk-cached) signature:
+    # a strided view would compile a second one, seconds, on the first request that sends it.
+    position = np.ascontiguousarray(position, dtype=np.float64)
+    heading = np.ascontiguousarray(heading, dtype=np.float64)
+    velocity = np.asarray(velocity, dtype=np.float64)
     res = cfg.resolution_m or geometry.resolution_m
     speed = np.hypot(velocity[..., 0], velocity[..., 1])
     u_front = box.u_front_base + stopping_sight_distance(speed, cfg.reaction_time_s, cfg.decel_mps2)  # [N, K]

@@ -326,3 +326,17 @@ def test_fused_kernel_over_many_candidates_matches_torch() -> None:
     np.testing.assert_allclose(a.per_step, b.per_step, atol=3e-5)
     np.testing.assert_allclose(a.coverage, b.coverage, atol=1e-12)
     np.testing.assert_allclose(a.peak_xy, b.peak_xy, atol=1e-6)
+
+
+def test_every_kernel_keeps_one_compiled_signature() -> None:
+    # Strided or float32 inputs must not compile a second specialisation (seconds, on a live request).
+    from service.risk import pora_fused
+
+    rng = np.random.default_rng(5)
+    h = rng.random((4, 60, 70)).astype(np.float32)
+    pos, vel = straight(3, 6.0, k=4)
+    wide = np.concatenate([pos, vel], axis=-1)  # a [N, K, 4] array whose [..., :2] is a strided view
+    fast(h, (0, 0, 0), -8, -15, wide[..., :2], wide[..., 2:].astype(np.float32))
+    fast(h, (0, 0, 0), -8, -15, pos, vel)
+    for kernel in (pora_fused.lattice_points, pora_fused.lattice_max, pora_fused.summarise):
+        assert len(kernel.signatures) == 1, kernel
