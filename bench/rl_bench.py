@@ -116,13 +116,21 @@ def _env_steps(cfg: Any, steps: int) -> dict[str, float]:
         for _ in range(5):
             env.step(np.zeros(2, np.float32))
         waits = _Waits(env.client)
-        t, cpu = time.perf_counter(), time.process_time()
+        zero = np.zeros(2, np.float32)
+        wall = cpu = 0.0
+        resets = 0
         for _ in range(steps):
-            _, _, term, trunc, _ = env.step(np.zeros(2, np.float32))
+            t, c = time.perf_counter(), time.process_time()
+            _, _, term, trunc, _ = env.step(zero)
+            wall += time.perf_counter() - t
+            cpu += time.process_time() - c
             if term or trunc:
-                env.reset(seed=1)
-        wall = time.perf_counter() - t
-        cpu = time.process_time() - cpu
+                # An episode's start (30 s of SUMO warm-up) is not a decision step: left out of the
+                # timing (and of the waits), counted in "resets"; episodes/s below include it.
+                w, srv, pred = waits.wait_s, waits.server_ms, waits.predict_ms
+                env.reset(seed=1 + resets)
+                waits.wait_s, waits.server_ms, waits.predict_ms = w, srv, pred
+                resets += 1
     finally:
         env.close()
     return {
@@ -132,11 +140,13 @@ def _env_steps(cfg: Any, steps: int) -> dict[str, float]:
         "wait_ms": 1e3 * waits.wait_s / steps,  # blocked on the server after the SUMO substeps
         "server_ms": waits.server_ms / steps,  # the server's timing_ms totals (/surrogates, /pora)
         "server_predict_ms": waits.predict_ms / steps,  # of which the model's predict (PORA, density)
+        "resets": resets,
     }
 
 
 def _vec_steps(cfg: Any, steps: int, n_envs: int = 2) -> float:
-    """Decision steps/s of n_envs environments in SB3 subprocesses (all of them together)."""
+    """Decision steps/s of n_envs environments in SB3 subprocesses (all of them together); SB3
+    resets an ended episode inside `step`, so an episode start in the window is timed here."""
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     from sim_client.rl import make_env
