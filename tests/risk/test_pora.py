@@ -286,8 +286,11 @@ def test_fused_kernel_matches_the_batched_torch_form(
     kw = {"init_heading": 0.3, "beta": beta, "lattice_res": lattice_res}
     fused = fast(*args, backend="fused", **kw)
     ref = fast(*args, backend="torch", **kw)
-    np.testing.assert_allclose(fused.per_step, ref.per_step, atol=1e-5)  # both float32 sampling
-    np.testing.assert_allclose(fused.score, ref.score, atol=1e-5)
+    # Both sample with float32 coordinates, each about 1e-5 from exact, so they can differ by twice
+    # that (1.4e-5 at most over 1,600 seeded cases); the Cox factor scales it by up to about beta.
+    tol = 2.5e-5 * max(1.0, beta)
+    np.testing.assert_allclose(fused.per_step, ref.per_step, atol=tol)
+    np.testing.assert_allclose(fused.score, ref.score, atol=tol)
     np.testing.assert_allclose(fused.coverage, ref.coverage, atol=1e-12)
     np.testing.assert_array_equal(fused.peak_step[ref.score > 1e-4], ref.peak_step[ref.score > 1e-4])
 
