@@ -159,8 +159,9 @@ def pora(
 
     heatmaps: [K, rows, cols] in [0, 1]; position, velocity: [N, K, 2] in the world frame;
     heading: [N, K] (slow steps already resolved, see trajectory.resolve_headings).
-    backend: "fused" (the one-pass CPU kernel, pora_fused.py), "torch" (batched tensor operations
-    on `heatmaps.device`, CUDA when the caller put it there), or "auto": fused on the CPU.
+    backend: "fused" (the compiled CPU passes around grid_sample, pora_fused.py), "torch" (batched
+    tensor operations on `heatmaps.device`, CUDA when the caller put it there), or "auto": fused
+    on the CPU, torch elsewhere. Both compute the same quantities (docs/risk.md).
     """
     cfg = config or PoraConfig()
     if cfg.beta < 0:
