@@ -65,6 +65,7 @@ def lattice_points(
     # In cell-centre index units (grid_sample's align_corners=False) the lattice point (i, j) is
     # c = c0 + i * ci + j * cj, and grid_sample wants (2c + 1) / W - 1.
     step = res / cell
+    gx, gy = 2.0 / cols, 2.0 / rows
     lo, hi_x, hi_y = -0.5 - 1e-7, cols - 0.5 + 1e-7, rows - 0.5 + 1e-7
     for k in range(k_len):
         for q in range(n_cand):
@@ -75,7 +76,6 @@ def lattice_points(
             cx0 = (bx + u0 * c - s0 * s - x_min) / cell - 0.5
             cy0 = (by + u0 * s + s0 * c - y_min) / cell - 0.5
             cxi, cyi, cxj, cyj = step * c, step * s, -step * s, step * c
-            gx, gy = 2.0 / cols, 2.0 / rows
             o = 2 * (k * n_cand + q) * n_pts
             count = 0
             ox, oy = (cx0 + 0.5) * gx - 1.0, (cy0 + 0.5) * gy - 1.0

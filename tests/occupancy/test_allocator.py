@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import platform
 import resource
 
 import numpy as np
-import pytest
 
 from service.occupancy.allocator import keep_freed_memory
 from service.occupancy.grid import GridSpec
@@ -15,8 +13,8 @@ from service.occupancy.networks import ModelConfig, OccupancyNet
 from tests.occupancy.test_scene_vectorised import _random_scene
 
 
-@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's")
 def test_repeated_predicts_do_not_page_memory_in_again() -> None:
+    # CI and the Docker image run on glibc, whose mallopt this is: elsewhere fail, not skip.
     assert keep_freed_memory() and keep_freed_memory()  # idempotent
     pred = LearnedPredictor(OccupancyNet(ModelConfig()))
     sc = _random_scene(11)
