@@ -292,11 +292,11 @@ def _paired_c1(
     import httpx
     import torch
 
+    from service.api.collector import collector_paused
     from service.api.grpc_stubs import pora_pb2 as pb
     from service.api.grpc_stubs import pora_pb2_grpc
     from service.api.model_loader import load_model
     from service.api.proto_convert import request_from_proto, to_proto
-    from service.api.runtime import collector_paused
     from service.api.schemas import PoraRequest
 
     torch.set_num_threads(args.threads or len(os.sched_getaffinity(0)))

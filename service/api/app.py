@@ -42,6 +42,7 @@ from service.occupancy.plot import heatmaps_png
 
 __all__ = ["create_app"]
 
+KEEP_KEY = "pora.keep"  # scope key: what a request keeps alive until its answer is sent
 ROUTES = {"/pora", "/surrogates", "/heatmaps", "/encode", "/healthz", "/readyz", "/models", "/metrics"}
 _ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorBody, "description": what}
@@ -136,7 +137,10 @@ async def _send_fault(send: Send, exc: Exception) -> None:
 
 
 class RequestMetrics:
-    """Counts and millisecond latency per route and status (routes outside the API count as 'other')."""
+    """Counts and millisecond latency per route and status (routes outside the API count as 'other').
+
+    Also holds the runtime's collector gate around each request with a body (service/api/collector.py).
+    """
 
     def __init__(self, app: ASGIApp, runtime: Runtime):
         self.app = app
@@ -155,10 +159,21 @@ class RequestMetrics:
                 status = msg["status"]
             await send(msg)
 
+        path = scope.get("path", "")
         try:
-            await self.app(scope, receive, send_status)
+            if path in BODIES:
+                keep: list[object] = []
+                scope[KEEP_KEY] = keep
+                with self.runtime.gate.held():
+                    try:
+                        await self.app(scope, receive, send_status)
+                    finally:
+                        # The parsed body dies here, after its answer went out (about 1 ms to free ~10,000
+                        # objects), and inside the gate, so no collection scans it on the way.
+                        keep.clear()
+            else:
+                await self.app(scope, receive, send_status)
         finally:
-            path = scope.get("path", "")
             route = path if path in ROUTES else "other"
             self.runtime.metrics.observe("rest", route, status, (time.perf_counter() - t0) * 1e3)
 
@@ -230,7 +245,9 @@ def _body(model: type[B]) -> Callable[[Request], Awaitable[B]]:
     async def parse(request: Request) -> B:
         raw = await request.body()
         rt: Runtime = request.app.state.runtime
-        return await rt.convert(_parse, len(raw), model, raw)
+        body = await rt.convert(_parse, len(raw), model, raw)
+        request.scope.get(KEEP_KEY, []).append(body)  # see RequestMetrics
+        return body
 
     return parse
 

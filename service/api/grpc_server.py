@@ -103,9 +103,10 @@ class PoraServicer(pb_grpc.PoraServiceServicer):
         t0 = time.perf_counter()
         code = grpc.StatusCode.OK
         try:
-            with self.rt.admission():
+            with self.rt.gate.held(), self.rt.admission():
                 body = await _convert(self.rt, msg, body_type)
                 reply: P = await self.rt.execute(body, lambda resp: to_proto(resp, reply_type), _deadline(context))
+                del body  # freed inside the gate, so no collection scans it on the way out
             return reply
         except Exception as exc:
             fault = fault_for(exc)
@@ -170,9 +171,10 @@ class PoraServicer(pb_grpc.PoraServiceServicer):
     async def _frame(self, frame: pb.StreamFrame, context: grpc.aio.ServicerContext) -> pb.StreamReply:
         t0 = time.perf_counter()
         try:
-            with self.rt.admission():
+            with self.rt.gate.held(), self.rt.admission():
                 body = await _convert(self.rt, frame.request, PoraRequest)
                 response = await self.rt.execute(body, lambda resp: to_proto(resp, pb.PoraResponse), _deadline(context))
+                del body  # freed inside the gate, so no collection scans it on the way out
             status = "OK"
             return pb.StreamReply(frame_id=frame.frame_id, response=response)
         except Exception as exc:

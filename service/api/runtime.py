@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
-import gc
 import logging
 from collections.abc import Callable, Iterator
 from typing import Any, NoReturn, TypeVar
@@ -19,6 +18,7 @@ from typing import Any, NoReturn, TypeVar
 from pydantic import BaseModel
 
 from service.api.auth import ApiKeys, load_keys
+from service.api.collector import CollectorGate, collector_paused
 from service.api.inference import Batched, InferenceCore, PredictSpec, QueueFull
 from service.api.limits import check_limits
 from service.api.metrics import ServerMetrics
@@ -35,32 +35,13 @@ from service.api.schemas import (
 )
 from service.api.settings import ServerSettings
 
-__all__ = ["INLINE_PARSE_BYTES", "Request", "Runtime", "collector_paused", "warmup_request"]
+__all__ = ["INLINE_PARSE_BYTES", "Request", "Runtime", "warmup_request"]
 
 log = logging.getLogger("pora.server")
 T = TypeVar("T")
 Request = PoraRequest | SurrogatesRequest | HeatmapsRequest | EncodeRequest
 # Bodies up to this size convert on the loop (a thread hop costs more); larger ones on the parsing thread.
 INLINE_PARSE_BYTES = 64 * 1024
-
-
-def collector_paused(fn: Callable[..., T], *args: Any) -> T:
-    """`fn(*args)` with the cyclic collector off: for parsing a body into its pydantic objects.
-
-    A planner request parses into ~10,000 objects (a state is a model and its dict), all alive
-    until the answer is sent, so every young collection during the parse (CPython starts one
-    each 700 allocations) scans and promotes them for nothing: ~15 of them, 1.7 ms of a 6 ms
-    parse, measured here. Paused, the next collection sees them once. Raising the thresholds
-    instead did the same for parsing but let refused requests' garbage pile up between
-    collections (+270 MiB RSS under overload, measured).
-    """
-    if not gc.isenabled():
-        return fn(*args)
-    gc.disable()
-    try:
-        return fn(*args)
-    finally:
-        gc.enable()
 
 
 def _with_batch_timing(resp: PoraResponse | SurrogatesResponse, share: Batched) -> None:
@@ -94,6 +75,8 @@ class Runtime:
         # asyncio's default pool did it at once and each took the GIL from the inference worker between
         # its torch calls (c=32: 23 requests/s against 33 with one thread, measured here).
         self.parser = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="pora-parse")
+        # Both transports hold it around each request with a body (service/api/collector.py).
+        self.gate = CollectorGate()
         self.keys = ApiKeys(load_keys(settings.api_keys, settings.api_key_file))
         self.limits = settings.limits()
         self.ready = False
