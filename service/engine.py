@@ -7,9 +7,11 @@ each request its own heatmaps (`pora(..., heatmaps=...)`).
 
 from __future__ import annotations
 
+import operator
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import chain
 
 import numpy as np
 import torch
@@ -85,11 +87,20 @@ def _grid_spec(grid: GridParams | None) -> GridSpec:
     return GridSpec(g.resolution_m, g.rows, g.cols, g.x_min, g.y_min)
 
 
+_KINEMATICS = operator.attrgetter("t_s", "x", "y", "vx", "vy")
+
+
 def _candidate_arrays(cands: Sequence[Candidate]) -> tuple[list[np.ndarray], list[np.ndarray], list[str]]:
-    times = [np.array([s.t_s for s in c.states]) for c in cands]
-    states = [
-        np.array([[s.x, s.y, s.vx, s.vy, np.nan if s.heading is None else s.heading] for s in c.states]) for c in cands
-    ]
+    """Per candidate: times [S_i] and states [S_i, 5] (x, y, vx, vy, heading; NaN where no heading is given)."""
+    # One conversion for every state of every candidate, then views of it: a planner request carries thousands
+    # of states, and a flat stream of floats converts faster than an array per candidate or a list of rows.
+    every = [s for c in cands for s in c.states]
+    kin = np.fromiter(chain.from_iterable(map(_KINEMATICS, every)), dtype=np.float64, count=5 * len(every))
+    heading = np.array([s.heading for s in every], dtype=np.float64)  # None converts to NaN
+    flat = np.column_stack([kin.reshape(-1, 5), heading])
+    cuts = np.cumsum([len(c.states) for c in cands])[:-1]
+    times = np.split(flat[:, 0], cuts)
+    states = np.split(flat[:, 1:], cuts)
     return times, states, [c.id for c in cands]
 
 
@@ -199,23 +210,25 @@ class Engine:
             cfg,
         )
         timing["pora"] = (time.perf_counter() - t_pora) * 1e3
+        # Built without validation: every value is the kernel's own float (tests check the responses).
+        scores, steps = out.score.tolist(), out.peak_step.tolist()
+        per_step, peak_xy, coverage = out.per_step.tolist(), out.peak_xy.tolist(), out.coverage.tolist()
         results = []
         for i, cid in enumerate(ids):
-            score = float(out.score[i])
-            k = int(out.peak_step[i])
+            score, k = scores[i], int(steps[i])
             peak = (
-                Peak(step=k + 1, t_s=float(times[k]), x=float(out.peak_xy[i, 0]), y=float(out.peak_xy[i, 1]))
+                Peak.model_construct(step=k + 1, t_s=float(times[k]), x=peak_xy[i][0], y=peak_xy[i][1])
                 if score > 0
                 else None
             )
             results.append(
-                CandidateResult(
+                CandidateResult.model_construct(
                     id=cid,
                     score=score,
-                    per_step=[float(v) for v in out.per_step[i]],
+                    per_step=per_step[i],
                     peak=peak,
-                    decision=decide(score, params.abort_threshold, params.brake_threshold),  # type: ignore[arg-type]
-                    coverage=float(out.coverage[i]),
+                    decision=decide(score, params.abort_threshold, params.brake_threshold),
+                    coverage=coverage[i],
                 )
             )
         best = ids[int(np.argmin(out.score))]
