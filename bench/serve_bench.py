@@ -399,7 +399,11 @@ def main(args: argparse.Namespace) -> int:
                 print(
                     f"{transport} c={c}: {res['p50_ms']:.1f} ms p50, {res['throughput_rps']:.1f} rps", file=sys.stderr
                 )
-        stream = asyncio.run(_stream(server.target, msg, args.stream_hz, args.stream_seconds))
+        stream = (
+            asyncio.run(_stream(server.target, msg, args.stream_hz, args.stream_seconds))
+            if args.stream_seconds > 0
+            else None
+        )
         memory = server.rss_mib()
         server_threads = server.torch_threads()
     finally:
@@ -465,10 +469,11 @@ def main(args: argparse.Namespace) -> int:
     over = [r for r in rows if r.get("overload")]
     for r in over:
         print(f"{r['transport']} overload c={r['concurrency']}: p99 {r['p99_ms']:.0f} ms, codes {r['codes']}")
-    print(
-        f"stream {stream['hz']:.0f} Hz: p50 {stream['p50_ms']:.1f} ms, p99 {stream['p99_ms']:.1f} ms, "
-        f"{stream['frames_dropped']} of {stream['frames_sent']} frames dropped"
-    )
+    if stream is not None:
+        print(
+            f"stream {stream['hz']:.0f} Hz: p50 {stream['p50_ms']:.1f} ms, p99 {stream['p99_ms']:.1f} ms, "
+            f"{stream['frames_dropped']} of {stream['frames_sent']} frames dropped"
+        )
     print(
         f"server RSS {memory['rss_mib']:.0f} MiB (peak {memory['peak_rss_mib']:.0f} MiB); "
         f"machine: {machine_info['cores']} cores, server torch threads {server_threads}, "

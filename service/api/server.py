@@ -103,6 +103,7 @@ async def serve(
         lifespan="off",
         timeout_graceful_shutdown=int(settings.shutdown_grace_s),
         timeout_keep_alive=5,
+        http="httptools",  # a declared dependency; uvicorn's pure-Python h11 parses large bodies slower
     )
     http = _Uvicorn(config)
     http_task = asyncio.create_task(http.serve(sockets=[sock]))
