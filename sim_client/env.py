@@ -99,6 +99,9 @@ class EnvConfig:
     av_length_m: float = 4.6
     av_width_m: float = 1.9
     request_timeout_s: float = 10.0
+    # "around_av": SUMO reports only the vehicles near enough to the AV to reach its scene (a
+    # context subscription, see _watch_range); "all": every vehicle (the same episodes, slower).
+    sumo_states: Literal["around_av", "all"] = "around_av"
 
 
 def _find(folder: Path, suffix: str) -> Path:
@@ -205,7 +208,11 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._close_session()
         self.session = SumoSession(
             SessionConfig(
-                self.net_file, [self.route_file], seed=rng.randrange(1 << 30), step_length=self.cfg.sumo_step_s
+                self.net_file,
+                [self.route_file],
+                seed=rng.randrange(1 << 30),
+                step_length=self.cfg.sumo_step_s,
+                states_of="watched" if self.cfg.sumo_states == "around_av" else "all",
             )
         ).start()
         for _ in range(round(self.cfg.warmup_s / self.cfg.sumo_step_s)):
@@ -253,6 +260,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         )
         for _ in range(round(10.0 / self.cfg.sumo_step_s)):  # it enters when its lane has room
             st = self.session.step()
+            if self.cfg.sumo_states == "around_av" and AV_ID in self.session.departed:
+                st = self.session.watch(AV_ID, self._watch_range())
             self._history.append(st)
             if AV_ID in st.ids:
                 if self.cfg.control == "agent":  # the agent, not SUMO's driver model, decides
@@ -267,6 +276,19 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 self._history.append(st)
                 return True
         return False
+
+    def _watch_range(self) -> float:
+        """How far from the AV (front bumper to front bumper) SUMO must report vehicles for the
+        scene to be the one every vehicle's states give: a vehicle within radius_m of the AV at
+        the end of the history was at most history_s * (its top speed + the AV's) farther from
+        it at the start, plus half of both lengths (the scene measures from the centres) and a
+        margin. Top speeds: the vehicle types' maxSpeed (SUMO never exceeds it; every type of a
+        catalogue route file is declared at its top, so loaded at the start)."""
+        types = libsumo.vehicletype.getIDList()
+        v_other = max(libsumo.vehicletype.getMaxSpeed(t) for t in types)
+        l_other = max(libsumo.vehicletype.getLength(t) for t in types)
+        v_av = self.cfg.max_speed_mps if self.cfg.control == "agent" else v_other
+        return self.cfg.radius_m + self.cfg.history_s * (v_other + v_av) + 0.5 * (l_other + self.cfg.av_length_m) + 10.0
 
     def _close_session(self) -> None:
         if self.session is not None:

@@ -6,6 +6,12 @@ heading), the heading in radians counter-clockwise from +x (SUMO: degrees clockw
 north), the velocity vector, the longitudinal acceleration, the SPEC participant type, length
 and width. libsumo runs one simulation per process; run sessions one after another in a
 process, or in parallel across processes.
+
+By default every vehicle is subscribed (SUMO evaluates each subscription inside
+`simulationStep`, about as costly as the step itself at 170 vehicles). A session made with
+`states_of="watched"` subscribes none: its states are empty until `watch(vid, range)`, and from
+then on hold only the vehicles within that range of `vid` (SUMO's context subscription), the
+same values in the same order as the full subscription gives for them.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -76,7 +83,8 @@ def sumo_angle_to_heading(angle_deg: np.ndarray | float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class StepStates:
-    """Every vehicle in the network after one step (arrays aligned with `ids`)."""
+    """Every vehicle in the network after one step, or with a watched session the vehicles
+    around the watched one (arrays aligned with `ids`, which are sorted as SUMO sorts ids)."""
 
     time_s: float
     ids: list[str]
@@ -119,6 +127,9 @@ class SessionConfig:
     ssm_output: Path | None = None
     load_state: Path | None = None
     extra_args: list[str] = field(default_factory=list)
+    # "all": every vehicle's state each step; "watched": only those around the vehicle given to
+    # SumoSession.watch (none before), which spares SUMO the evaluation of every vehicle's subscription.
+    states_of: Literal["all", "watched"] = "all"
 
     def command(self) -> list[str]:
         cmd = [
@@ -176,6 +187,8 @@ class SumoSession:
         self._vars = _var_ids()
         self._static: dict[str, tuple[float, float, str]] = {}
         self.collisions: list[Collision] = []
+        self.departed: tuple[str, ...] = ()  # the vehicles the last step inserted
+        self._watched: str | None = None
         self._open = False
 
     # -- lifecycle
@@ -193,6 +206,7 @@ class SumoSession:
             libsumo.close()
             self._open = False
             self._static.clear()
+            self._watched = None
 
     def __enter__(self) -> SumoSession:
         return self.start()
@@ -232,8 +246,25 @@ class SumoSession:
     def expected_remaining(self) -> int:
         return int(libsumo.simulation.getMinExpectedNumber())
 
+    def watch(self, vid: str, range_m: float) -> StepStates:
+        """From now on the states hold only the vehicles whose front bumper is within `range_m`
+        of `vid`'s (SUMO's context subscription; `vid` included, none once it has left).
+        Returns the present states. Only for a session made with states_of="watched"."""
+        if self.config.states_of != "watched":
+            raise RuntimeError('watch() needs a session with states_of="watched"')
+        import traci.constants as tc
+
+        libsumo.vehicle.subscribeContext(vid, tc.CMD_GET_VEHICLE_VARIABLE, range_m, self._vars)
+        self._watched = vid
+        return self.states()
+
+    def states(self) -> StepStates:
+        """The states now (what the last step returned, read again)."""
+        return self._states(self.time)
+
     def _track(self, vid: str) -> None:
-        libsumo.vehicle.subscribe(vid, self._vars)
+        if self.config.states_of == "all":
+            libsumo.vehicle.subscribe(vid, self._vars)
         vclass = libsumo.vehicle.getVehicleClass(vid)
         self._static[vid] = (
             libsumo.vehicle.getLength(vid),
@@ -245,7 +276,8 @@ class SumoSession:
     def step(self) -> StepStates:
         """Advance one step; returns the states after it and records SUMO's collisions."""
         libsumo.simulationStep()
-        for vid in libsumo.simulation.getDepartedIDList():
+        self.departed = libsumo.simulation.getDepartedIDList()
+        for vid in self.departed:
             self._track(vid)
         for vid in libsumo.simulation.getArrivedIDList():
             self._static.pop(vid, None)
@@ -260,7 +292,13 @@ class SumoSession:
             yield self.step()
 
     def _states(self, t: float) -> StepStates:
-        res = libsumo.vehicle.getAllSubscriptionResults()
+        if self.config.states_of == "all":
+            res = libsumo.vehicle.getAllSubscriptionResults()
+        elif self._watched is not None:
+            # Empty once the watched vehicle has left (SUMO drops its context subscription then).
+            res = libsumo.vehicle.getContextSubscriptionResults(self._watched)
+        else:
+            res = {}
         vp, va, vs, vacc, vl, vlp = self._vars
         static = self._static
         ids = [v for v in res if v in static]

@@ -85,3 +85,33 @@ def test_sumo_driver_as_a_fixed_policy(server, catalogue) -> None:
         assert total == info["pora_episode"]["return"]
     finally:
         env.close()
+
+
+def test_states_around_the_av_give_the_same_episodes_as_every_vehicles(server, catalogue) -> None:
+    """sumo_states="around_av" (SUMO reports only the vehicles within the watch range of the AV)
+    against "all" (every vehicle): the same seeds give bit-identical observations, rewards,
+    infos and scene bytes sent to the server, on an urban junction and on the highway."""
+
+    def rollout(scenario: Path, mode: str, seed: int, control: str) -> list[tuple]:
+        env = _env(server, scenario, metric="ttc2", sumo_states=mode, control=control)
+        try:
+            obs, _ = env.reset(seed=seed)
+            out: list[tuple] = [(obs.tobytes(), env._scene_json())]
+            rng = np.random.default_rng(seed)
+            while True:
+                obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+                scene = env._scene_json() if "av" in env._history[-1].ids else b""
+                out.append((obs.tobytes(), r, term, trunc, sorted(info.items(), key=str), scene))
+                if term or trunc:
+                    return out
+        finally:
+            env.close()
+
+    for name, seed, control in (
+        ("gen-signalised-4way", 7, "agent"),
+        ("gen-highway-3lane", 8, "agent"),
+        ("gen-highway-3lane", 9, "sumo"),
+    ):
+        every = rollout(catalogue[name], "all", seed, control)
+        around = rollout(catalogue[name], "around_av", seed, control)
+        assert len(every) > 5 and around == every, (name, seed, control)

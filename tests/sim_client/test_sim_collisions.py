@@ -144,3 +144,40 @@ def test_overlaps_of_one_vehicle_are_its_pairs_among_all(catalogue: dict[str, Sc
             every = footprint_overlaps(st, shrink=0.05)
             for vid in st.ids[:10]:
                 assert sorted(footprint_overlaps(st, shrink=0.05, of=vid)) == sorted(p for p in every if vid in p)
+
+
+def test_watched_session_reports_the_vehicles_in_range_as_the_full_one_does(catalogue: dict[str, Scenario]) -> None:
+    """states_of="watched": after watch(vid, r) the states hold exactly the vehicles whose front
+    bumper is within r of vid's (junctions included), with the values every vehicle's
+    subscription gives, in the same order; none before watch() and none once vid has left."""
+    for name in ("gen-signalised-4way", "gen-highway-3lane"):
+        scen = catalogue[name]
+        cfg = SessionConfig(scen.net_file, [scen.route_file("congested")], seed=5, states_of="watched")
+        junction = False
+        with SumoSession(cfg) as sess:
+            for _ in range(300):
+                assert sess.step().ids == []
+            ego = sorted(libsumo.vehicle.getIDList())[-1]  # the latest departure: the longest way to go
+            sess.watch(ego, 80.0)
+            compared = 0
+            for _ in range(400):
+                st = sess.step()
+                if ego not in libsumo.vehicle.getIDList():
+                    assert st.ids == []
+                    break
+                ex, ey = libsumo.vehicle.getPosition(ego)
+                every = sorted(libsumo.vehicle.getIDList())
+                assert st.ids == [v for v in every if math.dist(libsumo.vehicle.getPosition(v), (ex, ey)) <= 80.0]
+                for i, v in enumerate(st.ids):
+                    assert st.heading[i] == sumo_angle_to_heading(libsumo.vehicle.getAngle(v))
+                    assert st.speed[i] == libsumo.vehicle.getSpeed(v)
+                    assert st.accel[i] == libsumo.vehicle.getAcceleration(v)
+                    assert st.lane[i] == libsumo.vehicle.getLaneID(v)
+                    assert st.lane_pos[i] == libsumo.vehicle.getLanePosition(v)
+                    back = 0.5 * libsumo.vehicle.getLength(v) * np.array([np.cos(st.heading[i]), np.sin(st.heading[i])])
+                    np.testing.assert_allclose(st.xy[i], np.asarray(libsumo.vehicle.getPosition(v)) - back, atol=1e-9)
+                junction |= any(lane.startswith(":") for lane in st.lane)
+                compared += len(st.ids)
+            assert compared > 400, name
+        if name == "gen-signalised-4way":
+            assert junction, "no vehicle on a junction's internal lane was compared"
