@@ -26,6 +26,7 @@ import math
 import random
 import tempfile
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -144,6 +145,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         # reward's requests at the start of the next read the same history and position.
         self._scene_cache: tuple[tuple[object, ...], bytes] | None = None
         self._state_json: dict[int, tuple[StepStates, dict[str, str]]] = {}  # id(state) -> its track entries
+        self._watch_m = 0.0  # the range SUMO reports vehicles in around the AV (sumo_states="around_av")
 
     # ------------------------------------------------------------------ set-up
 
@@ -261,7 +263,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         for _ in range(round(10.0 / self.cfg.sumo_step_s)):  # it enters when its lane has room
             st = self.session.step()
             if self.cfg.sumo_states == "around_av" and AV_ID in self.session.departed:
-                st = self.session.watch(AV_ID, self._watch_range())
+                self._watch_m = self._watch_range(libsumo.vehicle.getIDList())
+                st = self.session.watch(AV_ID, self._watch_m)
             self._history.append(st)
             if AV_ID in st.ids:
                 if self.cfg.control == "agent":  # the agent, not SUMO's driver model, decides
@@ -277,18 +280,32 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 return True
         return False
 
-    def _watch_range(self) -> float:
+    def _watch_range(self, vids: Sequence[str]) -> float:
         """How far from the AV (front bumper to front bumper) SUMO must report vehicles for the
-        scene to be the one every vehicle's states give: a vehicle within radius_m of the AV at
-        the end of the history was at most history_s * (its top speed + the AV's) farther from
-        it at the start, plus half of both lengths (the scene measures from the centres) and a
-        margin. Top speeds: the vehicle types' maxSpeed (SUMO never exceeds it; every type of a
-        catalogue route file is declared at its top, so loaded at the start)."""
-        types = libsumo.vehicletype.getIDList()
-        v_other = max(libsumo.vehicletype.getMaxSpeed(t) for t in types)
-        l_other = max(libsumo.vehicletype.getLength(t) for t in types)
-        v_av = self.cfg.max_speed_mps if self.cfg.control == "agent" else v_other
-        return self.cfg.radius_m + self.cfg.history_s * (v_other + v_av) + 0.5 * (l_other + self.cfg.av_length_m) + 10.0
+        scene to be the one every vehicle's states give, for vehicles `vids`: one within
+        radius_m of the AV at the end of the history was at most history_s * (its top speed +
+        the AV's) farther from it at the start, plus half of both lengths (the scene measures
+        from the centres) and a margin. Top speed: the vehicle's maxSpeed, which SUMO never
+        exceeds (teleports aside: a vehicle SUMO moves out of a jam is off the road meanwhile)."""
+        v_av = self.cfg.max_speed_mps if self.cfg.control == "agent" else libsumo.vehicle.getMaxSpeed(AV_ID)
+        reach = 0.0
+        for vid in vids:
+            if vid == AV_ID:
+                continue
+            reach = max(
+                reach, self.cfg.history_s * libsumo.vehicle.getMaxSpeed(vid) + 0.5 * libsumo.vehicle.getLength(vid)
+            )
+        return self.cfg.radius_m + self.cfg.history_s * v_av + 0.5 * self.cfg.av_length_m + reach + 10.0
+
+    def _watch_departures(self, st: StepStates) -> StepStates:
+        """Widen the watch range when a vehicle that needs more (faster, longer) enters; the
+        states of this step read again with the new range."""
+        assert self.session is not None
+        need = self._watch_range(self.session.departed)
+        if need <= self._watch_m or AV_ID not in st.ids:
+            return st
+        self._watch_m = need
+        return self.session.watch(AV_ID, need)
 
     def _close_session(self) -> None:
         if self.session is not None:
@@ -376,6 +393,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 libsumo.vehicle.setSpeed(AV_ID, self.speed)
             n_before = len(self.session.collisions)
             st = self.session.step()
+            if self.session.departed and self.cfg.sumo_states == "around_av":
+                st = self._watch_departures(st)
             self._history.append(st)
             if self.cfg.control == "sumo" and AV_ID in st.ids:
                 i = st.ids.index(AV_ID)

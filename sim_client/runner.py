@@ -249,11 +249,17 @@ class SumoSession:
     def watch(self, vid: str, range_m: float) -> StepStates:
         """From now on the states hold only the vehicles whose front bumper is within `range_m`
         of `vid`'s (SUMO's context subscription; `vid` included, none once it has left).
-        Returns the present states. Only for a session made with states_of="watched"."""
+        Returns the present states. A second call replaces the range from the next step on;
+        the states it returns hold both ranges' vehicles (SUMO adds the new subscription's
+        present results to the old one's), so a wider range is already in them. Only for a
+        session made with states_of="watched"."""
         if self.config.states_of != "watched":
             raise RuntimeError('watch() needs a session with states_of="watched"')
         import traci.constants as tc
 
+        if self._watched is not None and self._watched in libsumo.vehicle.getIDList():
+            # A second context subscription would add to the first (results: the union).
+            libsumo.vehicle.unsubscribeContext(self._watched, tc.CMD_GET_VEHICLE_VARIABLE, 0.0)
         libsumo.vehicle.subscribeContext(vid, tc.CMD_GET_VEHICLE_VARIABLE, range_m, self._vars)
         self._watched = vid
         return self.states()

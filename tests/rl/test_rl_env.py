@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -115,3 +116,49 @@ def test_states_around_the_av_give_the_same_episodes_as_every_vehicles(server, c
         every = rollout(catalogue[name], "all", seed, control)
         around = rollout(catalogue[name], "around_av", seed, control)
         assert len(every) > 5 and around == every, (name, seed, control)
+
+
+def test_watch_range_widens_when_faster_vehicles_enter(server, catalogue, tmp_path) -> None:
+    """Only slow trucks when the AV enters, fast cars from 25 s on: the watch range grows at
+    their departure, and the episode is still the one every vehicle's states give."""
+    scen = tmp_path / "slow-then-fast"
+    scen.mkdir()
+    net = next(catalogue["gen-highway-3lane"].glob("*.net.xml"))
+    shutil.copyfile(net, scen / net.name)
+    vehicles = []
+    for i in range(60):
+        t = 0.8 * i
+        kind = "slow" if t < 25.0 else "fast"
+        edges = "hw1 hw2" if i % 2 == 0 else "hw2r hw1r"
+        vehicles.append(
+            f'  <vehicle id="{kind}{i}" type="{kind}" depart="{t:.1f}" departLane="best" departSpeed="max">'
+            f'<route edges="{edges}"/></vehicle>'
+        )
+    (scen / "free.rou.xml").write_text(
+        "<routes>\n"
+        '  <vType id="slow" vClass="truck" length="10.0" width="2.5" maxSpeed="15"/>\n'
+        '  <vType id="fast" vClass="passenger" length="4.5" width="1.8" maxSpeed="50"/>\n'
+        + "\n".join(vehicles)
+        + "\n</routes>\n"
+    )
+
+    def rollout(mode: str) -> tuple[list[tuple], list[float]]:
+        env = _env(server, scen, metric="ttc2", sumo_states=mode)
+        try:
+            obs, _ = env.reset(seed=4)
+            out: list[tuple] = [(obs.tobytes(), env._scene_json())]
+            ranges = [env._watch_m]
+            while True:
+                obs, r, term, trunc, info = env.step(np.full(2, 0.2, np.float32))
+                scene = env._scene_json() if "av" in env._history[-1].ids else b""
+                out.append((obs.tobytes(), r, term, trunc, sorted(info.items(), key=str), scene))
+                ranges.append(env._watch_m)
+                if term or trunc:
+                    return out, ranges
+        finally:
+            env.close()
+
+    every, _ = rollout("all")
+    around, ranges = rollout("around_av")
+    assert ranges[0] < ranges[-1], ranges
+    assert len(every) > 5 and around == every

@@ -149,7 +149,8 @@ def test_overlaps_of_one_vehicle_are_its_pairs_among_all(catalogue: dict[str, Sc
 def test_watched_session_reports_the_vehicles_in_range_as_the_full_one_does(catalogue: dict[str, Scenario]) -> None:
     """states_of="watched": after watch(vid, r) the states hold exactly the vehicles whose front
     bumper is within r of vid's (junctions included), with the values every vehicle's
-    subscription gives, in the same order; none before watch() and none once vid has left."""
+    subscription gives, in the same order; none before watch() and none once vid has left. A
+    new range applies from the next step; a wider one already in the states watch() returns."""
     for name in ("gen-signalised-4way", "gen-highway-3lane"):
         scen = catalogue[name]
         cfg = SessionConfig(scen.net_file, [scen.route_file("congested")], seed=5, states_of="watched")
@@ -158,16 +159,25 @@ def test_watched_session_reports_the_vehicles_in_range_as_the_full_one_does(cata
             for _ in range(300):
                 assert sess.step().ids == []
             ego = sorted(libsumo.vehicle.getIDList())[-1]  # the latest departure: the longest way to go
-            sess.watch(ego, 80.0)
+            sess.watch(ego, 150.0)
             compared = 0
-            for _ in range(400):
+            r, widened = 80.0, False
+            for k in range(400):
                 st = sess.step()
+                if k < 20:
+                    continue
+                if k == 20:
+                    sess.watch(ego, r)  # narrower: from the next step on
+                    continue
                 if ego not in libsumo.vehicle.getIDList():
                     assert st.ids == []
                     break
+                if k == 200:
+                    r, widened = 120.0, True
+                    st = sess.watch(ego, r)  # wider: already now
                 ex, ey = libsumo.vehicle.getPosition(ego)
                 every = sorted(libsumo.vehicle.getIDList())
-                assert st.ids == [v for v in every if math.dist(libsumo.vehicle.getPosition(v), (ex, ey)) <= 80.0]
+                assert st.ids == [v for v in every if math.dist(libsumo.vehicle.getPosition(v), (ex, ey)) <= r]
                 for i, v in enumerate(st.ids):
                     assert st.heading[i] == sumo_angle_to_heading(libsumo.vehicle.getAngle(v))
                     assert st.speed[i] == libsumo.vehicle.getSpeed(v)
@@ -178,6 +188,6 @@ def test_watched_session_reports_the_vehicles_in_range_as_the_full_one_does(cata
                     np.testing.assert_allclose(st.xy[i], np.asarray(libsumo.vehicle.getPosition(v)) - back, atol=1e-9)
                 junction |= any(lane.startswith(":") for lane in st.lane)
                 compared += len(st.ids)
-            assert compared > 400, name
+            assert compared > 400 and widened, name
         if name == "gen-signalised-4way":
             assert junction, "no vehicle on a junction's internal lane was compared"
