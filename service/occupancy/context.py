@@ -8,17 +8,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numba
 import numpy as np
 
 from service.api.schemas import Scene
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicConfig, kinematic_heatmaps
 from service.occupancy.map_cache import BoundedCache, drivable_key
-from service.occupancy.networks.model import quantize_prior
+from service.occupancy.networks.model import PRIOR_LEVELS, quantize_prior
 from service.occupancy.raster import rasterize_polygons
 from service.scene_arrays import SceneArrays, ego_grid, scene_arrays
 
-__all__ = ["drivable_channel", "kinematic_prior"]
+__all__ = ["drivable_channel", "kinematic_prior", "kinematic_prior_logits", "quantised_logits"]
 
 # Drivable rasters by (map content, grid and its frame): a hit is what a raster would give, and a
 # vehicle standing still (or a repeated request) asks for the same one. 32 x 147 KB at 192 x 192.
@@ -65,3 +66,33 @@ def kinematic_prior(
     """uint8 [K, rows, cols]: the kinematic heatmaps, square-root quantised (`quantize_prior`)."""
     arr = arrays if arrays is not None else scene_arrays(scene)
     return quantize_prior(kinematic_heatmaps(arr, _frame_grid(scene, grid, arr), times_s, config))
+
+
+def kinematic_prior_logits(
+    scene: Scene,
+    grid: GridSpec,
+    times_s: Sequence[float],
+    table: np.ndarray,
+    out: np.ndarray,
+    config: KinematicConfig | None = None,
+    arrays: SceneArrays | None = None,
+) -> None:
+    """`table[kinematic_prior(...)]` written into `out` (float32 [K, rows, cols]): what the network reads.
+
+    `table` holds the logit of each of the 256 quantised levels. One compiled pass quantises and
+    looks up (serving), where `kinematic_prior` stores the levels (the dataset cache); the same numbers.
+    """
+    arr = arrays if arrays is not None else scene_arrays(scene)
+    quantised_logits(kinematic_heatmaps(arr, _frame_grid(scene, grid, arr), times_s, config), table, out)
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def quantised_logits(p: np.ndarray, table: np.ndarray, out: np.ndarray) -> None:
+    """out = table[quantize_prior(p)] for float32 p, in one pass: float32 arithmetic in numpy's order."""
+    src = p.reshape(-1)  # views: both are C-contiguous
+    dst = out.reshape(-1)
+    levels = np.float32(PRIOR_LEVELS)
+    lo, hi = np.float32(0.0), np.float32(1.0)
+    for i in range(src.size):
+        v = min(max(src[i], lo), hi)
+        dst[i] = table[int(np.rint(np.sqrt(v) * levels))]

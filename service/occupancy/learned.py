@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from service.api.schemas import Scene
 from service.errors import RequestError
 from service.occupancy.allocator import keep_freed_memory
-from service.occupancy.context import drivable_channel, kinematic_prior
+from service.occupancy.context import drivable_channel, kinematic_prior_logits
 from service.occupancy.features import collate, scene_features
 from service.occupancy.grid import GridSpec
 from service.occupancy.networks import ModelConfig, OccupancyNet
@@ -61,21 +61,24 @@ class LearnedPredictor:
         cfg = self.cfg
         grid = model_grid(cfg)
         times = [(k + 1) * cfg.dt_s for k in range(cfg.steps)]
-        feats, priors, drivable = [], [], []
-        for sc in scenes:
+        shape = (len(scenes), cfg.steps, cfg.rows, cfg.cols)
+        kinematic = cfg.prior == "kinematic"
+        # The prior's logits straight from the kinematic heatmaps: quantised as the dataset cache stores
+        # them, looked up in the 256-level table, written in place (context.kinematic_prior_logits).
+        logits = np.empty(shape, dtype=np.float32) if kinematic else None
+        feats, drivable = [], []
+        for b, sc in enumerate(scenes):
             # The scene is read and fitted once; features, prior and raster share that.
             tracks = scene_tracks(sc)
             arrays = scene_arrays(sc, tracks)
             frame = (float(arrays.ego.x[0]), float(arrays.ego.y[0]), float(arrays.ego.heading[0]))
             feats.append(scene_features(sc, cfg.features, tracks, frame))
-            if cfg.prior == "kinematic":
-                priors.append(kinematic_prior(sc, grid, times, arrays=arrays))
+            if logits is not None:
+                kinematic_prior_logits(sc, grid, times, self._prior_table(), logits[b], arrays=arrays)
             drivable.append(drivable_channel(sc, grid, arrays))
         inputs = feature_tensors(collate(feats), self.device)
-        shape = (len(scenes), cfg.steps, cfg.rows, cfg.cols)
-        if cfg.prior == "kinematic":
-            # np.take on the 256-entry table is the cheapest gather on the CPU (a quarter of the logit's time).
-            prior = torch.from_numpy(np.take(self._prior_table(), np.stack(priors))).to(self.device)
+        if logits is not None:
+            prior = torch.from_numpy(logits).to(self.device)
         else:
             prior = prior_logits(None, shape, cfg.prior_logit_clip).to(self.device)
         return inputs, prior, torch.as_tensor(np.stack(drivable), device=self.device)

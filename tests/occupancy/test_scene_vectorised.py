@@ -298,3 +298,18 @@ def test_a_lone_ego_and_a_given_frame() -> None:
     for got in (scene_features(sc), scene_features(sc, tracks=scene_tracks(sc), frame=frame)):
         for name in ("ego", "ego_mask", "agents", "agent_mask", "polylines", "polyline_mask"):
             np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+
+
+def test_the_compiled_quantise_and_lookup_equals_numpys() -> None:
+    from service.occupancy.networks.model import PRIOR_LEVELS, quantize_prior
+
+    table = prior_logits(torch.arange(256, dtype=torch.uint8), (256,), 8.0).numpy()
+    p = np.random.default_rng(3).random((6, 192, 192), dtype=np.float32) ** 3
+    # Where rounding decides: sqrt(p) * 255 at and either side of every half level, and the ends.
+    half = (np.arange(PRIOR_LEVELS + 1, dtype=np.float32) + 0.5) / PRIOR_LEVELS
+    edges = np.concatenate([half**2, np.nextafter(half**2, 0), np.nextafter(half**2, 1)]).astype(np.float32)
+    p.reshape(-1)[: edges.size] = np.clip(edges, 0, 1)
+    p[1, 0, :4] = [0.0, 1.0, 1e-30, 1.5]
+    out = np.empty_like(p)
+    context.quantised_logits(p, table, out)
+    np.testing.assert_array_equal(out, np.take(table, quantize_prior(p)))
