@@ -8,6 +8,7 @@ second time on the loop; `response_model` still documents it in /openapi.json.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Annotated, Any, TypeVar
@@ -21,6 +22,7 @@ from pydantic import BaseModel, ValidationError
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.api.auth import ApiKeys
 from service.api.faults import ErrorBody, fault_for, request_validation_fault
 from service.api.grpc_stubs import pora_pb2  # noqa: F401  (generated at import: a fresh clone builds here)
 from service.api.inference import DeadlineExceeded, QueueFull, ShuttingDown
@@ -207,7 +209,36 @@ async def _authorize(
 Authorized = Annotated[None, Depends(_authorize)]
 
 
-async def _admit(request: Request, rt: RuntimeDep) -> AsyncIterator[None]:
+TIMEOUT_HEADER = "x-request-timeout-ms"
+
+
+def _client_timeout_s(value: str | None) -> float | None:
+    if value is None:
+        return None
+    try:
+        ms = float(value)
+    except ValueError:
+        ms = float("nan")
+    if not math.isfinite(ms) or ms <= 0:
+        raise RequestError(TIMEOUT_HEADER, f"must be a positive number of milliseconds, got {value!r}")
+    return ms / 1e3
+
+
+async def _guard(request: Request) -> AsyncIterator[float | None]:
+    """What every scoring route checks before its body: the API key, the client's deadline, admission.
+
+    One dependency where three were (plus the two security schemes): each FastAPI dependency costs
+    about 0.1 ms per request on this VM, a fifth of the budget the server issue gives the whole
+    transport. The OpenAPI document still declares the schemes and the header (`_openapi`).
+    Admission is declared before the body, so an overloaded server refuses before it parses.
+    """
+    rt: Runtime = request.app.state.runtime
+    headers = request.headers
+    if rt.keys.enabled:
+        key = ApiKeys.from_headers(headers.get("authorization"), headers.get("x-api-key"))
+        if not rt.keys.valid(key):
+            raise Unauthenticated()
+    timeout = _client_timeout_s(headers.get(TIMEOUT_HEADER))
     if rt.at_capacity():
         # Read (not parse) the body before refusing: closing with unread bytes makes the kernel reset the
         # connection, and the client would lose the 429. Reading is cheap next to parsing.
@@ -215,22 +246,11 @@ async def _admit(request: Request, rt: RuntimeDep) -> AsyncIterator[None]:
             pass
         rt.refuse()  # even if a slot freed meanwhile: the body is gone, this request cannot be served
     with rt.admission():
-        yield
+        yield timeout
 
 
-# Declared before the body, so an overloaded server refuses before spending CPU on parsing.
-Admitted = Annotated[None, Depends(_admit)]
-
-
-async def _timeout(
-    x_request_timeout_ms: Annotated[
-        float | None, Header(gt=0, description="this request's deadline in ms (at most the server's default)")
-    ] = None,
-) -> float | None:
-    return None if x_request_timeout_ms is None else x_request_timeout_ms / 1e3
-
-
-Timeout = Annotated[float | None, Depends(_timeout)]
+# The client's deadline in seconds (None: the server's default), once the key is checked and the request admitted.
+Guarded = Annotated[float | None, Depends(_guard)]
 
 B = TypeVar("B", bound=BaseModel)
 
@@ -264,8 +284,17 @@ BODIES: dict[str, type[BaseModel]] = {
 }
 
 
+TIMEOUT_PARAMETER: dict[str, Any] = {
+    "name": TIMEOUT_HEADER,
+    "in": "header",
+    "required": False,
+    "schema": {"type": "number", "exclusiveMinimum": 0},
+    "description": "this request's deadline in ms (at most the server's default)",
+}
+
+
 def _openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
-    """FastAPI's document plus the request bodies, which the routes parse themselves (see `_body`)."""
+    """FastAPI's document plus what the routes read themselves: the bodies (`_body`), key and deadline (`_guard`)."""
 
     def build() -> dict[str, Any]:
         if app.openapi_schema is None:
@@ -277,10 +306,11 @@ def _openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
                     comps.setdefault(name, sub)
                 comps[model.__name__] = js
                 ref = {"$ref": f"#/components/schemas/{model.__name__}"}
-                doc["paths"][path]["post"]["requestBody"] = {
-                    "required": True,
-                    "content": {"application/json": {"schema": ref}},
-                }
+                op = doc["paths"][path]["post"]
+                op["requestBody"] = {"required": True, "content": {"application/json": {"schema": ref}}}
+                # What `_guard` reads by hand, declared as FastAPI would declare its own dependencies.
+                op["security"] = [{"HTTPBearer": []}, {"APIKeyHeader": []}]
+                op["parameters"] = [TIMEOUT_PARAMETER, *op.get("parameters", [])]
             app.openapi_schema = doc
         return app.openapi_schema
 
@@ -332,14 +362,12 @@ def create_app(rt: Runtime) -> FastAPI:
         app.add_exception_handler(cls, _fault)
 
     @app.post("/pora", response_model=PoraResponse, responses=_ERRORS)
-    async def pora(rt: RuntimeDep, _: Authorized, __: Admitted, body: PoraBody, timeout: Timeout) -> Response:
+    async def pora(rt: RuntimeDep, timeout: Guarded, body: PoraBody) -> Response:
         """Score candidate trajectories with PORA (scene or precomputed heatmaps)."""
         return Response(await rt.execute(body, _json, timeout), media_type="application/json")
 
     @app.post("/surrogates", response_model=SurrogatesResponse, responses=_ERRORS)
-    async def surrogates(
-        rt: RuntimeDep, _: Authorized, __: Admitted, body: SurrogatesBody, timeout: Timeout
-    ) -> Response:
+    async def surrogates(rt: RuntimeDep, timeout: Guarded, body: SurrogatesBody) -> Response:
         """TTC-1, TTC-2 and density per candidate, with explicit statuses."""
         return Response(await rt.execute(body, _json, timeout), media_type="application/json")
 
@@ -352,12 +380,7 @@ def create_app(rt: Runtime) -> FastAPI:
         },
     )
     async def heatmaps(
-        rt: RuntimeDep,
-        _: Authorized,
-        __: Admitted,
-        body: HeatmapsBody,
-        timeout: Timeout,
-        accept: Annotated[str | None, Header()] = None,
+        rt: RuntimeDep, timeout: Guarded, body: HeatmapsBody, accept: Annotated[str | None, Header()] = None
     ) -> Response:
         """Predict the K occupancy heatmaps of a scene (JSON heatmap set, or a picture)."""
         if not _wants_png(accept):
@@ -373,7 +396,7 @@ def create_app(rt: Runtime) -> FastAPI:
         return Response(await rt.execute(body, picture, timeout), media_type="image/png")
 
     @app.post("/encode", response_model=EncodeResponse, responses=_ERRORS)
-    async def encode(rt: RuntimeDep, _: Authorized, __: Admitted, body: EncodeBody, timeout: Timeout) -> Response:
+    async def encode(rt: RuntimeDep, timeout: Guarded, body: EncodeBody) -> Response:
         """The encoder's latent for a scene (409 while the loaded predictor has none)."""
         return Response(await rt.execute(body, _json, timeout), media_type="application/json")
 
