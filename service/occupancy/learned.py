@@ -9,6 +9,8 @@ and for another grid by bilinear resampling of the trained grid (cells outside i
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
 
@@ -20,13 +22,13 @@ from service.api.schemas import Scene
 from service.errors import RequestError
 from service.occupancy.allocator import keep_freed_memory
 from service.occupancy.context import drivable_channel, kinematic_prior_logits
-from service.occupancy.features import collate, scene_features
+from service.occupancy.features import SceneFeatures, collate, scene_features
 from service.occupancy.grid import GridSpec
 from service.occupancy.networks import ModelConfig, OccupancyNet
 from service.occupancy.networks.model import feature_tensors, prior_logits
 from service.scene_arrays import scene_arrays, scene_tracks
 
-__all__ = ["LearnedPredictor", "model_grid"]
+__all__ = ["EncoderHandover", "LearnedPredictor", "model_grid"]
 
 
 def model_grid(cfg: ModelConfig) -> GridSpec:
@@ -52,12 +54,18 @@ class LearnedPredictor:
         self.device = torch.device(device)
         self.manifest = manifest or {}
         self._prior_lut: np.ndarray | None = None
+        self._handover = EncoderHandover()
 
     @property
     def has_encoder(self) -> bool:
         return True
 
     def _inputs(self, scenes: Sequence[Scene]) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
+        feats, prior, drivable = self._context(scenes)
+        return feature_tensors(collate(feats), self.device), prior, drivable
+
+    def _context(self, scenes: Sequence[Scene]) -> tuple[list[SceneFeatures], torch.Tensor, torch.Tensor]:
+        """Per scene: the encoder's features; for the batch: the prior's logits and the drivable channel."""
         cfg = self.cfg
         grid = model_grid(cfg)
         times = [(k + 1) * cfg.dt_s for k in range(cfg.steps)]
@@ -76,12 +84,11 @@ class LearnedPredictor:
             if logits is not None:
                 kinematic_prior_logits(sc, grid, times, self._prior_table(), logits[b], arrays=arrays)
             drivable.append(drivable_channel(sc, grid, arrays))
-        inputs = feature_tensors(collate(feats), self.device)
         if logits is not None:
             prior = torch.from_numpy(logits).to(self.device)
         else:
             prior = prior_logits(None, shape, cfg.prior_logit_clip).to(self.device)
-        return inputs, prior, torch.as_tensor(np.stack(drivable), device=self.device)
+        return feats, prior, torch.as_tensor(np.stack(drivable), device=self.device)
 
     def _prior_table(self) -> np.ndarray:
         """`prior_logits` of each of the 256 quantised levels: a lookup instead of a logit per cell."""
@@ -94,10 +101,23 @@ class LearnedPredictor:
         """[B, K, rows, cols] on the trained grid and clock."""
         if not scenes:
             return np.zeros((0, self.cfg.steps, self.cfg.rows, self.cfg.cols), np.float32)
-        inputs, prior, drivable = self._inputs(scenes)
+        feats, prior, drivable = self._context(scenes)
         with torch.inference_mode():
-            out = torch.sigmoid(self.net(inputs, prior, drivable))
+            out = torch.sigmoid(self.net.generator(self._latent_maps(feats), prior, drivable))
         return out.float().cpu().numpy()
+
+    def _latent_maps(self, feats: list[SceneFeatures]) -> torch.Tensor:
+        """z [B, K, C, hw, hw]: the encoder's, or what `encode` handed over for the same features."""
+        handed = self._handover.take_all(feats)
+        todo = [i for i, z in enumerate(handed) if z is None]
+        if len(todo) == len(feats):
+            z, _ = self.net.encoder(*feature_tensors(collate(feats), self.device))
+            return z
+        if todo:
+            fresh, _ = self.net.encoder(*feature_tensors(collate([feats[i] for i in todo]), self.device))
+            for j, i in enumerate(todo):
+                handed[i] = fresh[j]
+        return torch.stack([z for z in handed if z is not None])
 
     def predict(self, scenes: Sequence[Scene], grid: GridSpec, times_s: Sequence[float]) -> np.ndarray:
         cfg = self.cfg
@@ -133,9 +153,54 @@ class LearnedPredictor:
         return (1 - w) * h[:, lo] + w * h[:, hi]
 
     def encode(self, scenes: Sequence[Scene]) -> np.ndarray:
-        feats = collate([scene_features(sc, self.cfg.features) for sc in scenes])
+        feats = [scene_features(sc, self.cfg.features) for sc in scenes]
         with torch.inference_mode():
-            return self.net.encode(feature_tensors(feats, self.device)).float().cpu().numpy()
+            z, latent = self.net.latents(feature_tensors(collate(feats), self.device))
+            for f, z_i in zip(feats, z, strict=True):
+                self._handover.put(f, z_i.clone())
+            return latent.float().cpu().numpy()
+
+
+class EncoderHandover:
+    """The encoder's z of the last few `/encode` scenes, each taken (once) by a prediction of the same scene.
+
+    An RL controller asks `/encode` for its observation of a state, then `/pora` or `/surrogates`
+    for the next step's reward on that very state: without this the encoder ran twice on it (about
+    3 ms each, a sixth of a learned predict here). Keyed by the exact feature bytes the encoder
+    reads, so a hit is the encoder's own output for those inputs. A prediction takes its entry
+    and stores nothing: repeated predictions of one scene still run the encoder each time, and
+    an empty hand-over (no `/encode` traffic) costs nothing to look up.
+    """
+
+    def __init__(self, maxsize: int = 8):
+        self.maxsize = maxsize
+        self._data: OrderedDict[bytes, torch.Tensor] = OrderedDict()
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def key(f: SceneFeatures) -> bytes:
+        # The arrays have fixed shapes (features are padded to the config's maxima), so bytes alone identify them.
+        return b"".join(np.ascontiguousarray(getattr(f, n)).tobytes() for n in _FEATURE_NAMES)
+
+    def put(self, f: SceneFeatures, z: torch.Tensor) -> None:
+        k = self.key(f)
+        with self._lock:
+            self._data[k] = z
+            self._data.move_to_end(k)
+            while len(self._data) > self.maxsize:
+                self._data.popitem(last=False)
+
+    def take_all(self, feats: Sequence[SceneFeatures]) -> list[torch.Tensor | None]:
+        with self._lock:
+            if not self._data:
+                return [None] * len(feats)
+            return [self._data.pop(self.key(f), None) for f in feats]
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+
+_FEATURE_NAMES = ("ego", "ego_mask", "agents", "agent_mask", "polylines", "polyline_mask")
 
 
 def _resample(h: np.ndarray, src: GridSpec, dst: GridSpec) -> np.ndarray:

@@ -55,5 +55,9 @@ class OccupancyNet(nn.Module):
 
     def encode(self, inputs: tuple[torch.Tensor, ...]) -> torch.Tensor:
         """The served latent: Z mean-pooled over its rows, [B, d_model]."""
-        _, latent = self.encoder(*inputs)
-        return latent.mean(dim=1)
+        return self.latents(inputs)[1]
+
+    def latents(self, inputs: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(z [B, K, C, hw, hw], the served latent [B, d_model]) from one encoder pass."""
+        z, latent = self.encoder(*inputs)
+        return z, latent.mean(dim=1)
