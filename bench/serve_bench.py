@@ -292,7 +292,7 @@ def _paired_c1(
     import httpx
     import torch
 
-    from service.api.collector import collector_paused
+    from service.api.collector import CollectorGate
     from service.api.grpc_stubs import pora_pb2 as pb
     from service.api.grpc_stubs import pora_pb2_grpc
     from service.api.model_loader import load_model
@@ -311,14 +311,24 @@ def _paired_c1(
     def rest() -> None:
         http.post("/pora", content=raw, headers=headers).raise_for_status()
 
+    # The converting references handle garbage as the server does: the collector held off while the
+    # request lives (service/api/collector.py), and the parsed request freed after the answer is out,
+    # which the server does once the response is sent (REST) and these do after the clock stops.
+    gate = CollectorGate()
+    done: list[Any] = []
+
     def via_json() -> str:
-        # Parsed as the server parses (collector paused), so the reference pays what the server pays.
-        return engine.pora(collector_paused(PoraRequest.model_validate_json, raw)).model_dump_json()
+        with gate.held():
+            parsed = PoraRequest.model_validate_json(raw)
+            done.append(parsed)
+            return engine.pora(parsed).model_dump_json()
 
     def via_proto() -> bytes:
-        parsed = collector_paused(request_from_proto, pb.PoraRequest.FromString(wire), PoraRequest)
-        out: bytes = to_proto(engine.pora(parsed), pb.PoraResponse).SerializeToString()
-        return out
+        with gate.held():
+            parsed = request_from_proto(pb.PoraRequest.FromString(wire), PoraRequest)
+            done.append(parsed)
+            out: bytes = to_proto(engine.pora(parsed), pb.PoraResponse).SerializeToString()
+            return out
 
     cases: dict[str, Any] = {
         "in-process": lambda: engine.pora(req),
@@ -343,6 +353,8 @@ def _paired_c1(
                 t0 = time.perf_counter()
                 cases[name]()
                 samples[name].append((time.perf_counter() - t0) * 1e3)
+                with gate.held():
+                    done.clear()
         after = _server_buckets(server.url)
     finally:
         http.close()
