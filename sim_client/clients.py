@@ -13,8 +13,8 @@ Anything else (422, 401, 504, ...) is raised at once as `PoraError` with the sta
 environment builds its scene JSON once and sends it in every request of a decision step)
 and split a call into sending and collecting, so the caller can work while the server
 computes. They run over the standard library's keep-alive connections (one per request in
-flight, TCP_NODELAY, headers and body in one write); a first attempt that fails to connect or
-is refused with a retryable status continues in the retrying path above.
+flight, TCP_NODELAY; http.client writes the headers, then the body); a first attempt that
+fails to connect or is refused with a retryable status continues in the retrying path above.
 """
 
 from __future__ import annotations

@@ -286,7 +286,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         radius_m of the AV at the end of the history was at most history_s * (its top speed +
         the AV's) farther from it at the start, plus half of both lengths (the scene measures
         from the centres) and a margin. Top speed: the vehicle's maxSpeed, which SUMO never
-        exceeds (teleports aside: a vehicle SUMO moves out of a jam is off the road meanwhile)."""
+        exceeds (teleports aside: a jump out of a jam is not bounded by speed)."""
         v_av = self.cfg.max_speed_mps if self.cfg.control == "agent" else libsumo.vehicle.getMaxSpeed(AV_ID)
         reach = 0.0
         for vid in vids:
