@@ -223,8 +223,11 @@ class SumoSession:
         libsumo.simulation.saveState(str(path))
 
     def load_state(self, path: Path) -> None:
+        """Load a saved state. SUMO drops the subscriptions then: the per-vehicle ones are made
+        anew; a watched session reports nothing until watch() is called again."""
         libsumo.simulation.loadState(str(path))
         self._static.clear()
+        self._watched = None
         for vid in libsumo.vehicle.getIDList():
             self._track(vid)
 

@@ -191,3 +191,21 @@ def test_watched_session_reports_the_vehicles_in_range_as_the_full_one_does(cata
             assert compared > 400 and widened, name
         if name == "gen-signalised-4way":
             assert junction, "no vehicle on a junction's internal lane was compared"
+
+
+def test_a_loaded_state_ends_the_watch(catalogue: dict[str, Scenario], tmp_path: Path) -> None:
+    """SUMO drops subscriptions on loadState: a watched session then reports nothing (not the
+    results from before the load) until watch() again."""
+    scen = catalogue["gen-highway-3lane"]
+    cfg = SessionConfig(scen.net_file, [scen.route_file("free")], seed=5, states_of="watched")
+    with SumoSession(cfg) as sess:
+        for _ in range(300):
+            sess.step()
+        ego = sorted(libsumo.vehicle.getIDList())[-1]
+        assert ego in sess.watch(ego, 100.0).ids
+        sess.save_state(tmp_path / "state.xml")
+        for _ in range(10):
+            sess.step()
+        sess.load_state(tmp_path / "state.xml")
+        assert sess.states().ids == [] and sess.step().ids == []
+        assert ego in sess.watch(ego, 100.0).ids and ego in sess.step().ids
