@@ -63,12 +63,13 @@ def resolve_headings(velocity: np.ndarray, initial: np.ndarray) -> np.ndarray:
     """
     speed = np.hypot(velocity[..., 0], velocity[..., 1])
     raw = np.arctan2(velocity[..., 1], velocity[..., 0])
-    out = np.empty_like(raw)
-    prev = np.asarray(initial, dtype=np.float64)
-    for k in range(raw.shape[1]):
-        prev = np.where(speed[:, k] >= SLOW_SPEED_MPS, raw[:, k], prev)
-        out[:, k] = prev
-    return out
+    n, k_len = raw.shape
+    # Forward fill without a loop over steps (TTC-2 samples 51 of them): each step takes the heading of
+    # the last step at or before it that moved, column 0 of `held` being the initial heading.
+    held = np.concatenate([np.asarray(initial, dtype=np.float64).reshape(n, 1), raw], axis=1)
+    last = np.where(speed >= SLOW_SPEED_MPS, np.arange(1, k_len + 1), 0)
+    np.maximum.accumulate(last, axis=1, out=last)
+    return np.take_along_axis(held, last, axis=1)
 
 
 def sample_candidates(
