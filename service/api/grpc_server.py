@@ -88,6 +88,25 @@ def _deadline(context: grpc.aio.ServicerContext) -> float | None:
     return None if remaining is None else max(float(remaining), 0.0)
 
 
+class _Kept:
+    """What a unary RPC keeps alive until it is over: the collector gate entered, its parsed body held."""
+
+    def __init__(self, rt: Runtime):
+        self.rt = rt
+        self.body: object = None
+        self.released = False
+        rt.gate.enter()
+
+    def hold(self, body: object) -> None:
+        self.body = body
+
+    def release(self, _: object = None) -> None:
+        if not self.released:  # grpc calls each done callback once; the guard keeps the gate's count right anyway
+            self.released = True
+            self.body = None
+            self.rt.gate.exit()
+
+
 class PoraServicer(pb_grpc.PoraServiceServicer):
     def __init__(self, rt: Runtime):
         self.rt = rt
@@ -102,11 +121,16 @@ class PoraServicer(pb_grpc.PoraServiceServicer):
     ) -> P:
         t0 = time.perf_counter()
         code = grpc.StatusCode.OK
+        # The parsed body is freed once the RPC is over (its reply sent), inside the collector gate: about
+        # 1 ms for a planner request, which would otherwise delay the reply (see RequestMetrics for REST).
+        keep = _Kept(self.rt)
+        context.add_done_callback(keep.release)
         try:
-            with self.rt.gate.held(), self.rt.admission():
+            with self.rt.admission():
                 body = await _convert(self.rt, msg, body_type)
+                keep.hold(body)
                 reply: P = await self.rt.execute(body, lambda resp: to_proto(resp, reply_type), _deadline(context))
-                del body  # freed inside the gate, so no collection scans it on the way out
+                del body
             return reply
         except Exception as exc:
             fault = fault_for(exc)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import time
 from collections.abc import Iterator
 
 import grpc
@@ -107,5 +108,30 @@ def test_the_server_restores_the_collector_after_every_kind_of_request(server: B
         with pytest.raises(grpc.RpcError) as err:
             stub.ScorePora(pora_pb2.PoraRequest(), timeout=30)
         assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    # gRPC lets go of a request once the RPC is over, just after the client has its reply.
+    deadline = time.monotonic() + 5.0
+    while server.runtime.gate.live and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert server.runtime.gate.live == 0
+    assert gc.isenabled()
+
+
+def test_a_grpc_call_that_runs_out_of_time_or_is_cancelled_still_lets_go(server: BackgroundServer) -> None:
+    assert server.ports is not None and server.runtime is not None
+    from service.api.schemas import PoraRequest
+
+    big = {"scene": small_scene(12), "candidates": candidates(32)}
+    msg = to_proto(PoraRequest.model_validate(big), pora_pb2.PoraRequest)
+    with grpc.insecure_channel(server.ports.grpc_target) as channel:
+        stub = pora_pb2_grpc.PoraServiceStub(channel)
+        with pytest.raises(grpc.RpcError) as err:
+            stub.ScorePora(msg, timeout=0.001)
+        assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        future = stub.ScorePora.future(msg, timeout=30)
+        future.cancel()
+        assert stub.ScorePora(msg, timeout=30).results  # and the server goes on serving
+    deadline = time.monotonic() + 5.0
+    while server.runtime.gate.live and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert server.runtime.gate.live == 0
     assert gc.isenabled()
