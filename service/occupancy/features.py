@@ -37,6 +37,7 @@ __all__ = [
     "SceneFeatures",
     "collate",
     "scene_features",
+    "trim_padding",
 ]
 
 PARTICIPANT_TYPES = ("vehicle", "bus", "truck", "motorcyclist", "cyclist", "pedestrian", "unknown")
@@ -274,6 +275,23 @@ def scene_features(
     agent_mask[: order.size] = mk_o[order]
     polylines, polyline_mask = _polylines(scene, (ox, oy), yaw, cfg)
     return SceneFeatures(ego, ego_mask, agents, agent_mask, polylines, polyline_mask)
+
+
+def trim_padding(f: SceneFeatures) -> SceneFeatures:
+    """A collated batch cut after its last real participant and polyline (at least one slot of each).
+
+    What is cut is padding only: every row past the last real one in every scene of the batch.
+    """
+
+    def used(mask: np.ndarray) -> int:
+        rows = np.flatnonzero(mask.reshape(-1, mask.shape[-1]).any(axis=0))
+        return int(rows[-1]) + 1 if rows.size else 1
+
+    n = used(np.asarray(np.asarray(f.agent_mask).any(axis=-1)))
+    p = used(f.polyline_mask)
+    return SceneFeatures(
+        f.ego, f.ego_mask, f.agents[:, :n], f.agent_mask[:, :n], f.polylines[:, :p], f.polyline_mask[:, :p]
+    )
 
 
 def collate(items: Sequence[SceneFeatures]) -> SceneFeatures:
