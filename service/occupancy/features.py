@@ -284,10 +284,11 @@ def trim_padding(f: SceneFeatures) -> SceneFeatures:
     """
 
     def used(mask: np.ndarray) -> int:
-        rows = np.flatnonzero(mask.reshape(-1, mask.shape[-1]).any(axis=0))
+        """Rows up to the last real one in any scene: mask [B, rows, ...] (True = real)."""
+        rows = np.flatnonzero(mask.reshape(mask.shape[0], mask.shape[1], -1).any(axis=(0, 2)))
         return int(rows[-1]) + 1 if rows.size else 1
 
-    n = used(np.asarray(np.asarray(f.agent_mask).any(axis=-1)))
+    n = used(f.agent_mask)
     p = used(f.polyline_mask)
     return SceneFeatures(
         f.ego, f.ego_mask, f.agents[:, :n], f.agent_mask[:, :n], f.polylines[:, :p], f.polyline_mask[:, :p]

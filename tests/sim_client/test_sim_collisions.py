@@ -8,7 +8,7 @@ from pathlib import Path
 import libsumo
 import numpy as np
 
-from sim_client.runner import SessionConfig, SumoSession, footprint_overlaps, sumo_angle_to_heading
+from sim_client.runner import SessionConfig, StepStates, SumoSession, footprint_overlaps, sumo_angle_to_heading
 from sim_client.scenarios import Scenario
 
 
@@ -26,6 +26,17 @@ def _crossing_routes(path: Path) -> Path:
     return path
 
 
+def _collision_course(st: StepStates) -> None:
+    """ "east" and "north" ignore everyone and drive straight on, timed to reach the crossing point of
+    their paths (east's y, north's x) at the same moment."""
+    e, n = st.ids.index("east"), st.ids.index("north")
+    d_east = st.xy[n, 0] - st.xy[e, 0]
+    d_north = st.xy[e, 1] - st.xy[n, 1]
+    for vid, speed in (("east", 10.0), ("north", 10.0 * d_north / d_east)):
+        libsumo.vehicle.setSpeedMode(vid, 0)
+        libsumo.vehicle.setSpeed(vid, speed)
+
+
 def test_junction_collision_caught_by_sumo_and_overlap(catalogue: dict[str, Scenario], tmp_path: Path) -> None:
     scen = catalogue["gen-priority-4way"]
     routes = _crossing_routes(tmp_path / "crash.rou.xml")
@@ -35,14 +46,7 @@ def test_junction_collision_caught_by_sumo_and_overlap(catalogue: dict[str, Scen
         for i in range(400):
             st = sess.step()
             if i == 0:
-                # both ignore everyone and drive straight on, timed to reach the crossing point of
-                # their paths (east's y, north's x) at the same moment
-                e, n = st.ids.index("east"), st.ids.index("north")
-                d_east = st.xy[n, 0] - st.xy[e, 0]
-                d_north = st.xy[e, 1] - st.xy[n, 1]
-                for vid, speed in (("east", 10.0), ("north", 10.0 * d_north / d_east)):
-                    libsumo.vehicle.setSpeedMode(vid, 0)
-                    libsumo.vehicle.setSpeed(vid, speed)
+                _collision_course(st)
             overlap_pairs.update(frozenset(p) for p in footprint_overlaps(st))
             if sess.collisions and overlap_pairs:
                 break
@@ -125,13 +129,8 @@ def test_overlaps_of_one_vehicle_are_its_pairs_among_all(catalogue: dict[str, Sc
     with SumoSession(cfg) as sess:
         for i in range(400):
             st = sess.step()
-            if i == 0:  # the collision course of test_junction_collision_caught_by_sumo_and_overlap
-                e, n = st.ids.index("east"), st.ids.index("north")
-                d_east = st.xy[n, 0] - st.xy[e, 0]
-                d_north = st.xy[e, 1] - st.xy[n, 1]
-                for vid, speed in (("east", 10.0), ("north", 10.0 * d_north / d_east)):
-                    libsumo.vehicle.setSpeedMode(vid, 0)
-                    libsumo.vehicle.setSpeed(vid, speed)
+            if i == 0:
+                _collision_course(st)
             every = footprint_overlaps(st, shrink=0.05)
             for vid in ("east", "north", "absent"):
                 mine = footprint_overlaps(st, shrink=0.05, of=vid)
