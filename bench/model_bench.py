@@ -51,12 +51,13 @@ def _serve_scene() -> Any:
 
 
 def _stages(pred: Any, scene: Any) -> dict[str, Callable[[], object]]:
-    """The served predict's stages at batch 1, each on its own (what `LearnedPredictor._inputs` chains)."""
+    """The served predict's stages at batch 1, each on its own (what `LearnedPredictor._context` chains)."""
     import numpy as np
 
     from service.occupancy import context
-    from service.occupancy.context import drivable_channel, kinematic_prior
+    from service.occupancy.context import drivable_channel, quantised_logits
     from service.occupancy.features import collate, scene_features
+    from service.occupancy.kinematic import kinematic_heatmaps
     from service.occupancy.learned import model_grid
     from service.occupancy.networks.model import feature_tensors
     from service.scene_arrays import scene_arrays, scene_tracks
@@ -67,7 +68,9 @@ def _stages(pred: Any, scene: Any) -> dict[str, Callable[[], object]]:
     tracks = scene_tracks(scene)
     arrays = scene_arrays(scene, tracks)
     frame = (float(arrays.ego.x[0]), float(arrays.ego.y[0]), float(arrays.ego.heading[0]))
-    q = kinematic_prior(scene, grid, times, arrays=arrays)[None]
+    frame_grid = grid.with_frame(*frame)
+    heat = kinematic_heatmaps(arrays, frame_grid, times)
+    logits = np.empty((cfg.steps, cfg.rows, cfg.cols), dtype=np.float32)
     inputs, prior, drivable = pred._inputs([scene])
 
     def raster_new_frame() -> object:
@@ -81,8 +84,9 @@ def _stages(pred: Any, scene: Any) -> dict[str, Callable[[], object]]:
     return {
         "stage: scene read + motion fit": lambda: scene_arrays(scene, scene_tracks(scene)),
         "stage: features": lambda: feature_tensors(collate([scene_features(scene, cfg.features, tracks, frame)])),
-        "stage: kinematic prior": lambda: kinematic_prior(scene, grid, times, arrays=arrays),
-        "stage: prior logits": lambda: torch.as_tensor(np.take(pred._prior_table(), q)),
+        "stage: kinematic prior": lambda: kinematic_heatmaps(arrays, frame_grid, times),
+        # As served (context.kinematic_prior_logits): quantised and looked up in one pass, in place.
+        "stage: prior logits": lambda: quantised_logits(heat, pred._prior_table(), logits),
         "stage: drivable raster (cached)": lambda: drivable_channel(scene, grid, arrays),
         "stage: drivable raster (new frame)": raster_new_frame,
         "stage: network + sigmoid": network,
