@@ -195,15 +195,22 @@ _bearer = HTTPBearer(auto_error=False, description="an API key as a bearer token
 _api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="an API key")
 
 
+def _check_key(rt: Runtime, request: Request) -> None:
+    """401 unless auth is off or the request carries a valid key (`X-API-Key`, else `Authorization: Bearer`)."""
+    if rt.keys.enabled:
+        headers = request.headers
+        if not rt.keys.valid(ApiKeys.from_headers(headers.get("authorization"), headers.get("x-api-key"))):
+            raise Unauthenticated()
+
+
 async def _authorize(
+    request: Request,
     rt: RuntimeDep,
-    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-    x_api_key: Annotated[str | None, Depends(_api_key)],
+    # Declared for the OpenAPI document's security schemes; `_check_key` reads the same headers.
+    _bearer_: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    _api_key_: Annotated[str | None, Depends(_api_key)],
 ) -> None:
-    if not rt.keys.enabled:
-        return
-    if not rt.keys.valid(x_api_key or (bearer.credentials if bearer else None)):
-        raise Unauthenticated()
+    _check_key(rt, request)
 
 
 Authorized = Annotated[None, Depends(_authorize)]
@@ -233,12 +240,8 @@ async def _guard(request: Request) -> AsyncIterator[float | None]:
     Admission is declared before the body, so an overloaded server refuses before it parses.
     """
     rt: Runtime = request.app.state.runtime
-    headers = request.headers
-    if rt.keys.enabled:
-        key = ApiKeys.from_headers(headers.get("authorization"), headers.get("x-api-key"))
-        if not rt.keys.valid(key):
-            raise Unauthenticated()
-    timeout = _client_timeout_s(headers.get(TIMEOUT_HEADER))
+    _check_key(rt, request)
+    timeout = _client_timeout_s(request.headers.get(TIMEOUT_HEADER))
     if rt.at_capacity():
         # Read (not parse) the body before refusing: closing with unread bytes makes the kernel reset the
         # connection, and the client would lose the 429. Reading is cheap next to parsing.
