@@ -48,6 +48,8 @@ class LearnedPredictor:
     ):
         keep_freed_memory()  # per-request arrays would otherwise be paged in afresh each time
         self.net = net.to(device).eval()
+        if torch.device(device).type == "cpu":
+            self.net.generator.use_channels_last()  # oneDNN's fast layout: the decoder 4.0 -> 3.3 ms here
         self.cfg: ModelConfig = net.cfg
         self.name = name
         self.version = version

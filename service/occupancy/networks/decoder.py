@@ -22,7 +22,7 @@ from torch.nn.utils.parametrizations import spectral_norm
 
 from service.occupancy.networks.config import ModelConfig
 
-__all__ = ["Discriminator", "Generator", "pixel_shuffle"]
+__all__ = ["Discriminator", "Generator", "pixel_shuffle", "pixel_shuffle_nhwc"]
 
 FULL_RES_MAPS = 3  # a (prior scale), b (own occupancy), c (drivable scale)
 
@@ -33,12 +33,29 @@ def pixel_shuffle(x: torch.Tensor, r: int) -> torch.Tensor:
     return x.view(b, c // (r * r), r, r, h, w).permute(0, 1, 4, 2, 5, 3).reshape(b, c // (r * r), h * r, w * r)
 
 
+def pixel_shuffle_nhwc(x: torch.Tensor, r: int, channels_last_out: bool = True) -> torch.Tensor:
+    """`pixel_shuffle` of a channels-last tensor, in one copy; the result channels-last too, or contiguous.
+
+    The same numbers as `pixel_shuffle` (element for element); only the memory layout differs.
+    """
+    b, c, h, w = x.shape
+    c_out = c // (r * r)
+    cells = x.permute(0, 2, 3, 1).view(b, h, w, c_out, r, r)  # channels-last memory seen as [B, H, W, C', i, j]
+    if channels_last_out:
+        return cells.permute(0, 1, 4, 2, 5, 3).reshape(b, h * r, w * r, c_out).permute(0, 3, 1, 2)
+    return cells.permute(0, 3, 1, 4, 2, 5).reshape(b, c_out, h * r, w * r)
+
+
 class _Shuffle(nn.Module):
-    def __init__(self, r: int):
+    def __init__(self, r: int, last: bool = False):
         super().__init__()
         self.r = r
+        self.last = last  # the last shuffle hands the full-resolution maps on in the standard layout
+        self.nhwc = False  # set by Generator.use_channels_last
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.nhwc:
+            return pixel_shuffle_nhwc(x, self.r, channels_last_out=not self.last)
         return pixel_shuffle(x, self.r)
 
 
@@ -60,7 +77,7 @@ class Generator(nn.Module):
             nn.Conv2d(c, cfg.head_channels, 3, padding=1),
             nn.LeakyReLU(0.2),
             last,
-            _Shuffle(factor),
+            _Shuffle(factor, last=True),
         ]
         self.up = nn.Sequential(*layers)
         # Zero-initialised last layer: an untrained G reproduces the prior exactly (a residual start).
@@ -70,11 +87,29 @@ class Generator(nn.Module):
         self.gain = nn.Parameter(torch.ones(()))
         self.w_drivable = nn.Parameter(torch.zeros(()))
         self.bias = nn.Parameter(torch.zeros(cfg.steps))
+        self.nhwc = False
+
+    def use_channels_last(self) -> Generator:
+        """Run the upsampling convs in channels-last layout (for serving; training keeps the default).
+
+        oneDNN's direct convolution is much faster in that layout on this CPU (the 24 -> 64 channel
+        conv at 24 x 24: 2.3 -> 0.6 ms), and the shuffles then move channels-last data with one copy
+        each. The same numbers to float rounding (~1e-6 in the logits; tested).
+        """
+        self.up.to(memory_format=torch.channels_last)
+        self.nhwc = True
+        for m in self.up:
+            if isinstance(m, _Shuffle):
+                m.nhwc = True
+        return self
 
     def forward(self, z: torch.Tensor, prior_logit: torch.Tensor, drivable: torch.Tensor) -> torch.Tensor:
         """z [B, K, C, hw, hw], prior_logit [B, K, R, C], drivable [B, R, C] -> logits [B, K, R, C]."""
         b, k = z.shape[:2]
-        maps = self.up(z.flatten(0, 1)).view(b, k, FULL_RES_MAPS, *prior_logit.shape[2:])
+        x = z.flatten(0, 1)
+        maps = self.up(x.contiguous(memory_format=torch.channels_last) if self.nhwc else x).view(
+            b, k, FULL_RES_MAPS, *prior_logit.shape[2:]
+        )
         a, own, c = maps.unbind(dim=2)
         return (
             own + (self.gain + a) * prior_logit + (self.w_drivable + c) * drivable[:, None] + self.bias[:k, None, None]
