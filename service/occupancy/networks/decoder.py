@@ -96,10 +96,11 @@ class Generator(nn.Module):
         conv at 24 x 24: 2.3 -> 0.6 ms), and the shuffles then move channels-last data with one copy
         each. The same numbers to float rounding (~1e-6 in the logits; tested).
         """
-        self.up.to(memory_format=torch.channels_last)
         self.nhwc = True
         for m in self.up:
-            if isinstance(m, _Shuffle):
+            if isinstance(m, nn.Conv2d):
+                m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
+            elif isinstance(m, _Shuffle):
                 m.nhwc = True
         return self
 
