@@ -87,7 +87,7 @@ def _grid_spec(grid: GridParams | None) -> GridSpec:
     return GridSpec(g.resolution_m, g.rows, g.cols, g.x_min, g.y_min)
 
 
-_KINEMATICS = operator.attrgetter("t_s", "x", "y", "vx", "vy")
+_KINEMATICS = operator.itemgetter("t_s", "x", "y", "vx", "vy")
 
 
 def _candidate_arrays(cands: Sequence[Candidate]) -> tuple[list[np.ndarray], list[np.ndarray], list[str]]:
@@ -96,7 +96,7 @@ def _candidate_arrays(cands: Sequence[Candidate]) -> tuple[list[np.ndarray], lis
     # of states, and a flat stream of floats converts faster than an array per candidate or a list of rows.
     every = [s for c in cands for s in c.states]
     kin = np.fromiter(chain.from_iterable(map(_KINEMATICS, every)), dtype=np.float64, count=5 * len(every))
-    heading = np.array([s.heading for s in every], dtype=np.float64)  # None converts to NaN
+    heading = np.array([s.get("heading") for s in every], dtype=np.float64)  # None converts to NaN
     flat = np.column_stack([kin.reshape(-1, 5), heading])
     cuts = np.cumsum([len(c.states) for c in cands])[:-1]
     times = np.split(flat[:, 0], cuts)

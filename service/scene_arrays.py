@@ -32,21 +32,23 @@ __all__ = [
     "scene_tracks",
 ]
 
-_STATE_FIELDS = operator.attrgetter("t_s", "x", "y", "heading", "vx", "vy")
+_POSITION = operator.itemgetter("t_s", "x", "y")
 
 
 def participant_state(p: Participant) -> tuple[float, float, float, float, float, float]:
     """(x, y, heading, speed, accel, yaw_rate) at the participant's last observed state."""
     tr = p.track
-    t = np.array([s.t_s for s in tr])
-    x = np.array([s.x for s in tr])
-    y = np.array([s.y for s in tr])
-    heading = np.array([s.heading for s in tr]) if all(s.heading is not None for s in tr) else None
+    t = np.array([s["t_s"] for s in tr])
+    x = np.array([s["x"] for s in tr])
+    y = np.array([s["y"] for s in tr])
+    headings = [s.get("heading") for s in tr]
+    heading = np.array(headings) if all(h is not None for h in headings) else None
     vx: np.ndarray | None = None
     vy: np.ndarray | None = None
-    if all(s.vx is not None and s.vy is not None for s in tr):
-        vx = np.array([s.vx for s in tr], dtype=np.float64)
-        vy = np.array([s.vy for s in tr], dtype=np.float64)
+    vxs, vys = [s.get("vx") for s in tr], [s.get("vy") for s in tr]
+    if all(v is not None for v in vxs) and all(v is not None for v in vys):
+        vx = np.array(vxs, dtype=np.float64)
+        vy = np.array(vys, dtype=np.float64)
     return estimate_state(t, x, y, heading, vx, vy)
 
 
@@ -85,8 +87,10 @@ def scene_tracks(scene: Scene) -> SceneTracks:
     ego = scene.ego
     parts = [ego, *scene.others]
     count = np.array([len(p.track) for p in parts], dtype=np.int64)
-    # One C-level pass over the states; None becomes NaN in the float conversion.
-    flat = np.array([_STATE_FIELDS(s) for p in parts for s in p.track], dtype=np.float64).reshape(-1, 6)
+    # One pass over the states; None (or an absent key) becomes NaN in the float conversion.
+    flat = np.array(
+        [(*_POSITION(s), s.get("heading"), s.get("vx"), s.get("vy")) for p in parts for s in p.track], dtype=np.float64
+    ).reshape(-1, 6)
     m, width = len(parts), int(count.max())
     valid = np.arange(width)[None, :] < count[:, None]
     padded = np.full((m, width, 6), np.nan)

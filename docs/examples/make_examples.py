@@ -27,9 +27,10 @@ def main() -> None:
     tracks = read_scenario(parquet)
     av = next(t for t in tracks.tracks if t.track_id == "AV")
     st = scene.ego.track[-1]
-    t0, x0, y0 = st.t_s, st.x, st.y
-    speed = math.hypot(st.vx or 0.0, st.vy or 0.0)
-    heading = st.heading if st.heading is not None else math.atan2(st.vy or 0.0, st.vx or 0.0)
+    t0, x0, y0 = st["t_s"], st["x"], st["y"]
+    vx, vy, given = st.get("vx") or 0.0, st.get("vy") or 0.0, st.get("heading")
+    speed = math.hypot(vx, vy)
+    heading = given if given is not None else math.atan2(vy, vx)
 
     def states(fn) -> list[dict[str, float]]:
         return [fn(i * 0.1) for i in range(1, 61)]

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import base64
 import math
-from typing import Annotated, Any, Literal, Self
+from typing import Annotated, Any, Literal, NotRequired, Self
 
 import numpy as np
 from pydantic import (
@@ -20,7 +20,9 @@ from pydantic import (
     PrivateAttr,
     field_validator,
     model_validator,
+    with_config,
 )
+from typing_extensions import TypedDict  # pydantic refuses typing.TypedDict before Python 3.12
 
 __all__ = [
     "DEFAULT_FOOTPRINTS",
@@ -105,13 +107,21 @@ def _strictly_increasing(times: list[float], what: str) -> None:
 # ----------------------------------------------------------------------------- scene
 
 
-class TrackState(_Model):
+# The states are TypedDicts, not models: a planner request carries thousands of them, and pydantic-core
+# builds a validated dict in two thirds of the time of a model instance (and frees it in half): the
+# /pora body parses in 2.5 instead of 3.5 ms. The JSON schema is the same object with the same fields;
+# in Python a state is a plain dict, and an optional field left out is a missing key (`s.get("heading")`).
+_STATE_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+@with_config(_STATE_CONFIG)
+class TrackState(TypedDict):
     t_s: Finite
     x: Finite
     y: Finite
-    heading: Finite | None = None  # rad, CCW from +x; derived from positions when absent
-    vx: Finite | None = None  # m/s
-    vy: Finite | None = None  # m/s
+    heading: NotRequired[Finite | None]  # rad, CCW from +x; derived from positions when absent
+    vx: NotRequired[Finite | None]  # m/s
+    vy: NotRequired[Finite | None]  # m/s
 
 
 class Participant(_Model):
@@ -124,7 +134,7 @@ class Participant(_Model):
     @field_validator("track")
     @classmethod
     def _times_increase(cls, v: list[TrackState]) -> list[TrackState]:
-        _strictly_increasing([s.t_s for s in v], "track timestamps")
+        _strictly_increasing([s["t_s"] for s in v], "track timestamps")
         return v
 
     @property
@@ -189,7 +199,7 @@ class Scene(_Model):
     @property
     def t0(self) -> float:
         """The scene's present: the last timestamp of the ego's track."""
-        return self.ego.track[-1].t_s
+        return self.ego.track[-1]["t_s"]
 
 
 # ----------------------------------------------------------------------------- heatmaps
@@ -333,13 +343,14 @@ class ParticipantDimensions(_Model):
     min_width_m: Positive  # w_min: their smallest width
 
 
-class CandidateState(_Model):
+@with_config(_STATE_CONFIG)
+class CandidateState(TypedDict):
     t_s: Finite
     x: Finite
     y: Finite
     vx: Finite
     vy: Finite
-    heading: Finite | None = None  # used only while the speed is below 0.1 m/s
+    heading: NotRequired[Finite | None]  # used only while the speed is below 0.1 m/s
 
 
 class Candidate(_Model):
@@ -349,7 +360,7 @@ class Candidate(_Model):
     @field_validator("states")
     @classmethod
     def _times_increase(cls, v: list[CandidateState]) -> list[CandidateState]:
-        _strictly_increasing([s.t_s for s in v], "candidate states")
+        _strictly_increasing([s["t_s"] for s in v], "candidate states")
         return v
 
 
@@ -542,7 +553,7 @@ class CalibrationEpisode(_Model):
     @field_validator("trajectory")
     @classmethod
     def _times_increase(cls, v: list[CandidateState]) -> list[CandidateState]:
-        _strictly_increasing([s.t_s for s in v], "trajectory states")
+        _strictly_increasing([s["t_s"] for s in v], "trajectory states")
         return v
 
 

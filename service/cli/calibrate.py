@@ -50,8 +50,8 @@ def _episode_terms(req: CalibrationRequest) -> list[LabelledEpisode]:
                 f"episodes[{i}].collision_t_s",
                 f"{ep.collision_t_s:g} lies outside the heatmap times [{times[0]:g}, {times[-1]:g}]",
             )
-        t = np.array([s.t_s for s in ep.trajectory])
-        st = np.array([[s.x, s.y, s.vx, s.vy, np.nan if s.heading is None else s.heading] for s in ep.trajectory])
+        t = np.array([s["t_s"] for s in ep.trajectory])
+        st = np.array([[s["x"], s["y"], s["vx"], s["vy"], s.get("heading")] for s in ep.trajectory], dtype=np.float64)
         try:
             sampled = sample_candidates([t], [st], times, [ep.id or f"episode {i}"])
         except CandidateSpanError as exc:

@@ -44,7 +44,7 @@ def heatmaps_png(
         if scene is not None:
             _draw_scene(ax, scene, grid)
         for cand in candidates:
-            xy = grid.world_to_frame(np.array([[s.x, s.y] for s in cand.states]))
+            xy = grid.world_to_frame(np.array([[s["x"], s["y"]] for s in cand.states]))
             ax.plot(xy[:, 0], xy[:, 1], lw=1.2, zorder=4, label=cand.id)
         label = f"t0 + {times_s[i] - t0:.1f} s" if t0 is not None else f"t = {times_s[i]:.2f} s"
         ax.set_title(label, fontsize=9)

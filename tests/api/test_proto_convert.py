@@ -64,7 +64,7 @@ def test_absent_optional_state_fields_stay_absent() -> None:
     msg = to_proto(parsed, pb.PoraRequest)
     assert not msg.scene.participants[0].track[0].HasField("vx")
     back = request_from_proto(msg, PoraRequest)
-    assert back.scene is not None and back.scene.participants[0].track[0].vx is None
+    assert back.scene is not None and "vx" not in back.scene.participants[0].track[0]
     assert back == parsed
 
 

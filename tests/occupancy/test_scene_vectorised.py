@@ -198,7 +198,7 @@ def test_scene_arrays_match_the_per_participant_fit(i: int) -> None:
     arr = scene_arrays(sc)
     assert arr.t0 == sc.t0
     assert arr.other_ids == [p.id for p in sc.others]
-    np.testing.assert_array_equal(arr.other_last_seen, [max(sc.t0 - p.track[-1].t_s, 0.0) for p in sc.others])
+    np.testing.assert_array_equal(arr.other_last_seen, [max(sc.t0 - p.track[-1]["t_s"], 0.0) for p in sc.others])
     # The frame is the ego's last state as given, bit for bit (every raster and feature uses it).
     assert (float(arr.ego.x[0]), float(arr.ego.y[0]), float(arr.ego.heading[0])) == ego_frame(sc)
 

@@ -32,13 +32,13 @@ def test_real_sample_reads_into_a_scene(sample_dir: Path) -> None:
     scene = to_scene(s, archive, t0_index=49)
     assert isinstance(scene, Scene)
     assert scene.ego_id == "AV" and scene.t0 == pytest.approx(4.9)
-    assert scene.ego.track[0].t_s == pytest.approx(0.0) and len(scene.ego.track) == 50
+    assert scene.ego.track[0]["t_s"] == pytest.approx(0.0) and len(scene.ego.track) == 50
     assert "138951" in {p.id for p in scene.participants}
     assert len(scene.map.lanes) == 71 and len(scene.map.drivable_areas) == 2 and len(scene.map.crosswalks) == 6
     # a later t0 with a 2 s history
     later = to_scene(s, archive, t0_index=80, history_steps=20)
     assert later.t0 == pytest.approx(8.0)
-    assert all(st.t_s > 6.0 - 1e-9 for p in later.participants for st in p.track)
+    assert all(st["t_s"] > 6.0 - 1e-9 for p in later.participants for st in p.track)
     with pytest.raises(ValueError, match="no state at timestep"):
         to_scene(s, archive, t0_index=200)
 
@@ -55,7 +55,7 @@ def test_ground_truth_cells_are_where_the_tracks_are(sample_dir: Path) -> None:
     assert heat.shape == (6, 192, 192) and set(np.unique(heat)) <= {0.0, 1.0}
     s = read_scenario(find_sample_files(sample_dir)[0])
     grid = ego_grid(scene, GridSpec())
-    assert np.allclose(grid.origin, (scene.ego.track[-1].x, scene.ego.track[-1].y))
+    assert np.allclose(grid.origin, (scene.ego.track[-1]["x"], scene.ego.track[-1]["y"]))
     for k in range(1, 7):
         xy, _hd, ln, wd = footprints_at(s, 49 + 5 * k)
         assert len(xy) > 0
