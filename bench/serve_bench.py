@@ -10,11 +10,15 @@ conversions too, from the JSON bytes to the JSON answer (what `pora score` and t
 route do) and from the proto bytes to the proto answer (what the gRPC route does), so the
 overhead can also be told apart from the cost of converting the body.
 
-Concurrency 1 is measured paired: one call of each case per round, in a shuffled order, so
-the reference and the transports see the same machine (its speed drifts by tens of percent
-within a minute here when others work on it). The client and the server share this
-machine's cores: at high concurrency the client's own CPU is part of what is measured, so
-the figures are a lower bound on what the server alone would do.
+Concurrency 1 is measured twice. Paired: one call of each case per round, in a shuffled order,
+so the reference and the transports see the same machine (its speed drifts by tens of percent
+within a minute here when others work on it); the overheads come from these rows. Alone: a
+closed loop of one client with nothing else running, the same asyncio client as every other
+level; the latency a client sees (the learned-model issue's /pora target) and the c=1
+throughput that the c=32 ratio divides by come from these, so both sides of the ratio are
+measured alike. The client and the server share this machine's cores: at
+high concurrency the client's own CPU is part of what is measured, so the figures are a lower
+bound on what the server alone would do.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ import numpy as np
 from bench.common import machine, print_table, write_results
 
 READY = re.compile(r"ready: REST on (http://\S+), gRPC on (\S+) ")
-TARGETS = {"overhead_p50_ms": 2.0, "throughput_c32_over_c1": 2.0, "rss_mib": 1024.0}
+TARGETS = {"overhead_p50_ms": 2.0, "throughput_c32_over_c1": 2.0, "rss_mib": 1024.0, "rest_c1_alone_p50_ms": 25.0}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -367,7 +371,7 @@ def _paired_c1(
             row.update(_server_quantiles(before[key], after.get(key, [])))
         else:
             row["torch_threads"] = torch.get_num_threads()
-        rows.append({"transport": name, "concurrency": 1, "overload": False, **row})
+        rows.append({"transport": name, "concurrency": 1, "mode": "paired", "overload": False, **row})
     return rows
 
 
@@ -396,7 +400,7 @@ def main(args: argparse.Namespace) -> int:
         if 1 in args.concurrency:
             rows += _paired_c1(server, body, body_bytes, msg, args)
             print(_c1_line(rows), file=sys.stderr)
-        levels = [c for c in args.concurrency if c != 1] + ([args.overload] if args.overload else [])
+        levels = list(args.concurrency) + ([args.overload] if args.overload else [])
         for transport in ("rest", "grpc"):
             for c in levels:
                 backoff = args.refusal_backoff_ms / 1e3
@@ -407,7 +411,9 @@ def main(args: argparse.Namespace) -> int:
                 else:
                     res = asyncio.run(_grpc_level(server.target, msg, c, args.seconds, backoff))
                 res.update(_server_quantiles(before, _server_buckets(server.url).get(key, [])))
-                rows.append({"transport": transport, "concurrency": c, "overload": c == args.overload, **res})
+                rows.append(
+                    {"transport": transport, "concurrency": c, "mode": "alone", "overload": c == args.overload, **res}
+                )
                 print(
                     f"{transport} c={c}: {res['p50_ms']:.1f} ms p50, {res['throughput_rps']:.1f} rps", file=sys.stderr
                 )
@@ -421,24 +427,29 @@ def main(args: argparse.Namespace) -> int:
     finally:
         exit_code = server.stop()
 
-    def level(t: str, c: int) -> dict[str, Any]:
-        return next(r for r in rows if r["transport"] == t and r["concurrency"] == c)
+    def level(t: str, c: int, mode: str = "alone") -> dict[str, Any]:
+        return next(r for r in rows if r["transport"] == t and r["concurrency"] == c and r["mode"] == mode)
 
     summary: dict[str, Any] = {}
     c_lo, c_hi = min(args.concurrency), max(args.concurrency)
-    inproc = level("in-process", 1)
+    paired = 1 in args.concurrency
     for t, conv in (("rest", "in-process+json"), ("grpc", "in-process+proto")):
         lo, hi = level(t, c_lo), level(t, c_hi)
         summary[t] = {
-            # The headline: everything the transport adds over the engine's work on a parsed request.
-            "overhead_p50_ms": lo["p50_ms"] - inproc["p50_ms"],
-            "overhead_ratio_p50": lo["p50_ms"] / inproc["p50_ms"],
-            # What is left once converting the body and the answer (parse, validate, render) is counted as work.
-            "conversion_reference": conv,
-            "conversion_p50_ms": level(conv, 1)["p50_ms"] - inproc["p50_ms"],
-            "overhead_beyond_conversion_p50_ms": lo["p50_ms"] - level(conv, 1)["p50_ms"],
+            f"p50_c{c_lo}_alone_ms": lo["p50_ms"],
             f"throughput_c{c_hi}_over_c{c_lo}": hi["throughput_rps"] / lo["throughput_rps"],
         }
+        if paired:
+            inproc, same = level("in-process", 1, "paired"), level(t, 1, "paired")
+            summary[t] |= {
+                # The headline: everything the transport adds over the engine's work on a parsed request.
+                "overhead_p50_ms": same["p50_ms"] - inproc["p50_ms"],
+                "overhead_ratio_p50": same["p50_ms"] / inproc["p50_ms"],
+                # What is left once converting the body and the answer (parse, validate, render) counts as work.
+                "conversion_reference": conv,
+                "conversion_p50_ms": level(conv, 1, "paired")["p50_ms"] - inproc["p50_ms"],
+                "overhead_beyond_conversion_p50_ms": same["p50_ms"] - level(conv, 1, "paired")["p50_ms"],
+            }
     machine_info: dict[str, Any] = {
         **machine(),
         "server_torch_threads": server_threads,
@@ -465,19 +476,21 @@ def main(args: argparse.Namespace) -> int:
         "server_exit_code": exit_code,
     }
     path = write_results("serve", payload)
-    cols = ["transport", "concurrency", "p50_ms", "p95_ms", "p99_ms", "throughput_rps", "requests"]
+    cols = ["transport", "concurrency", "mode", "p50_ms", "p95_ms", "p99_ms", "throughput_rps", "requests"]
     cols += ["server_p50_ms_le", "server_p99_ms_le"]
     print_table(
         [{**r, "concurrency": f"{r['concurrency']}{' (overload)' if r.get('overload') else ''}"} for r in rows], cols
     )
     print()
     for t, s in summary.items():
-        print(
-            f"{t}: overhead p50 {s['overhead_p50_ms']:.2f} ms (x{s['overhead_ratio_p50']:.2f} of in-process; "
-            f"converting body and answer {s['conversion_p50_ms']:.2f} ms of it, "
-            f"{s['overhead_beyond_conversion_p50_ms']:.2f} ms beyond), "
-            f"throughput c{c_hi}/c{c_lo} x{s[f'throughput_c{c_hi}_over_c{c_lo}']:.2f}"
-        )
+        line = f"{t}: p50 at c={c_lo} alone {s[f'p50_c{c_lo}_alone_ms']:.2f} ms"
+        if "overhead_p50_ms" in s:
+            line += (
+                f"; overhead p50 {s['overhead_p50_ms']:.2f} ms (paired, x{s['overhead_ratio_p50']:.2f} of in-process; "
+                f"converting body and answer {s['conversion_p50_ms']:.2f} ms of it, "
+                f"{s['overhead_beyond_conversion_p50_ms']:.2f} ms beyond)"
+            )
+        print(f"{line}; throughput c{c_hi}/c{c_lo} x{s[f'throughput_c{c_hi}_over_c{c_lo}']:.2f}")
     over = [r for r in rows if r.get("overload")]
     for r in over:
         print(f"{r['transport']} overload c={r['concurrency']}: p99 {r['p99_ms']:.0f} ms, codes {r['codes']}")
