@@ -40,7 +40,8 @@ __all__ = ["INLINE_PARSE_BYTES", "Request", "Runtime", "warmup_request"]
 log = logging.getLogger("pora.server")
 T = TypeVar("T")
 Request = PoraRequest | SurrogatesRequest | HeatmapsRequest | EncodeRequest
-# Bodies up to this size convert on the loop (a thread hop costs more); larger ones on the parsing thread.
+# Bodies up to this size convert on the loop (a thread hop costs more); larger ones on the parsing thread,
+# unless the request is the only one in flight: then nothing else waits on the loop meanwhile.
 INLINE_PARSE_BYTES = 64 * 1024
 
 
@@ -114,8 +115,12 @@ class Runtime:
             self.in_flight -= 1
 
     async def convert(self, fn: Callable[..., T], size: int, *args: Any) -> T:
-        """`fn(*args)`: a body's parse or conversion, on the loop when small, else on the parsing thread."""
-        if size <= INLINE_PARSE_BYTES:
+        """`fn(*args)`: a body's parse or conversion, on the loop when small or alone, else on the parsing thread.
+
+        Alone (the only admitted request, which both transports count before converting), the hop to the
+        parsing thread and back would only add its cost (about 0.4 ms on a 330 KiB planner request here).
+        """
+        if size <= INLINE_PARSE_BYTES or self.in_flight <= 1:
             return collector_paused(fn, *args)
         return await asyncio.get_running_loop().run_in_executor(self.parser, collector_paused, fn, *args)
 
