@@ -15,6 +15,7 @@ from itertools import chain
 
 import numpy as np
 import torch
+from pydantic import TypeAdapter
 
 from service.api.schemas import (
     Candidate,
@@ -26,7 +27,6 @@ from service.api.schemas import (
     HeatmapsRequest,
     HeatmapsResponse,
     ModelInfo,
-    Peak,
     PoraRequest,
     PoraResponse,
     Scene,
@@ -88,6 +88,7 @@ def _grid_spec(grid: GridParams | None) -> GridSpec:
 
 
 _KINEMATICS = operator.itemgetter("t_s", "x", "y", "vx", "vy")
+_RESULTS = TypeAdapter(list[CandidateResult])
 
 
 def _candidate_arrays(cands: Sequence[Candidate]) -> tuple[list[np.ndarray], list[np.ndarray], list[str]]:
@@ -210,27 +211,21 @@ class Engine:
             cfg,
         )
         timing["pora"] = (time.perf_counter() - t_pora) * 1e3
-        # Built without validation: every value is the kernel's own float (tests check the responses).
+        # Plain rows validated in one pydantic-core call: less than half the time of 128 model_construct calls.
         scores, steps = out.score.tolist(), out.peak_step.tolist()
         per_step, peak_xy, coverage = out.per_step.tolist(), out.peak_xy.tolist(), out.coverage.tolist()
-        results = []
-        for i, cid in enumerate(ids):
-            score, k = scores[i], int(steps[i])
-            peak = (
-                Peak.model_construct(step=k + 1, t_s=float(times[k]), x=peak_xy[i][0], y=peak_xy[i][1])
-                if score > 0
-                else None
-            )
-            results.append(
-                CandidateResult.model_construct(
-                    id=cid,
-                    score=score,
-                    per_step=per_step[i],
-                    peak=peak,
-                    decision=decide(score, params.abort_threshold, params.brake_threshold),
-                    coverage=coverage[i],
-                )
-            )
+        rows = [
+            {
+                "id": cid,
+                "score": score,
+                "per_step": per_step[i],
+                "peak": {"step": k + 1, "t_s": times[k], "x": peak_xy[i][0], "y": peak_xy[i][1]} if score > 0 else None,
+                "decision": decide(score, params.abort_threshold, params.brake_threshold),
+                "coverage": coverage[i],
+            }
+            for i, (cid, score, k) in enumerate(zip(ids, scores, steps, strict=True))
+        ]
+        results = _RESULTS.validate_python(rows)
         best = ids[int(np.argmin(out.score))]
         timing["total"] = (time.perf_counter() - t_start) * 1e3
         return PoraResponse(request_id=req.request_id, model=model, results=results, best=best, timing_ms=timing)
