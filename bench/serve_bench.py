@@ -13,10 +13,9 @@ overhead can also be told apart from the cost of converting the body.
 Concurrency 1 is measured twice. Paired: one call of each case per round, in a shuffled order,
 so the reference and the transports see the same machine (its speed drifts by tens of percent
 within a minute here when others work on it); the overheads come from these rows. Alone: a
-closed loop of one client with nothing else running, the same asyncio client as every other
-level; the latency a client sees (the learned-model issue's /pora target) and the c=1
-throughput that the c=32 ratio divides by come from these, so both sides of the ratio are
-measured alike. The client and the server share this machine's cores: at
+closed loop of one blocking client with nothing else running, as a planner calls; the latency
+a client sees (the learned-model issue's /pora target) and the c=1 throughput that the c=32
+ratio divides by come from these. The client and the server share this machine's cores: at
 high concurrency the client's own CPU is part of what is measured, so the figures are a lower
 bound on what the server alone would do.
 """
@@ -203,6 +202,48 @@ async def _closed_loop(call: Any, concurrency: int, seconds: float, backoff_s: f
                 await asyncio.sleep(backoff_s)
 
     await asyncio.gather(*[client() for _ in range(concurrency)])
+    return _stats(samples, seconds, codes)
+
+
+def _one_client(transport: str, server: _Server, body: bytes, msg: Any, seconds: float) -> dict[str, Any]:
+    """Concurrency 1 alone: one blocking client in a plain loop, as a planner calls (sim_client's clients are sync).
+
+    The asyncio clients of the other levels cost more per call (REST at c = 1: 32.4 against 29.9 ms paired,
+    sync, in one run here).
+    """
+    import grpc
+    import httpx
+
+    from service.api.grpc_stubs import pora_pb2_grpc
+
+    http = httpx.Client(base_url=server.url, timeout=60)
+    channel = grpc.insecure_channel(server.target)
+    stub = pora_pb2_grpc.PoraServiceStub(channel)
+    headers = {"content-type": "application/json"}
+
+    def call() -> str:
+        if transport == "rest":
+            return str(http.post("/pora", content=body, headers=headers).status_code)
+        try:
+            stub.ScorePora(msg, timeout=60)
+            return "OK"
+        except grpc.RpcError as exc:
+            return str(exc.code().name)
+
+    samples: list[float] = []
+    codes: dict[str, int] = {}
+    warm_until = time.perf_counter() + 0.5
+    stop_at = warm_until + seconds
+    try:
+        while (t0 := time.perf_counter()) < stop_at:
+            code = call()
+            if t0 >= warm_until:
+                codes[code] = codes.get(code, 0) + 1
+                if code in ("200", "OK"):
+                    samples.append((time.perf_counter() - t0) * 1e3)
+    finally:
+        http.close()
+        channel.close()
     return _stats(samples, seconds, codes)
 
 
@@ -406,7 +447,9 @@ def main(args: argparse.Namespace) -> int:
                 backoff = args.refusal_backoff_ms / 1e3
                 key = ("rest", "/pora") if transport == "rest" else ("grpc", "ScorePora")
                 before = _server_buckets(server.url).get(key, [])
-                if transport == "rest":
+                if c == 1:
+                    res = _one_client(transport, server, body_bytes, msg, args.seconds)
+                elif transport == "rest":
                     res = asyncio.run(_rest_level(server.url, body_bytes, c, args.seconds, backoff))
                 else:
                     res = asyncio.run(_grpc_level(server.target, msg, c, args.seconds, backoff))
