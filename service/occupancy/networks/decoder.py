@@ -94,7 +94,7 @@ class Generator(nn.Module):
 
         oneDNN's direct convolution is much faster in that layout on this CPU (the 24 -> 64 channel
         conv at 24 x 24: 2.3 -> 0.6 ms), and the shuffles then move channels-last data with one copy
-        each. The same numbers to float rounding (~1e-6 in the logits; tested).
+        each. The same numbers to float rounding (up to ~1e-5 in the logits; tested).
         """
         self.nhwc = True
         for m in self.up:
