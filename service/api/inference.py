@@ -2,7 +2,8 @@
 
 Every CPU-bound step (prediction, PORA, surrogates, serialising the response) runs on the
 core's own worker threads, never on the event loop. Requests that need a prediction with
-the same (predictor, K, dt, grid) are batched into one `Engine.predict` call: a worker
+the same (predictor, K, dt, grid) are batched into one `Engine.predict` call, and requests for
+the encoder's latent with the same predictor into one `Engine.encode` call: a worker
 takes the oldest job, then every queued job with the same key, up to `max_batch`; it waits
 up to `max_wait_ms` for more only when the queue already shows concurrency (a batch of at
 least two), so a lone request is never delayed. A full queue refuses at once (`QueueFull`,
@@ -23,6 +24,7 @@ from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
+import numpy as np
 import torch
 
 from service.api.schemas import GridParams, Scene
@@ -56,27 +58,32 @@ class ShuttingDown(RuntimeError):
 
 @dataclass(frozen=True)
 class PredictSpec:
-    """What a job needs predicted; jobs with equal `key` share one batched model call."""
+    """What a job needs from the model; jobs with equal `key` share one batched model call.
+
+    `encode`: the encoder's latent of the scene (`Engine.encode`) instead of its heatmaps.
+    """
 
     scene: Scene
     predictor: str
     steps: int | None = None
     dt_s: float | None = None
     grid: GridParams | None = None
+    encode: bool = False
 
     @property
     def key(self) -> Hashable:
         grid = None if self.grid is None else self.grid.model_dump_json()
-        return (self.predictor, self.steps, self.dt_s, grid)
+        return (self.predictor, self.steps, self.dt_s, grid, self.encode)
 
 
 @dataclass(frozen=True)
 class Batched:
-    """A job's share of a batched prediction: its heatmaps, the batch's model time and size."""
+    """A job's share of a batched model call: its heatmaps (or latent), the batch's model time and size."""
 
     prediction: Prediction | None
     predict_ms: float = 0.0
     batch_size: int = 0
+    latent: np.ndarray | None = None  # [d] for an encode job
 
 
 @dataclass
@@ -281,11 +288,16 @@ class InferenceCore:
         scenes = [j.spec.scene for j in jobs if j.spec is not None]
         t0 = time.perf_counter()
         try:
-            preds = self.engine.predict(scenes, spec.predictor, spec.steps, spec.dt_s, spec.grid)
+            if spec.encode:
+                latents = self.engine.encode(scenes, spec.predictor)
+            else:
+                preds = self.engine.predict(scenes, spec.predictor, spec.steps, spec.dt_s, spec.grid)
         except Exception as exc:
             if len(jobs) == 1:
                 return [exc]
             # One bad scene must not fail its batch-mates: fall back to one call each.
             return [r for j in jobs for r in self._predict([j])]
         ms = (time.perf_counter() - t0) * 1e3
+        if spec.encode:
+            return [Batched(None, ms, len(jobs), latent=row) for row in latents]
         return [Batched(p, ms, len(jobs)) for p in preds]

@@ -166,15 +166,15 @@ class Runtime:
             return spec, lambda share: engine.heatmaps(req, prediction=share.prediction)
 
         def run_encode(share: Batched) -> BaseModel:
-            latent = engine.encode([req.scene], req.predictor)[0]
+            assert share.latent is not None
             return EncodeResponse(
                 request_id=req.request_id,
                 model=engine.model_info(req.predictor),
-                latent=[float(v) for v in latent],
+                latent=share.latent.tolist(),
             )
 
-        engine.predictor(req.predictor)
-        return None, run_encode
+        # Batched like predictions: RL environments stepping in lockstep ask for their latents together.
+        return self._spec(req.scene, req.predictor, encode=True), run_encode
 
     async def execute(self, req: Request, render: Callable[[Any], T], timeout_s: float | None = None) -> T:
         """Check limits, plan, run on the inference core, render there; raises what `fault_for` maps."""

@@ -13,7 +13,7 @@ import pytest
 
 from service.api.grpc_stubs import pora_pb2 as pb
 from service.api.grpc_stubs import pora_pb2_grpc
-from tests.api.bodies import pora_body, slow_pora_body
+from tests.api.bodies import pora_body, slow_pora_body, small_scene
 from tests.api.protobodies import to_message
 
 
@@ -101,3 +101,32 @@ def test_concurrent_requests_are_batched(make_server) -> None:
     one = float(re.search(r'pora_batch_size_bucket\{le="1.0"\} (\S+)', metrics).group(1))
     total = float(re.search(r"pora_batch_size_count (\S+)", metrics).group(1))
     assert total < 17 and one < total, metrics
+
+
+def _batch_sizes(url: str) -> tuple[float, float]:
+    """(batches of one job, all batches) from the server's batch-size histogram."""
+    metrics = httpx.get(f"{url}/metrics").text
+    one = float(re.search(r'pora_batch_size_bucket\{le="1.0"\} (\S+)', metrics).group(1))
+    total = float(re.search(r"pora_batch_size_count (\S+)", metrics).group(1))
+    return one, total
+
+
+def test_concurrent_encodes_are_batched_and_give_each_scene_its_own_latent(make_server) -> None:
+    srv = make_server(model="production", max_batch=8, max_wait_ms=20)
+    url = srv.ports.http_url
+    scenes = [small_scene(n_others=k) for k in (1, 2, 3, 4)]
+    alone = [httpx.post(f"{url}/encode", json={"scene": sc}, timeout=60).json()["latent"] for sc in scenes]
+    one_before, total_before = _batch_sizes(url)
+
+    async def burst() -> list[httpx.Response]:
+        async with httpx.AsyncClient(base_url=url, timeout=60) as c:
+            return await asyncio.gather(*[c.post("/encode", json={"scene": scenes[i % 4]}) for i in range(16)])
+
+    answers = asyncio.run(burst())
+    assert all(r.status_code == 200 for r in answers)
+    one, total = _batch_sizes(url)
+    assert total - total_before < 16 and one - one_before < total - total_before  # some batch held several
+    for i, r in enumerate(answers):  # batch-mates do not mix: each answer is its own scene's latent
+        got, want = r.json()["latent"], alone[i % 4]
+        assert len(got) == len(want)
+        assert max(abs(a - b) for a, b in zip(got, want, strict=True)) < 1e-4
