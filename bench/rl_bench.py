@@ -7,7 +7,8 @@ SUMO steps) plus the server calls its reward needs (/surrogates for the conflict
 /pora for the PORA metric); the "state" observation is used unless --observation latent.
 Per metric it also reports where a step's time goes (the client's CPU, the time spent waiting
 for answers, the server's own compute from `timing_ms`), the same step with the latent
-observation (one more call, /encode) and two environments in SB3 subprocesses.
+observation (one more call, /encode) and two environments in SB3 subprocesses, with either
+observation (two environments' /encode calls share a batched encoder pass on the server).
 """
 
 from __future__ import annotations
@@ -193,6 +194,7 @@ def main(args: argparse.Namespace) -> int:
                 other = "latent" if args.observation == "state" else "state"
                 one[f"{other}_steps_per_s"] = _env_steps(cfg(other), args.steps)["steps_per_s"]
                 one["subproc_2_envs_steps_per_s"] = _vec_steps(cfg(args.observation), args.steps // 2)
+                one[f"subproc_2_envs_{other}_steps_per_s"] = _vec_steps(cfg(other), args.steps // 2)
                 results["decision_steps"][metric] = one
                 rate = one["steps_per_s"]
                 target = TARGET_STEPS_PER_S_PER_CORE[metric]
@@ -206,6 +208,7 @@ def main(args: argparse.Namespace) -> int:
                     ("server_predict_ms", "  of which the model predict"),
                     (f"{other}_steps_per_s", f"env steps/s, {other} observation"),
                     ("subproc_2_envs_steps_per_s", "env steps/s, 2 envs in subprocesses"),
+                    (f"subproc_2_envs_{other}_steps_per_s", f"env steps/s, 2 envs, {other} observation"),
                 ):
                     rows.append({"case": f"  {metric}: {label}", "value": one[key]})
             tasks = [
