@@ -35,14 +35,17 @@ from service.api.schemas import (
 )
 from service.api.settings import ServerSettings
 
-__all__ = ["INLINE_PARSE_BYTES", "Request", "Runtime", "warmup_request"]
+__all__ = ["INLINE_ALONE_BYTES", "INLINE_PARSE_BYTES", "Request", "Runtime", "warmup_request"]
 
 log = logging.getLogger("pora.server")
 T = TypeVar("T")
 Request = PoraRequest | SurrogatesRequest | HeatmapsRequest | EncodeRequest
 # Bodies up to this size convert on the loop (a thread hop costs more); larger ones on the parsing thread,
-# unless the request is the only one in flight: then nothing else waits on the loop meanwhile.
+# unless the request is the only one in flight and its body is a planner request's size: then nothing
+# else waits on the loop meanwhile, and the loop is held for milliseconds (a 16 MiB heatmap upload would
+# hold it for a few hundred, so health checks would wait: those still go to the thread).
 INLINE_PARSE_BYTES = 64 * 1024
+INLINE_ALONE_BYTES = 1024 * 1024
 
 
 def _with_batch_timing(resp: PoraResponse | SurrogatesResponse, share: Batched) -> None:
@@ -120,7 +123,7 @@ class Runtime:
         Alone (the only admitted request, which both transports count before converting), the hop to the
         parsing thread and back would only add its cost (about 0.4 ms on a 330 KiB planner request here).
         """
-        if size <= INLINE_PARSE_BYTES or self.in_flight <= 1:
+        if size <= INLINE_PARSE_BYTES or (self.in_flight <= 1 and size <= INLINE_ALONE_BYTES):
             return collector_paused(fn, *args)
         return await asyncio.get_running_loop().run_in_executor(self.parser, collector_paused, fn, *args)
 

@@ -6,7 +6,7 @@ import asyncio
 import threading
 
 from service.api.model_loader import load_model
-from service.api.runtime import INLINE_PARSE_BYTES, Runtime
+from service.api.runtime import INLINE_ALONE_BYTES, INLINE_PARSE_BYTES, Runtime
 from service.api.settings import ServerSettings
 
 
@@ -23,7 +23,7 @@ def _thread_of(rt: Runtime, size: int, others_in_flight: int) -> str:
     return asyncio.run(main())
 
 
-def test_small_bodies_and_lone_requests_convert_on_the_loop_the_rest_on_the_parsing_thread() -> None:
+def test_small_bodies_and_lone_planner_requests_convert_on_the_loop_the_rest_on_the_parsing_thread() -> None:
     rt = Runtime(ServerSettings(), load_model("kinematic"))
     try:
         loop_thread = threading.current_thread().name
@@ -31,6 +31,8 @@ def test_small_bodies_and_lone_requests_convert_on_the_loop_the_rest_on_the_pars
         assert _thread_of(rt, INLINE_PARSE_BYTES, others_in_flight=3) == loop_thread
         assert _thread_of(rt, big, others_in_flight=0) == loop_thread  # alone: a hop would only add its cost
         assert _thread_of(rt, big, others_in_flight=1).startswith("pora-parse")
+        # A huge body goes to the thread even alone: parsing it on the loop would stall health checks.
+        assert _thread_of(rt, INLINE_ALONE_BYTES + 1, others_in_flight=0).startswith("pora-parse")
         assert rt.in_flight == 0
     finally:
         rt.parser.shutdown(wait=True)
