@@ -92,23 +92,21 @@ def test_deadlines_504_and_deadline_exceeded(make_server) -> None:
     assert re.search(r'pora_rejected_total\{reason="deadline"\} [1-9]', metrics)
 
 
-def test_concurrent_requests_are_batched(make_server) -> None:
-    srv = make_server(max_batch=8, max_wait_ms=20)
-    results = asyncio.run(_burst(srv.ports.http_url, 16, pora_body(2)))
-    assert all(c == 200 for c, _ in results)
-    metrics = httpx.get(f"{srv.ports.http_url}/metrics").text
-    # Some batch held more than one job: the +Inf bucket exceeds the "le=1" bucket.
-    one = float(re.search(r'pora_batch_size_bucket\{le="1.0"\} (\S+)', metrics).group(1))
-    total = float(re.search(r"pora_batch_size_count (\S+)", metrics).group(1))
-    assert total < 17 and one < total, metrics
-
-
 def _batch_sizes(url: str) -> tuple[float, float]:
     """(batches of one job, all batches) from the server's batch-size histogram."""
     metrics = httpx.get(f"{url}/metrics").text
     one = float(re.search(r'pora_batch_size_bucket\{le="1.0"\} (\S+)', metrics).group(1))
     total = float(re.search(r"pora_batch_size_count (\S+)", metrics).group(1))
     return one, total
+
+
+def test_concurrent_requests_are_batched(make_server) -> None:
+    srv = make_server(max_batch=8, max_wait_ms=20)
+    results = asyncio.run(_burst(srv.ports.http_url, 16, pora_body(2)))
+    assert all(c == 200 for c, _ in results)
+    # Some batch held more than one job: the +Inf bucket exceeds the "le=1" bucket.
+    one, total = _batch_sizes(srv.ports.http_url)
+    assert total < 17 and one < total
 
 
 def test_concurrent_encodes_are_batched_and_give_each_scene_its_own_latent(make_server) -> None:
