@@ -21,8 +21,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-import torch
 
 from service.api.schemas import Scene
 from service.errors import EncoderUnavailable
@@ -81,48 +81,106 @@ def kinematic_heatmaps(
     if int((wid * hei).sum()) == 0:
         return np.zeros((k_len, rows, cols), dtype=np.float32)
 
-    # Every window row of every (participant, step), then every cell of those rows, without a
-    # Python loop. Along a row only the column changes, so u and v are affine in it: each cell
-    # costs two multiply-adds and four normal CDFs, all in float32.
-    pair_of_row = np.repeat(np.arange(wid.size), hei)
-    row_starts = np.cumsum(hei) - hei
-    row_in_win = np.arange(pair_of_row.size) - row_starts[pair_of_row]
-    rr_row = r0.ravel()[pair_of_row] + row_in_win
-    dy_row = grid.y_min + (rr_row + 0.5) * res - cy.ravel()[pair_of_row]
-    dx0_row = grid.x_min + (c0.ravel()[pair_of_row] + 0.5) * res - cx.ravel()[pair_of_row]
-    cp, sp = c.ravel()[pair_of_row], s.ravel()[pair_of_row]
-    # Scaled by 1 / (sigma sqrt 2) so that Phi(a) - Phi(b) = (erf(a') - erf(b')) / 2.
-    inv_l = 1.0 / (np.sqrt(2.0) * sig_l.ravel()[pair_of_row])
-    inv_w = 1.0 / (np.sqrt(2.0) * sig_w.ravel()[pair_of_row])
-    u0 = ((cp * dx0_row + sp * dy_row) * inv_l).astype(np.float32)  # u / sigma_long at the row's first cell
-    du = (cp * res * inv_l).astype(np.float32)
-    v0 = ((-sp * dx0_row + cp * dy_row) * inv_w).astype(np.float32)
-    dv = (-sp * res * inv_w).astype(np.float32)
-    hl = (0.5 * np.repeat(arrays.other_lengths, k_len)[pair_of_row] * inv_l).astype(np.float32)
-    hw = (0.5 * np.repeat(arrays.other_widths, k_len)[pair_of_row] * inv_w).astype(np.float32)
-    base_flat = ((pair_of_row % k_len) * rows + rr_row) * cols + c0.ravel()[pair_of_row]
+    # One compiled pass over every window cell: p_n multiplied into the free space prod_n (1 - p_n).
+    inv_l = 1.0 / (np.sqrt(2.0) * sig_l)  # scaled so that Phi(a) - Phi(b) = (erf(a') - erf(b')) / 2
+    inv_w = 1.0 / (np.sqrt(2.0) * sig_w)
+    step = np.broadcast_to(np.arange(k_len), tau.shape)
+    free = np.ones(k_len * rows * cols, dtype=np.float32)
+    flat = lambda a: np.ascontiguousarray(a, dtype=np.float64).ravel()  # noqa: E731
+    _free_space(
+        free,
+        np.ascontiguousarray(step, dtype=np.int64).ravel(),
+        r0.ravel(),
+        r1.ravel(),
+        c0.ravel(),
+        c1.ravel(),
+        flat(cx - grid.x_min),
+        flat(cy - grid.y_min),
+        flat(c),
+        flat(s),
+        flat(inv_l),
+        flat(inv_w),
+        flat(0.5 * arrays.other_lengths[:, None] * inv_l),
+        flat(0.5 * arrays.other_widths[:, None] * inv_w),
+        float(res),
+        rows,
+        cols,
+    )
+    return np.subtract(np.float32(1.0), free, out=free).reshape(k_len, rows, cols)
 
-    # Row values are spread to cells with np.repeat (a plain copy, much cheaper than a gather);
-    # the erf work runs in torch, whose vectorised erf is an order of magnitude faster than scipy's ndtr.
-    # Indices are int32 (half the memory traffic of int64) and the per-cell arithmetic runs in
-    # place, in the same order as the plain expression (so the same float32 numbers).
-    w_row = wid[pair_of_row]
-    n_cells = int(w_row.sum())
-    index_dtype = np.int32 if k_len * rows * cols < 2**31 else np.int64
-    j = np.arange(n_cells, dtype=index_dtype)
-    np.subtract(j, np.repeat((np.cumsum(w_row) - w_row).astype(index_dtype), w_row), out=j)  # column in the row
-    jf = torch.from_numpy(j.astype(np.float32))
-    t = lambda a: torch.from_numpy(np.repeat(a, w_row))  # noqa: E731
-    u = torch.addcmul(t(u0), t(du), jf)
-    v = torch.addcmul(t(v0), t(dv), jf)
-    h_l = t(hl)
-    p = torch.add(u, h_l).erf_().sub_(u.sub_(h_l).erf_())  # erf(u + h_l) - erf(u - h_l)
-    h_w = t(hw)
-    p.mul_(torch.add(v, h_w).erf_().sub_(v.sub_(h_w).erf_())).mul_(0.25)
-    flat = np.add(j, np.repeat(base_flat.astype(index_dtype), w_row), out=j)  # j is spent: reuse it
-    log_free = torch.zeros(k_len * rows * cols, dtype=torch.float32)
-    log_free.index_add_(0, torch.from_numpy(flat), p.clamp_(max=1.0 - 1e-6).neg_().log1p_())
-    return torch.expm1(log_free).neg_().reshape(k_len, rows, cols).numpy()
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _erf(a: float) -> float:
+    """erf(a) to 1e-7: the odd-13 / even-8 rational fit on [-4, 4] that Eigen and XLA use for float32
+    (beyond it float32 rounds erf to +-1), evaluated in float64. Polynomials vectorise; libm's erf
+    (numba's math.erf) does not and took 9 ms where this takes 1."""
+    x = min(max(a, -4.0), 4.0)
+    x2 = x * x
+    p = x2 * -2.72614225801306e-10 + 2.77068142495902e-08
+    p = x2 * p - 2.10102402082508e-06
+    p = x2 * p - 5.69250639462346e-05
+    p = x2 * p - 7.34990630326855e-04
+    p = x2 * p - 2.95459980854025e-03
+    p = x2 * p - 1.60960333262415e-02
+    q = x2 * -1.45660718464996e-05 - 2.13374055278905e-04
+    q = x2 * q - 1.68282697438203e-03
+    q = x2 * q - 7.37332916720468e-03
+    q = x2 * q - 1.42647390514189e-02
+    return x * p / q
+
+
+@numba.njit(inline="never", fastmath=True, error_model="numpy", boundscheck=False)
+def _free_row(row: np.ndarray, u0: float, du: float, v0: float, dv: float, hl: float, hw: float) -> None:
+    """row[j] *= 1 - p at the cells u = u0 + j du, v = v0 + j dv (in sigma-sqrt-2 units) of one window row.
+
+    A function of its own so that its loop vectorises: inside the window loop LLVM cannot tell
+    `row` from the window arrays, and the loop stayed scalar (2.2 ms instead of 1.2 here).
+    """
+    for j in range(row.size):
+        u = u0 + du * j
+        v = v0 + dv * j
+        p = 0.25 * (_erf(u + hl) - _erf(u - hl)) * (_erf(v + hw) - _erf(v - hw))
+        row[j] *= np.float32(max(1.0 - p, 1e-6))  # p <= 1 - 1e-6, as the log-space form clamped
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy", boundscheck=False)
+def _free_space(
+    free: np.ndarray,
+    step: np.ndarray,
+    r0: np.ndarray,
+    r1: np.ndarray,
+    c0: np.ndarray,
+    c1: np.ndarray,
+    cx: np.ndarray,
+    cy: np.ndarray,
+    cos_h: np.ndarray,
+    sin_h: np.ndarray,
+    inv_l: np.ndarray,
+    inv_w: np.ndarray,
+    hl: np.ndarray,
+    hw: np.ndarray,
+    res: float,
+    rows: int,
+    cols: int,
+) -> None:
+    """free [K * rows * cols] *= 1 - p_n over each (participant, step) n's window [r0, r1) x [c0, c1).
+
+    cx, cy: the footprint centre from the grid's corner; cos_h, sin_h: its heading in the grid
+    frame; hl, hw: half length and width, like u and v scaled by inv_l, inv_w.
+    """
+    for n in range(step.size):
+        width = c1[n] - c0[n]
+        if width <= 0:
+            continue
+        dx0 = (c0[n] + 0.5) * res - cx[n]  # the window's first column, from the centre
+        du = cos_h[n] * res * inv_l[n]  # along a row only the column changes: u and v are affine in it
+        dv = -sin_h[n] * res * inv_w[n]
+        for r in range(r0[n], r1[n]):
+            dy = (r + 0.5) * res - cy[n]
+            u0 = (cos_h[n] * dx0 + sin_h[n] * dy) * inv_l[n]
+            v0 = (-sin_h[n] * dx0 + cos_h[n] * dy) * inv_w[n]
+            start = (step[n] * rows + r) * cols + c0[n]
+            _free_row(free[start : start + width], u0, du, v0, dv, hl[n], hw[n])
 
 
 class KinematicPredictor:

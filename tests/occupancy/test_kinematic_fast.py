@@ -1,8 +1,11 @@
-"""The kinematic heatmaps agree with the implementation they replaced, on random scenes, to 1e-6.
+"""The kinematic heatmaps agree with the exact closed form and with the implementation they replaced.
 
 The kinematic predictor is the baseline every learned model is measured against (and issue 2's
-reference), so a faster form must give the same heatmaps; the previous form is kept here as it
-was.
+reference), so a faster form must give the same heatmaps. The previous form is kept here as it
+was (torch's float32 erf and float32 cell arithmetic, summed in log space); run in float64 it is
+the exact closed form on the same windows. The compiled form (a rational erf evaluated in float64,
+one float32 product per cell) is within 2e-7 of exact where the previous one was within 1.4e-6,
+so the two agree to 2e-6, no longer to the previous test's 1e-6.
 """
 
 from __future__ import annotations
@@ -27,8 +30,12 @@ def _previous_heatmaps(
     grid: GridSpec,
     times_s: Sequence[float],
     config: KinematicConfig | None = None,
+    dtype: type = np.float32,
 ) -> np.ndarray:
-    """`kinematic_heatmaps` as it was before its per-cell work was restructured (commit b71dfd7)."""
+    """`kinematic_heatmaps` as it was before its per-cell work was restructured (commit b71dfd7).
+
+    With float64 `dtype` the same steps in float64 throughout: the exact closed form on the windows.
+    """
     cfg = config or KinematicConfig()
     times = np.asarray(times_s, dtype=np.float64)
     k_len, rows, cols, res = times.size, grid.rows, grid.cols, grid.resolution_m
@@ -74,26 +81,26 @@ def _previous_heatmaps(
     # Scaled by 1 / (sigma sqrt 2) so that Phi(a) - Phi(b) = (erf(a') - erf(b')) / 2.
     inv_l = 1.0 / (np.sqrt(2.0) * sig_l.ravel()[pair_of_row])
     inv_w = 1.0 / (np.sqrt(2.0) * sig_w.ravel()[pair_of_row])
-    u0 = ((cp * dx0_row + sp * dy_row) * inv_l).astype(np.float32)  # u / sigma_long at the row's first cell
-    du = (cp * res * inv_l).astype(np.float32)
-    v0 = ((-sp * dx0_row + cp * dy_row) * inv_w).astype(np.float32)
-    dv = (-sp * res * inv_w).astype(np.float32)
-    hl = (0.5 * np.repeat(arrays.other_lengths, k_len)[pair_of_row] * inv_l).astype(np.float32)
-    hw = (0.5 * np.repeat(arrays.other_widths, k_len)[pair_of_row] * inv_w).astype(np.float32)
+    u0 = ((cp * dx0_row + sp * dy_row) * inv_l).astype(dtype)  # u / sigma_long at the row's first cell
+    du = (cp * res * inv_l).astype(dtype)
+    v0 = ((-sp * dx0_row + cp * dy_row) * inv_w).astype(dtype)
+    dv = (-sp * res * inv_w).astype(dtype)
+    hl = (0.5 * np.repeat(arrays.other_lengths, k_len)[pair_of_row] * inv_l).astype(dtype)
+    hw = (0.5 * np.repeat(arrays.other_widths, k_len)[pair_of_row] * inv_w).astype(dtype)
     base_flat = ((pair_of_row % k_len) * rows + rr_row) * cols + c0.ravel()[pair_of_row]
 
     # Row values are spread to cells with np.repeat (a plain copy, much cheaper than a gather);
     # the erf work runs in torch, whose vectorised erf is an order of magnitude faster than scipy's ndtr.
     w_row = wid[pair_of_row]
     j = np.arange(int(w_row.sum()), dtype=np.int64) - np.repeat(np.cumsum(w_row) - w_row, w_row)
-    jf = torch.from_numpy(j.astype(np.float32))
+    jf = torch.from_numpy(j.astype(dtype))
     t = lambda a: torch.from_numpy(np.repeat(a, w_row))  # noqa: E731
     u = torch.addcmul(t(u0), t(du), jf)
     v = torch.addcmul(t(v0), t(dv), jf)
     h_l, h_w = t(hl), t(hw)
     p = (torch.erf(u + h_l) - torch.erf(u - h_l)).mul_(torch.erf(v + h_w) - torch.erf(v - h_w)).mul_(0.25)
     flat = torch.from_numpy(np.repeat(base_flat, w_row) + j)
-    log_free = torch.zeros(k_len * rows * cols, dtype=torch.float32)
+    log_free = torch.zeros(k_len * rows * cols, dtype=torch.float64 if dtype is np.float64 else torch.float32)
     log_free.index_add_(0, flat, torch.log1p(-p.clamp_(max=1.0 - 1e-6)))
     return (-torch.expm1(log_free)).reshape(k_len, rows, cols).numpy()
 
@@ -109,7 +116,9 @@ def test_heatmaps_equal_the_previous_form(seed: int) -> None:
         got = kinematic_heatmaps(arr, grid, times, cfg)
         want = _previous_heatmaps(arr, grid, times, cfg)
         assert got.shape == want.shape and got.dtype == want.dtype
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+        exact = _previous_heatmaps(arr, grid, times, cfg, np.float64)
+        np.testing.assert_allclose(got, exact, rtol=0, atol=3e-7)
 
 
 def test_the_predictor_equals_the_previous_form_on_the_bench_scene() -> None:
@@ -118,5 +127,25 @@ def test_the_predictor_equals_the_previous_form_on_the_bench_scene() -> None:
 
     sc = Scene.model_validate(_scene(np.random.default_rng(0), m=31))
     got = KinematicPredictor().predict([sc], GridSpec(), TIMES)[0]
-    want = _previous_heatmaps(scene_arrays(sc), ego_grid(sc, GridSpec()), TIMES)
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    want = _previous_heatmaps(scene_arrays(sc), ego_grid(sc, GridSpec()), TIMES, dtype=np.float64)
+    np.testing.assert_allclose(got, want, rtol=0, atol=3e-7)
+
+
+def test_the_compiled_erf_is_within_1e_7_everywhere() -> None:
+    import math
+
+    import numba
+
+    from service.occupancy.kinematic import _erf
+
+    @numba.njit
+    def erf_each(x: np.ndarray) -> np.ndarray:
+        out = np.empty_like(x)
+        for i in range(x.size):
+            out[i] = _erf(x[i])
+        return out
+
+    # Past +-4 the fit is clamped: erf(4) is 1 - 1.5e-8.
+    x = np.concatenate([np.linspace(-9.0, 9.0, 400_001), [0.0, 1e-12, -1e-300, 3.999999, 4.0, 4.000001]])
+    want = np.array([math.erf(v) for v in x])
+    np.testing.assert_allclose(erf_each(x), want, rtol=0, atol=1e-7)
