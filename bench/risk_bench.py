@@ -70,7 +70,7 @@ def main(args: argparse.Namespace) -> int:
     from service.risk.motion import propagate_ctra_each
     from service.risk.pora import pora
     from service.risk.safety_box import BoxGeometry
-    from service.risk.trajectory import av_path_at, resolve_headings
+    from service.risk.trajectory import CandidateStates, av_path_at, resolve_headings
     from service.risk.ttc2 import ttc2
     from service.scene_arrays import scene_arrays
     from tests.risk.reference_pora import reference_pora
@@ -122,9 +122,10 @@ def main(args: argparse.Namespace) -> int:
     c_times = [np.array([s["t_s"] for s in c["states"]]) for c in cands]
     c_states = [np.array([[s["x"], s["y"], s["vx"], s["vy"], np.nan] for s in c["states"]]) for c in cands]
     start = np.array([0.0, 0.0, 14.0, 0.0])
+    cands_padded = CandidateStates.from_rows(c_times, c_states)
 
     def run_ttc2() -> np.ndarray:
-        path = av_path_at(arr.t0, start, c_times, c_states, arr.t0 + tau, 0.0)
+        path = av_path_at(arr.t0, start, cands_padded, arr.t0 + tau, 0.0)
         prop = propagate_ctra_each(arr.others, arr.other_last_seen[:, None] + tau[None, :])
         return ttc2(
             tau,

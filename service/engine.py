@@ -7,6 +7,7 @@ each request its own heatmaps (`pora(..., heatmaps=...)`).
 
 from __future__ import annotations
 
+import math
 import operator
 import time
 from collections.abc import Mapping, Sequence
@@ -44,7 +45,7 @@ from service.risk.density import density
 from service.risk.motion import propagate_ctra_each
 from service.risk.pora import PoraConfig, decide, pora
 from service.risk.safety_box import BoxGeometry
-from service.risk.trajectory import CandidateSpanError, av_path_at, sample_candidates
+from service.risk.trajectory import CandidateSpanError, CandidateStates, av_path_at, sample_candidates
 from service.risk.ttc1 import ttc1
 from service.risk.ttc2 import ttc2
 from service.scene_arrays import ego_frame, scene_arrays
@@ -88,21 +89,24 @@ def _grid_spec(grid: GridParams | None) -> GridSpec:
 
 
 _KINEMATICS = operator.itemgetter("t_s", "x", "y", "vx", "vy")
+_HEADING = operator.methodcaller("get", "heading", math.nan)  # absent, or given as null: NaN
 _RESULTS = TypeAdapter(list[CandidateResult])
 
 
-def _candidate_arrays(cands: Sequence[Candidate]) -> tuple[list[np.ndarray], list[np.ndarray], list[str]]:
-    """Per candidate: times [S_i] and states [S_i, 5] (x, y, vx, vy, heading; NaN where no heading is given)."""
-    # One conversion for every state of every candidate, then views of it: a planner request carries thousands
-    # of states, and a flat stream of floats converts faster than an array per candidate or a list of rows.
+def _candidate_arrays(cands: Sequence[Candidate]) -> tuple[CandidateStates, list[str]]:
+    """The candidates' states, padded (`CandidateStates`), and their ids."""
+    # One conversion for every state of every candidate, then a gather into rows: a planner request
+    # carries thousands of states, and a flat stream of floats converts faster than an array per
+    # candidate or a list of rows.
     every = [s for c in cands for s in c.states]
-    kin = np.fromiter(chain.from_iterable(map(_KINEMATICS, every)), dtype=np.float64, count=5 * len(every))
-    heading = np.array([s.get("heading") for s in every], dtype=np.float64)  # None converts to NaN
+    n = len(every)
+    kin = np.fromiter(chain.from_iterable(map(_KINEMATICS, every)), dtype=np.float64, count=5 * n)
+    try:
+        heading = np.fromiter(map(_HEADING, every), dtype=np.float64, count=n)
+    except TypeError:  # a heading given as null: the slower conversion turns None into NaN
+        heading = np.array([s.get("heading") for s in every], dtype=np.float64)
     flat = np.column_stack([kin.reshape(-1, 5), heading])
-    cuts = np.cumsum([len(c.states) for c in cands])[:-1]
-    times = np.split(flat[:, 0], cuts)
-    states = np.split(flat[:, 1:], cuts)
-    return times, states, [c.id for c in cands]
+    return CandidateStates.from_flat(flat, np.array([len(c.states) for c in cands])), [c.id for c in cands]
 
 
 @dataclass
@@ -188,9 +192,9 @@ class Engine:
 
         av, parts = self._dimensions(req)
         t_pora = time.perf_counter()
-        c_times, c_states, ids = _candidate_arrays(req.candidates)
+        cands, ids = _candidate_arrays(req.candidates)
         try:
-            sampled = sample_candidates(c_times, c_states, np.asarray(times), ids, initial_heading)
+            sampled = sample_candidates(cands, np.asarray(times), ids, initial_heading)
         except CandidateSpanError as exc:
             raise RequestError(f"candidates[{exc.index}].states", str(exc)) from None
         params = req.params
@@ -255,7 +259,7 @@ class Engine:
         scene = req.scene
         arr = scene_arrays(scene)
         av_size = (req.av.length_m, req.av.width_m) if req.av else scene.ego.footprint
-        c_times, c_states, ids = _candidate_arrays(req.candidates)
+        cands, ids = _candidate_arrays(req.candidates)
         ego = arr.ego
         start = np.array([ego.x[0], ego.y[0], arr.ego_velocity[0], arr.ego_velocity[1]])
         h_s = req.horizon_s
@@ -268,7 +272,7 @@ class Engine:
                 if name not in metrics:
                     continue
                 tau = np.linspace(0.0, h_s, max(round(h_s / clock), 1) + 1)
-                path = av_path_at(arr.t0, start, c_times, c_states, arr.t0 + tau, float(ego.heading[0]))
+                path = av_path_at(arr.t0, start, cands, arr.t0 + tau, float(ego.heading[0]))
                 # A participant last seen before t0 is propagated from then (masked, not dropped).
                 prop = propagate_ctra_each(arr.others, arr.other_last_seen[:, None] + tau[None, :])
                 if name == "ttc2":
@@ -308,7 +312,7 @@ class Engine:
             timing["predict"] = (time.perf_counter() - t_pred) * 1e3
             t_den = time.perf_counter()
             # Density is scored at the heatmap times; beyond the candidate the AV holds its last velocity.
-            path = av_path_at(arr.t0, start, c_times, c_states, np.asarray(pred.times_s), float(ego.heading[0]))
+            path = av_path_at(arr.t0, start, cands, np.asarray(pred.times_s), float(ego.heading[0]))
             vals = density(
                 torch.as_tensor(pred.array, device=self.device), pred.geometry(), path.position, path.heading, av_size
             )

@@ -15,7 +15,7 @@ from service.risk.av_centred import HeatmapGeometry
 from service.risk.calibration import CalibrationResult, LabelledEpisode, calibrate_labelled
 from service.risk.pora import PoraConfig, collision_terms
 from service.risk.safety_box import BoxGeometry
-from service.risk.trajectory import CandidateSpanError, sample_candidates
+from service.risk.trajectory import CandidateSpanError, CandidateStates, sample_candidates
 
 __all__ = ["calibrate_request", "register"]
 
@@ -53,7 +53,7 @@ def _episode_terms(req: CalibrationRequest) -> list[LabelledEpisode]:
         t = np.array([s["t_s"] for s in ep.trajectory])
         st = np.array([[s["x"], s["y"], s["vx"], s["vy"], s.get("heading")] for s in ep.trajectory], dtype=np.float64)
         try:
-            sampled = sample_candidates([t], [st], times, [ep.id or f"episode {i}"])
+            sampled = sample_candidates(CandidateStates.from_rows([t], [st]), times, [ep.id or f"episode {i}"])
         except CandidateSpanError as exc:
             raise RequestError(f"episodes[{i}].trajectory", str(exc)) from None
         geo = HeatmapGeometry(

@@ -7,7 +7,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CandidateSpanError", "SampledCandidates", "av_path_at", "resolve_headings", "sample_candidates"]
+__all__ = [
+    "CandidateSpanError",
+    "CandidateStates",
+    "SampledCandidates",
+    "av_path_at",
+    "resolve_headings",
+    "sample_candidates",
+]
 
 SLOW_SPEED_MPS = 0.1  # below this the velocity direction is noise: keep the previous heading
 
@@ -32,14 +39,47 @@ class SampledCandidates:
     heading: np.ndarray  # [N, K]
 
 
-def _pad(rows: Sequence[np.ndarray]) -> np.ndarray:
-    """Ragged [S_i, F] rows padded by repeating each row's last entry: [N, S_max, F]."""
-    s_max = max(len(r) for r in rows)
-    out = np.empty((len(rows), s_max, rows[0].shape[1]), dtype=np.float64)
-    for i, r in enumerate(rows):
-        out[i, : len(r)] = r
-        out[i, len(r) :] = r[-1]
-    return out
+@dataclass(frozen=True)
+class CandidateStates:
+    """Ragged candidate states, padded by repeating each candidate's last state.
+
+    times [N, S_max]; states [N, S_max, 5] columns x, y, vx, vy, heading (NaN where not given);
+    lengths [N]: S_i, each at least 1. The padding keeps interpolation and "the last state"
+    valid for every row, so the samplers need no per-candidate loop.
+    """
+
+    times: np.ndarray
+    states: np.ndarray
+    lengths: np.ndarray
+
+    @classmethod
+    def from_flat(cls, flat: np.ndarray, lengths: np.ndarray) -> CandidateStates:
+        """flat [sum S_i, 6] (t, then the five state columns), the candidates one after another."""
+        lengths = np.asarray(lengths, dtype=np.int64)
+        starts = np.cumsum(lengths) - lengths
+        s_max = int(lengths.max())
+        # Row i, slot j reads state min(j, S_i - 1) of candidate i: a gather, however ragged.
+        idx = starts[:, None] + np.minimum(np.arange(s_max)[None, :], lengths[:, None] - 1)
+        padded = np.asarray(flat, dtype=np.float64)[idx]
+        return cls(times=padded[..., 0], states=padded[..., 1:], lengths=lengths)
+
+    @classmethod
+    def from_rows(cls, times: Sequence[np.ndarray], states: Sequence[np.ndarray]) -> CandidateStates:
+        """times[i] [S_i] and states[i] [S_i, 5] per candidate."""
+        rows = [np.column_stack([np.asarray(t, np.float64), st]) for t, st in zip(times, states, strict=True)]
+        flat = np.concatenate(rows)
+        return cls.from_flat(flat, np.array([len(t) for t in times]))
+
+    def __len__(self) -> int:
+        return int(self.lengths.size)
+
+    @property
+    def first_t(self) -> np.ndarray:
+        return self.times[:, 0]
+
+    @property
+    def last_t(self) -> np.ndarray:
+        return self.times[:, -1]  # the padding repeats the last state
 
 
 def _interp_rows(t: np.ndarray, values: np.ndarray, tq: np.ndarray) -> np.ndarray:
@@ -73,8 +113,7 @@ def resolve_headings(velocity: np.ndarray, initial: np.ndarray) -> np.ndarray:
 
 
 def sample_candidates(
-    times: Sequence[np.ndarray],
-    states: Sequence[np.ndarray],
+    cands: CandidateStates,
     t_k: np.ndarray,
     ids: Sequence[str],
     initial_heading: float | None = None,
@@ -82,18 +121,17 @@ def sample_candidates(
 ) -> SampledCandidates:
     """Interpolate each candidate at t_k.
 
-    times[i]: [S_i]; states[i]: [S_i, 5] columns x, y, vx, vy, heading (NaN where not given).
-    A candidate that does not span [t_1, t_K] raises CandidateSpanError.
+    A candidate that does not span [t_1, t_K] raises CandidateSpanError (the first such one).
     """
     t_k = np.asarray(t_k, dtype=np.float64)
-    for i, t in enumerate(times):
-        if t[0] > t_k[0] + tolerance_s or t[-1] < t_k[-1] - tolerance_s:
-            raise CandidateSpanError(i, ids[i], float(t[0]), float(t[-1]), float(t_k[0]), float(t_k[-1]))
-    tp = _pad([np.asarray(t, dtype=np.float64)[:, None] for t in times])[..., 0]
-    sp = _pad([np.asarray(s, dtype=np.float64) for s in states])
-    vals = _interp_rows(tp, sp[..., :4], t_k)
+    first, last = cands.first_t, cands.last_t
+    short = np.flatnonzero((first > t_k[0] + tolerance_s) | (last < t_k[-1] - tolerance_s))
+    if short.size:
+        i = int(short[0])
+        raise CandidateSpanError(i, ids[i], float(first[i]), float(last[i]), float(t_k[0]), float(t_k[-1]))
+    vals = _interp_rows(cands.times, cands.states[..., :4], t_k)
     # A slow first step inherits the heading the candidate states give, else the AV's at t0.
-    given = sp[:, 0, 4]
+    given = cands.states[:, 0, 4]
     fallback = 0.0 if initial_heading is None else initial_heading
     init = np.where(np.isfinite(given), given, fallback)
     heading = resolve_headings(vals[..., 2:4], init)
@@ -103,8 +141,7 @@ def sample_candidates(
 def av_path_at(
     t0: float,
     start: np.ndarray,
-    times: Sequence[np.ndarray],
-    states: Sequence[np.ndarray],
+    cands: CandidateStates,
     tq: np.ndarray,
     start_heading: float,
 ) -> SampledCandidates:
@@ -113,25 +150,23 @@ def av_path_at(
 
     Returns positions, velocities and headings [N, T].
     """
-    rows_t, rows_s = [], []
-    for t, s in zip(times, states, strict=True):
-        t = np.asarray(t, dtype=np.float64)
-        s = np.asarray(s, dtype=np.float64)[:, :4]
-        keep = t > t0 + 1e-9
-        rows_t.append(np.concatenate([[t0], t[keep]])[:, None])
-        rows_s.append(np.concatenate([start[None, :], s[keep]]))
-    tp = _pad(rows_t)[..., 0]
-    sp = _pad(rows_s)
+    n = len(cands)
+    # States at or before t0 give way to the AV's own state at t0: the times increase, so those are
+    # a prefix, and a repeated (t0, start) interpolates as the one point it stands for.
+    keep = cands.times > t0 + 1e-9
+    tp = np.concatenate([np.full((n, 1), t0), np.where(keep, cands.times, t0)], axis=1)
+    sp = np.concatenate(
+        [np.broadcast_to(start, (n, 1, 4)), np.where(keep[..., None], cands.states[..., :4], start)], axis=1
+    )
     tq = np.asarray(tq, dtype=np.float64)
     vals = _interp_rows(tp, sp, tq)
     # Past the last state the AV keeps its last velocity.
-    t_last = np.array([r[-1, 0] for r in rows_t])
-    last = np.stack([r[-1] for r in rows_s])
+    t_last, last = tp[:, -1], sp[:, -1]
     extra = np.clip(tq[None, :] - t_last[:, None], 0.0, None)
     beyond = extra > 0
     vals[..., 0] = np.where(beyond, last[:, None, 0] + last[:, None, 2] * extra, vals[..., 0])
     vals[..., 1] = np.where(beyond, last[:, None, 1] + last[:, None, 3] * extra, vals[..., 1])
     vals[..., 2] = np.where(beyond, last[:, None, 2], vals[..., 2])
     vals[..., 3] = np.where(beyond, last[:, None, 3], vals[..., 3])
-    heading = resolve_headings(vals[..., 2:4], np.full(len(times), start_heading))
+    heading = resolve_headings(vals[..., 2:4], np.full(n, start_heading))
     return SampledCandidates(position=vals[..., :2], velocity=vals[..., 2:4], heading=heading)
