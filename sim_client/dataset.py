@@ -331,6 +331,10 @@ def write_manifest(
         "counts": counts,
         "triggers": triggers,
         "collisions": sum(len(r["collisions"]) for r in records),
+        # SUMO's own list, so that collision episodes can be labelled with its times (beta calibration).
+        "collision_events": [
+            {"job": r["key"], **c} for r in sorted(records, key=lambda r: r["key"]) for c in r["collisions"]
+        ],
         "jobs": [
             {k: r[k] for k in ("key", "produced", "shortfall", "sim_end_s", "steps", "sim_steps_per_s", "wall_s")}
             for r in records

@@ -5,7 +5,7 @@
     pora train evaluate --weights W (or --model NAME/VERSION) --data DIR [--data DIR ...]
     pora train export --run RUN --name NAME --version VERSION --heldout DIR [--real DIR]
     pora train compare --data DIR --out RUN [--seeds 3 --scale 0.3]
-    pora train calibrate-beta --model NAME/VERSION --data DIR [--write]
+    pora train calibrate-beta --model NAME/VERSION --data DIR [--labels sumo|overlap] [--write]
 
 Datasets are folders in the Argoverse 2 layout (`pora sim dataset`, or the real data); each is
 cached once (features, kinematic prior, targets) under --cache-dir. Every PhaseConfig and
@@ -205,7 +205,13 @@ def _calibrate(args: argparse.Namespace) -> int:
     _guard_holdout(args.data)
     store = ModelStore()
     name, version = store.resolve(args.model)
-    params = calibrate_beta(args.data, load_predictor(f"{name}/{version}"), progress=not args.quiet)
+    params = calibrate_beta(
+        args.data,
+        load_predictor(f"{name}/{version}"),
+        progress=not args.quiet,
+        labels=args.labels,
+        exclude_scenarios=args.exclude_scenario or [],
+    )
     if args.write:
         store.update_manifest(f"{name}/{version}", calibrated_params=params)
     print(json.dumps(params, indent=1))
@@ -289,6 +295,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q = sub.add_parser("calibrate-beta", help="calibrate the Cox beta on collision episodes of training datasets")
     q.add_argument("--model", required=True, help="stored model (production or NAME/VERSION)")
     q.add_argument("--data", type=Path, action="append", required=True, help="training dataset(s) to search")
+    q.add_argument(
+        "--labels",
+        choices=["sumo", "overlap"],
+        default="sumo",
+        help="collision episodes from SUMO's collision list, labelled with SUMO's times (default), "
+        "or from footprint overlaps in the recorded futures",
+    )
+    q.add_argument(
+        "--exclude-scenario",
+        action="append",
+        metavar="NAME",
+        help="skip this scenario's samples (e.g. the model's held-out networks); repeatable",
+    )
     q.add_argument("--write", action="store_true", help="record the result in the model's manifest")
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(func=_calibrate)

@@ -1,19 +1,27 @@
 """Collision episodes from a dataset, and the Cox beta calibrated on them (the paper's first way).
 
-An episode is a sample whose perspective participant ("AV") overlaps another participant's
-footprint (oriented rectangles, separating-axis test) within the heatmap horizon after t0: the
-footprint-overlap label that cross-checks SUMO's own collisions (SPEC section 10). For each, the
-model's heatmaps at t0, the AV's recorded future states and the first overlap time form a
-`CalibrationEpisode`; `calibrate_request` (the `pora calibrate` core) then picks beta so that PORA
-peaks at the collision step in as many episodes as possible and is largest there.
+An episode is a sample whose perspective participant ("AV") collides within the heatmap horizon
+after t0. Two labels (SPEC section 10: collisions are SUMO's own, cross-checked by footprint
+overlap):
+
+* `sumo` (the default): SUMO's collision list, which the platform records per simulation job
+  (`sim_client.dataset`): the AV is the collider or the victim, and the label is SUMO's time.
+* `overlap`: the AV's recorded footprint overlaps another participant's (oriented rectangles,
+  separating-axis test), labelled with the first overlapping step. This also finds contacts
+  SUMO does not report (its lane-change and merge sideswipes are not collisions to it).
+
+For each, the model's heatmaps at t0, the AV's recorded future states and the collision time
+form a `CalibrationEpisode`; `calibrate_request` (the `pora calibrate` core) then picks beta so
+that PORA peaks at the collision step in as many episodes as possible and is largest there.
 Training datasets only: holdout data is never calibrated on.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -31,7 +39,15 @@ from service.occupancy.ground_truth import find_sample_files, footprints_at
 from service.occupancy.predictor import Predictor
 from service.occupancy.training.cache import sample_dirs
 
-__all__ = ["calibrate_beta", "find_overlap_episodes"]
+__all__ = [
+    "CollisionLabels",
+    "calibrate_beta",
+    "find_overlap_episodes",
+    "find_sumo_collision_episodes",
+    "sumo_collisions",
+]
+
+CollisionLabels = Literal["sumo", "overlap"]
 
 
 def _corners(c: np.ndarray, h: float, length: float, width: float) -> np.ndarray:
@@ -70,6 +86,60 @@ def find_overlap_episodes(root: Path, horizon_s: float = 3.0, progress: bool = T
             if any(_overlap(a, _corners(xy[j], hd[j], ln[j], wd[j])) for j in near):
                 hits.append({"sample": str(d), "t_after_t0_s": round(k * STEP_S, 3)})
                 break
+    return hits
+
+
+def sumo_collisions(root: Path) -> list[dict[str, Any]]:
+    """SUMO's collisions while a dataset was built: [{"job", "time_s", "collider", "victim", ...}].
+
+    From the manifest's `collision_events`, or, for a dataset written before the manifest carried
+    them, from the per-job records the build resumes from (`.jobs/*.json`).
+    """
+    root = Path(root)
+    manifest = root / "manifest.json"
+    if manifest.exists():
+        events = json.loads(manifest.read_text()).get("collision_events")
+        if events is not None:
+            return list(events)
+    out = []
+    for f in sorted((root / ".jobs").glob("*.json")):
+        rec = json.loads(f.read_text())
+        out += [{"job": rec["key"], **c} for c in rec.get("collisions", [])]
+    return out
+
+
+def find_sumo_collision_episodes(
+    root: Path, horizon_s: float = 3.0, exclude_scenarios: Sequence[str] = ()
+) -> list[dict[str, Any]]:
+    """[{"sample", "t_after_t0_s", "collision"}]: samples whose AV is in one of SUMO's collisions
+    within `horizon_s` after t0 (the first such collision), labelled with SUMO's time.
+
+    Samples are matched through the manifest: the job (scenario, level, seed), the focal vehicle
+    and t0 in simulation time.
+    """
+    root = Path(root)
+    manifest = root / "manifest.json"
+    if not manifest.exists():
+        raise FileNotFoundError(f"{root}: no manifest.json, so no SUMO collision list to label with")
+    samples = json.loads(manifest.read_text())["samples"]
+    by_job: dict[str, list[dict[str, Any]]] = {}
+    for c in sumo_collisions(root):
+        by_job.setdefault(c["job"], []).append(c)
+    hits = []
+    for smp in samples:
+        if smp["scenario"] in exclude_scenarios:
+            continue
+        seed = smp["id"].rsplit("-t", 1)[0].rsplit("-", 1)[-1]  # <scenario>-<level>-s<seed>-t<step>-<vehicle>
+        job = f"{smp['scenario']}__{smp['level']}__{seed}"
+        av = smp["focal_vehicle"]
+        leads = [
+            (round(c["time_s"] - smp["t0_sim_s"], 3), c)
+            for c in by_job.get(job, [])
+            if av in (c["collider"], c["victim"]) and 0.0 < c["time_s"] - smp["t0_sim_s"] <= horizon_s + 1e-9
+        ]
+        if leads and (root / smp["id"]).is_dir():
+            lead, c = min(leads, key=lambda x: x[0])
+            hits.append({"sample": str(root / smp["id"]), "t_after_t0_s": lead, "collision": c})
     return hits
 
 
@@ -113,16 +183,31 @@ def calibrate_beta(
     beta_step: float = 0.05,
     min_episodes: int = MIN_EPISODES,
     min_lead_s: float = 0.25,
+    labels: CollisionLabels = "sumo",
+    exclude_scenarios: Sequence[str] = (),
 ) -> dict[str, Any]:
     """The calibrated-params record for a manifest (beta, the criterion's figures, the episodes used).
 
-    With fewer than `min_episodes` episodes the fitted value is recorded as `beta_fit` but not
-    served: `beta` stays the SPEC default 1.0 and `calibrated` is false.
+    `labels`: whose collisions make the episodes (module docstring). With fewer than
+    `min_episodes` episodes the fitted value is recorded as `beta_fit` but not served: `beta`
+    stays the SPEC default 1.0 and `calibrated` is false.
     """
     from service.cli.calibrate import calibrate_request
 
     engine = Engine(predictors={"model": predictor}, default="model")
-    found_all = [h for d in datasets for h in find_overlap_episodes(Path(d), progress=progress)]
+    if labels == "sumo":
+        found_all = [
+            h for d in datasets for h in find_sumo_collision_episodes(Path(d), exclude_scenarios=exclude_scenarios)
+        ]
+        source = "SUMO's collision list (collider or victim), labelled with SUMO's collision time"
+    else:
+        found_all = [
+            h
+            for d in datasets
+            for h in find_overlap_episodes(Path(d), progress=progress)
+            if not any(Path(h["sample"]).name.startswith(f"{x}-") for x in exclude_scenarios)
+        ]
+        source = "samples whose AV footprint overlaps another's, labelled with the first overlapping step"
     # An overlap before the first heatmap step (t1 - dt/2 = 0.25 s) is a collision already under way
     # at t0: no heatmap step can be "the collision step", so the criterion cannot use it.
     found = [h for h in found_all if h["t_after_t0_s"] >= min_lead_s]
@@ -131,7 +216,8 @@ def calibrate_beta(
             "beta": 1.0,
             "calibrated": False,
             "episodes": 0,
-            "note": "no collision (footprint-overlap) episodes in the calibration data; SPEC default kept",
+            "labels": labels,
+            "note": f"no collision episodes ({source}) in the calibration data; SPEC default kept",
         }
     eps = [_episode(Path(h["sample"]), h["t_after_t0_s"], engine, "model") for h in found]
     resp, _ = calibrate_request(CalibrationRequest(episodes=eps, beta_max=beta_max, beta_step=beta_step))
@@ -149,6 +235,7 @@ def calibrate_beta(
         "beta_fit": resp.beta,
         "min_episodes": min_episodes,
         "method": "labelled episodes (paper's constrained criterion)",
+        "labels": labels,
         "episodes": len(eps),
         "overlapping_at_t0_skipped": len(found_all) - len(found),
         "satisfied_share": resp.satisfied_share,
@@ -156,6 +243,7 @@ def calibrate_beta(
         "mean_risk_at_collision": resp.mean_risk_at_collision,
         "episode_ids": [Path(h["sample"]).name for h in found],
         "datasets": [str(d) for d in datasets],
-        "note": "episodes: samples whose AV footprint overlaps another within 3 s of t0"
+        "excluded_scenarios": list(exclude_scenarios),
+        "note": f"episodes: {source}, 0.25-3 s after t0"
         + ("" if enough else f"; fewer than {min_episodes}: the fit is not served, beta stays 1.0"),
     }
