@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RESULTS_DIR", "machine", "print_table", "time_call", "write_results"]
+__all__ = ["RESULTS_DIR", "CpuClock", "machine", "print_table", "process_cpu_s", "time_call", "write_results"]
 
 RESULTS_DIR = Path(__file__).parent / "results"
 
@@ -34,6 +34,36 @@ def time_call(fn: Callable[[], object], repeats: int = 50, warmup: int = 5) -> d
         "min_ms": float(a.min()),
         "repeats": repeats,
     }
+
+
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, every thread) another process has used so far, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
+
+
+class CpuClock:
+    """Wall time and the CPU time of this process and of a server process, between two reads.
+
+    What a throughput target needs besides latency: a closed loop cannot exceed
+    cores / (CPU per request), however the work is scheduled, so the CPU a request costs at
+    one client bounds what more clients can gain on this machine.
+    """
+
+    def __init__(self, server_pid: int):
+        self.server_pid = server_pid
+        self._start = self._read()
+
+    def _read(self) -> tuple[float, float, float]:
+        return time.perf_counter(), time.process_time(), process_cpu_s(self.server_pid)
+
+    def restart(self) -> None:
+        self._start = self._read()
+
+    def cores_busy(self) -> dict[str, float]:
+        """Since the last (re)start: the cores this process (client) and the server kept busy on average."""
+        wall, client, server = (b - a for a, b in zip(self._start, self._read(), strict=True))
+        return {"client_cores_busy": client / wall, "server_cores_busy": server / wall}
 
 
 def machine() -> dict[str, Any]:

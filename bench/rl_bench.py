@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import machine, print_table, write_results
+from bench.common import machine, print_table, process_cpu_s, write_results
 
 TARGET_STEPS_PER_S_PER_CORE = {"pora": 100.0, "ttc1": 200.0, "ttc2": 200.0, "density": 100.0}
 
@@ -107,8 +107,13 @@ class _Waits:
         client.start_json = start_json  # post_json goes through it too
 
 
-def _env_steps(cfg: Any, steps: int) -> dict[str, float]:
-    """One environment, the zero action: steps/s over `steps` decision steps and per-step costs (ms)."""
+def _env_steps(cfg: Any, steps: int, server_pid: int) -> dict[str, float]:
+    """One environment, the zero action: steps/s over `steps` decision steps and per-step costs (ms).
+
+    `cpu_ms_per_step` is the client's and the server's CPU together: a step cannot cost a core
+    less, so 1000 / it bounds the steps per second per core on this machine whatever runs in
+    parallel (`steps_per_s_per_core_bound`).
+    """
     from sim_client.env import PoraDrivingEnv
 
     env = PoraDrivingEnv(cfg)
@@ -118,13 +123,14 @@ def _env_steps(cfg: Any, steps: int) -> dict[str, float]:
             env.step(np.zeros(2, np.float32))
         waits = _Waits(env.client)
         zero = np.zeros(2, np.float32)
-        wall = cpu = 0.0
+        wall = cpu = server_cpu = 0.0
         resets = 0
         for _ in range(steps):
-            t, c = time.perf_counter(), time.process_time()
+            t, c, sc = time.perf_counter(), time.process_time(), process_cpu_s(server_pid)
             _, _, term, trunc, _ = env.step(zero)
             wall += time.perf_counter() - t
             cpu += time.process_time() - c
+            server_cpu += process_cpu_s(server_pid) - sc  # in clock ticks (10 ms): summed over the steps
             if term or trunc:
                 # An episode's start (30 s of SUMO warm-up) is not a decision step: left out of the
                 # timing (and of the waits), counted in "resets"; episodes/s below include it.
@@ -141,6 +147,9 @@ def _env_steps(cfg: Any, steps: int) -> dict[str, float]:
         "wait_ms": 1e3 * waits.wait_s / steps,  # blocked on the server after the SUMO substeps
         "server_ms": waits.server_ms / steps,  # the server's timing_ms totals (/surrogates, /pora)
         "server_predict_ms": waits.predict_ms / steps,  # of which the model's predict (PORA, density)
+        "server_cpu_ms": 1e3 * server_cpu / steps,  # the server process's CPU: every call, transport included
+        "cpu_ms_per_step": 1e3 * (cpu + server_cpu) / steps,
+        "steps_per_s_per_core_bound": steps / (cpu + server_cpu),
         "resets": resets,
     }
 
@@ -190,9 +199,12 @@ def main(args: argparse.Namespace) -> int:
                         max_episode_s=1e9,
                     )
 
-                one = _env_steps(cfg(args.observation), args.steps)
+                one = _env_steps(cfg(args.observation), args.steps, proc.pid)
                 other = "latent" if args.observation == "state" else "state"
-                one[f"{other}_steps_per_s"] = _env_steps(cfg(other), args.steps)["steps_per_s"]
+                two = _env_steps(cfg(other), args.steps, proc.pid)
+                one[f"{other}_steps_per_s"] = two["steps_per_s"]
+                one[f"{other}_cpu_ms_per_step"] = two["cpu_ms_per_step"]
+                one[f"{other}_steps_per_s_per_core_bound"] = two["steps_per_s_per_core_bound"]
                 one["subproc_2_envs_steps_per_s"] = _vec_steps(cfg(args.observation), args.steps // 2)
                 one[f"subproc_2_envs_{other}_steps_per_s"] = _vec_steps(cfg(other), args.steps // 2)
                 results["decision_steps"][metric] = one
@@ -206,7 +218,10 @@ def main(args: argparse.Namespace) -> int:
                     ("wait_ms", "waiting for the server ms/step"),
                     ("server_ms", "server compute ms/step"),
                     ("server_predict_ms", "  of which the model predict"),
+                    ("server_cpu_ms", "server CPU ms/step (every call, transport included)"),
+                    ("steps_per_s_per_core_bound", "bound per core: 1000 / (client + server CPU ms/step)"),
                     (f"{other}_steps_per_s", f"env steps/s, {other} observation"),
+                    (f"{other}_steps_per_s_per_core_bound", f"  bound per core, {other} observation"),
                     ("subproc_2_envs_steps_per_s", "env steps/s, 2 envs in subprocesses"),
                     (f"subproc_2_envs_{other}_steps_per_s", f"env steps/s, 2 envs, {other} observation"),
                 ):
@@ -245,7 +260,9 @@ def main(args: argparse.Namespace) -> int:
         "targets_steps_per_s_per_core": TARGET_STEPS_PER_S_PER_CORE,
         "notes": "Decision steps: the zero action after 30 s warm-up, one environment and the server on a "
         "shared 2-core machine (load in machine and at the end); client_cpu_ms is the environment process's CPU, "
-        "wait_ms the time it blocked on answers after its SUMO substeps, server_ms the server's timing_ms totals. "
+        "wait_ms the time it blocked on answers after its SUMO substeps, server_ms the server's timing_ms totals, "
+        "server_cpu_ms the server process's CPU (from /proc, 10 ms ticks summed over the steps); "
+        "steps_per_s_per_core_bound = 1000 / (client_cpu_ms + server_cpu_ms), the most one core could do. "
         "Episodes: 10 s of the cruise policy; Ray timings include starting a local cluster.",
     }
     path = write_results("rl", payload)

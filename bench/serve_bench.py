@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import machine, print_table, write_results
+from bench.common import CpuClock, machine, print_table, write_results
 
 READY = re.compile(r"ready: REST on (http://\S+), gRPC on (\S+) ")
 TARGETS = {"overhead_p50_ms": 2.0, "throughput_c32_over_c1": 2.0, "rss_mib": 1024.0, "rest_c1_alone_p50_ms": 25.0}
@@ -447,12 +447,17 @@ def main(args: argparse.Namespace) -> int:
                 backoff = args.refusal_backoff_ms / 1e3
                 key = ("rest", "/pora") if transport == "rest" else ("grpc", "ScorePora")
                 before = _server_buckets(server.url).get(key, [])
+                clock = CpuClock(server.proc.pid)
                 if c == 1:
                     res = _one_client(transport, server, body_bytes, msg, args.seconds)
                 elif transport == "rest":
                     res = asyncio.run(_rest_level(server.url, body_bytes, c, args.seconds, backoff))
                 else:
                     res = asyncio.run(_grpc_level(server.target, msg, c, args.seconds, backoff))
+                busy = clock.cores_busy()  # over the level, its 0.5 s warm-up included: the same load
+                res.update(busy)
+                # CPU (client + server) per answered request: what bounds a closed loop's throughput.
+                res["cpu_ms_per_request"] = 1e3 * sum(busy.values()) / res["throughput_rps"]
                 res.update(_server_quantiles(before, _server_buckets(server.url).get(key, [])))
                 rows.append(
                     {"transport": transport, "concurrency": c, "mode": "alone", "overload": c == args.overload, **res}
@@ -478,9 +483,15 @@ def main(args: argparse.Namespace) -> int:
     paired = 1 in args.concurrency
     for t, conv in (("rest", "in-process+json"), ("grpc", "in-process+proto")):
         lo, hi = level(t, c_lo), level(t, c_hi)
+        cores = os.cpu_count() or 1
         summary[t] = {
             f"p50_c{c_lo}_alone_ms": lo["p50_ms"],
             f"throughput_c{c_hi}_over_c{c_lo}": hi["throughput_rps"] / lo["throughput_rps"],
+            f"cores_busy_c{c_lo}": lo["client_cores_busy"] + lo["server_cores_busy"],
+            f"cores_busy_c{c_hi}": hi["client_cores_busy"] + hi["server_cores_busy"],
+            # At c_lo's CPU per request, all cores busy give at most this many times c_lo's throughput;
+            # only work saved per request (batching) or more cores raise it.
+            f"throughput_ratio_bound_at_c{c_lo}_cpu": cores / (lo["client_cores_busy"] + lo["server_cores_busy"]),
         }
         if paired:
             inproc, same = level("in-process", 1, "paired"), level(t, 1, "paired")
@@ -520,7 +531,7 @@ def main(args: argparse.Namespace) -> int:
     }
     path = write_results("serve", payload)
     cols = ["transport", "concurrency", "mode", "p50_ms", "p95_ms", "p99_ms", "throughput_rps", "requests"]
-    cols += ["server_p50_ms_le", "server_p99_ms_le"]
+    cols += ["server_p50_ms_le", "server_p99_ms_le", "client_cores_busy", "server_cores_busy", "cpu_ms_per_request"]
     print_table(
         [{**r, "concurrency": f"{r['concurrency']}{' (overload)' if r.get('overload') else ''}"} for r in rows], cols
     )
@@ -533,7 +544,12 @@ def main(args: argparse.Namespace) -> int:
                 f"converting body and answer {s['conversion_p50_ms']:.2f} ms of it, "
                 f"{s['overhead_beyond_conversion_p50_ms']:.2f} ms beyond)"
             )
-        print(f"{line}; throughput c{c_hi}/c{c_lo} x{s[f'throughput_c{c_hi}_over_c{c_lo}']:.2f}")
+        bound = s[f"throughput_ratio_bound_at_c{c_lo}_cpu"]
+        print(
+            f"{line}; throughput c{c_hi}/c{c_lo} x{s[f'throughput_c{c_hi}_over_c{c_lo}']:.2f} "
+            f"(cores busy {s[f'cores_busy_c{c_lo}']:.2f} at c={c_lo}, {s[f'cores_busy_c{c_hi}']:.2f} at c={c_hi}: "
+            f"at c={c_lo}'s CPU per request this machine allows at most x{bound:.2f})"
+        )
     over = [r for r in rows if r.get("overload")]
     for r in over:
         print(f"{r['transport']} overload c={r['concurrency']}: p99 {r['p99_ms']:.0f} ms, codes {r['codes']}")
