@@ -50,3 +50,61 @@ def test_ppo_learns_to_brake_behind_a_slow_vehicle(server, tmp_path) -> None:
     more = list(csv.DictReader((tmp_path / "run" / "curves.csv").open()))
     assert len(more) == len(rows) + 2
     assert int(more[-1]["timesteps"]) == 1280
+
+
+@pytest.mark.timeout(900)
+def test_training_survives_a_server_restart_and_counts_every_episode_once(tmp_path) -> None:
+    """The same seeded training with and without the server killed and restarted in the middle:
+    the clients retry, so every rollout, episode and update is the same, and none is counted twice."""
+    import threading
+    import time
+
+    from rl_helpers import make_server
+
+    road = build_straight_road(tmp_path / "straight")
+
+    def run(name: str, server_url: str) -> list[dict[str, str]]:
+        cfg = TrainConfig(
+            metric="ttc2",
+            scenarios=[road],
+            level="low",
+            timesteps=512,
+            seed=3,
+            server_url=server_url,
+            out_dir=tmp_path / name,
+            observation="state",
+            n_steps=128,
+            batch_size=64,
+            n_epochs=2,
+            warmup_s=5.0,
+            max_episode_s=10.0,
+            depart_speed_mps=15.0,
+            checkpoint_every=256,
+        )
+        train(cfg, progress=False)
+        return list(csv.DictReader((tmp_path / name / "curves.csv").open()))
+
+    srv = make_server().start()
+    try:
+        calm = run("calm", srv.url)
+        kill_at: list[float] = []
+
+        def bounce() -> None:
+            # Once the second run's first checkpoint is written (256 of its 512 steps), mid-training.
+            while not list((tmp_path / "stormy" / "checkpoints").glob("*.zip")):
+                time.sleep(0.05)
+            kill_at.append(time.monotonic())
+            srv.kill()
+            time.sleep(1.5)
+            srv.start()
+
+        t = threading.Thread(target=bounce, daemon=True)
+        t.start()
+        stormy = run("stormy", srv.url)
+        done_at = time.monotonic()
+        t.join(timeout=180)
+    finally:
+        srv.kill()
+    assert kill_at and kill_at[0] < done_at, "the server went down while the second run was training"
+    assert len(calm) == 4 and int(calm[-1]["timesteps"]) == 512
+    assert stormy == calm, (calm, stormy)
