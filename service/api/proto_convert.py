@@ -12,7 +12,6 @@ numpy arrays, never as Python lists).
 from __future__ import annotations
 
 import base64
-import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar, get_args
@@ -54,10 +53,10 @@ class _Plan:
 
     fields: tuple[_Field, ...]
     names: frozenset[str]
-    leaf: bool  # scalar fields only: converted with one C-level attrgetter call, no per-field Python
+    leaf: bool  # scalar fields only: converted by `to_dict`, compiled for the type
     plain: tuple[str, ...]  # scalar fields without presence (always in the JSON shape)
     optional: tuple[str, ...]  # proto3 `optional` scalars: in the JSON shape only when set
-    get_plain: Callable[[Message], tuple[Any, ...]]
+    to_dict: Callable[[Message], dict[str, Any]] | None  # leaf messages: their compiled converter
 
 
 _PLANS: dict[str, _Plan] = {}
@@ -80,26 +79,44 @@ def _plan(desc: Descriptor) -> _Plan:
             leaf = is_msg and not is_map and _is_leaf(f.message_type)
             fields.append(_Field(f.name, is_msg, is_map, repeated, f.has_presence, points, leaf))
         plain = tuple(f.name for f in fields if not f.presence)
-        getter = operator.attrgetter(*plain) if plain else (lambda m: ())
-        get_plain = getter if len(plain) != 1 else (lambda m, g=getter: (g(m),))
+        optional = tuple(f.name for f in fields if f.presence)
+        leaf = _is_leaf(desc)
         plan = _Plan(
             fields=tuple(fields),
             names=frozenset(f.name for f in fields),
-            leaf=_is_leaf(desc),
+            leaf=leaf,
             plain=plain,
-            optional=tuple(f.name for f in fields if f.presence),
-            get_plain=get_plain,
+            optional=optional,
+            to_dict=_compile_leaf(desc.full_name, plain, optional) if leaf else None,
         )
         _PLANS[desc.full_name] = plan
     return plan
 
 
+def _compile_leaf(full_name: str, plain: tuple[str, ...], optional: tuple[str, ...]) -> Callable[[Message], dict]:
+    """A converter for one scalar-only message type, written out as Python source once per type.
+
+    A planner request carries thousands of such messages (track and candidate states); a function
+    with the field names spelled out (one dict display, one HasField per optional field) converts
+    each in about half the time of a generic loop over the fields. Names come from the compiled
+    descriptor (identifiers by protobuf's rules), never from a request.
+    """
+    for name in plain + optional:
+        if not name.isidentifier():
+            raise ValueError(f"{full_name}: field name {name!r} is not an identifier")
+    lines = ["def to_dict(m):", "    d = {" + ", ".join(f"{n!r}: m.{n}" for n in plain) + "}"]
+    for n in optional:
+        lines += [f"    if m.HasField({n!r}):", f"        d[{n!r}] = m.{n}"]
+    lines.append("    return d")
+    namespace: dict[str, Any] = {}
+    exec(compile("\n".join(lines), f"<proto_convert {full_name}>", "exec"), namespace)
+    fn: Callable[[Message], dict] = namespace["to_dict"]
+    return fn
+
+
 def _leaf_to_dict(msg: Message, plan: _Plan) -> dict[str, Any]:
-    out = dict(zip(plan.plain, plan.get_plain(msg)))  # noqa: B905  (same length by construction)
-    for name in plan.optional:
-        if msg.HasField(name):
-            out[name] = getattr(msg, name)
-    return out
+    assert plan.to_dict is not None
+    return plan.to_dict(msg)
 
 
 def _message_to_dict(msg: Message) -> dict[str, Any]:
@@ -107,7 +124,7 @@ def _message_to_dict(msg: Message) -> dict[str, Any]:
 
     Hand-rolled rather than json_format.MessageToDict, which is several times slower on the
     thousands of track and candidate states a planner request carries; those (scalar-only
-    messages) take the leaf path, one attrgetter call each.
+    messages) take the leaf path: one compiled converter call each (`_compile_leaf`).
     """
     plan = _plan(msg.DESCRIPTOR)
     if plan.leaf:
@@ -124,8 +141,9 @@ def _message_to_dict(msg: Message) -> dict[str, Any]:
             if not f.is_msg:
                 out[f.name] = list(value)
             elif f.leaf and value:
-                sub = _plan(value[0].DESCRIPTOR)
-                out[f.name] = [_leaf_to_dict(v, sub) for v in value]
+                convert = _plan(value[0].DESCRIPTOR).to_dict
+                assert convert is not None
+                out[f.name] = list(map(convert, value))
             else:
                 out[f.name] = [_message_to_dict(v) for v in value]
         elif f.presence:
