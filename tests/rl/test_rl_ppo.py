@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+from pathlib import Path
+from typing import Any
 
 import pytest
 from rl_helpers import build_straight_road
@@ -10,26 +12,36 @@ from rl_helpers import build_straight_road
 from sim_client.rl import TrainConfig, latest_checkpoint, train
 
 
+def _straight_road_config(road: Path, server_url: str, out_dir: Path, **changes: Any) -> TrainConfig:
+    """TTC-2 PPO on the straight road behind a slow vehicle, with the state observation."""
+    base: dict[str, Any] = {
+        "metric": "ttc2",
+        "scenarios": [road],
+        "level": "low",
+        "server_url": server_url,
+        "out_dir": out_dir,
+        "observation": "state",
+        "n_steps": 128,
+        "batch_size": 64,
+        "warmup_s": 5.0,
+        "depart_speed_mps": 15.0,
+    }
+    return TrainConfig(**(base | changes))
+
+
 @pytest.mark.timeout(900)
 def test_ppo_learns_to_brake_behind_a_slow_vehicle(server, tmp_path) -> None:
     road = build_straight_road(tmp_path / "straight")
-    cfg = TrainConfig(
-        metric="ttc2",
-        scenarios=[road],
-        level="low",
+    cfg = _straight_road_config(
+        road,
+        server.url,
+        tmp_path / "run",
         timesteps=1024,
         seed=0,
-        server_url=server.url,
-        out_dir=tmp_path / "run",
-        observation="state",
-        n_steps=128,
-        batch_size=64,
         n_epochs=10,
         learning_rate=1e-3,
         log_std_init=-0.5,
-        warmup_s=5.0,
         max_episode_s=15.0,
-        depart_speed_mps=15.0,
         checkpoint_every=512,
     )
     final = train(cfg, progress=False)
@@ -64,21 +76,14 @@ def test_training_survives_a_server_restart_and_counts_every_episode_once(tmp_pa
     road = build_straight_road(tmp_path / "straight")
 
     def run(name: str, server_url: str) -> list[dict[str, str]]:
-        cfg = TrainConfig(
-            metric="ttc2",
-            scenarios=[road],
-            level="low",
+        cfg = _straight_road_config(
+            road,
+            server_url,
+            tmp_path / name,
             timesteps=512,
             seed=3,
-            server_url=server_url,
-            out_dir=tmp_path / name,
-            observation="state",
-            n_steps=128,
-            batch_size=64,
             n_epochs=2,
-            warmup_s=5.0,
             max_episode_s=10.0,
-            depart_speed_mps=15.0,
             checkpoint_every=256,
         )
         train(cfg, progress=False)
