@@ -114,11 +114,6 @@ def _compile_leaf(full_name: str, plain: tuple[str, ...], optional: tuple[str, .
     return fn
 
 
-def _leaf_to_dict(msg: Message, plan: _Plan) -> dict[str, Any]:
-    assert plan.to_dict is not None
-    return plan.to_dict(msg)
-
-
 def _message_to_dict(msg: Message) -> dict[str, Any]:
     """Proto -> the JSON body's shape: every field without presence, present optional ones, Points as [x, y].
 
@@ -127,8 +122,8 @@ def _message_to_dict(msg: Message) -> dict[str, Any]:
     messages) take the leaf path: one compiled converter call each (`_compile_leaf`).
     """
     plan = _plan(msg.DESCRIPTOR)
-    if plan.leaf:
-        return _leaf_to_dict(msg, plan)
+    if plan.to_dict is not None:  # a leaf
+        return plan.to_dict(msg)
     out: dict[str, Any] = {}
     for f in plan.fields:
         value = getattr(msg, f.name)
