@@ -53,10 +53,8 @@ class _Plan:
 
     fields: tuple[_Field, ...]
     names: frozenset[str]
-    leaf: bool  # scalar fields only: converted by `to_dict`, compiled for the type
-    plain: tuple[str, ...]  # scalar fields without presence (always in the JSON shape)
-    optional: tuple[str, ...]  # proto3 `optional` scalars: in the JSON shape only when set
-    to_dict: Callable[[Message], dict[str, Any]] | None  # leaf messages: their compiled converter
+    # Scalar fields only (a leaf): its compiled converter (`_compile_leaf`); None for other messages.
+    to_dict: Callable[[Message], dict[str, Any]] | None
 
 
 _PLANS: dict[str, _Plan] = {}
@@ -78,16 +76,13 @@ def _plan(desc: Descriptor) -> _Plan:
             points = repeated and is_msg and f.message_type.full_name.endswith(".Point")
             leaf = is_msg and not is_map and _is_leaf(f.message_type)
             fields.append(_Field(f.name, is_msg, is_map, repeated, f.has_presence, points, leaf))
+        # Fields without presence are always in the JSON shape; proto3 `optional` ones only when set.
         plain = tuple(f.name for f in fields if not f.presence)
         optional = tuple(f.name for f in fields if f.presence)
-        leaf = _is_leaf(desc)
         plan = _Plan(
             fields=tuple(fields),
             names=frozenset(f.name for f in fields),
-            leaf=leaf,
-            plain=plain,
-            optional=optional,
-            to_dict=_compile_leaf(desc.full_name, plain, optional) if leaf else None,
+            to_dict=_compile_leaf(desc.full_name, plain, optional) if _is_leaf(desc) else None,
         )
         _PLANS[desc.full_name] = plan
     return plan
