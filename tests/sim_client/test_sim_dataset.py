@@ -169,3 +169,19 @@ def test_a_local_ray_cluster_builds_the_same_dataset(
     cfg = DatasetConfig(**{**CFG.__dict__, "workers": 2})
     on_ray = build_dataset(scen, tmp_path / "ray", cfg, progress_bar=False, executor="ray")
     assert on_ray["content_hash"] == manifest["content_hash"]
+
+
+def test_the_manifest_lists_sumos_collisions_as_the_jobs_recorded_them(dataset: tuple[Path, dict]) -> None:
+    from service.occupancy.training.collisions import sumo_collisions
+
+    out, manifest = dataset
+    events = manifest["collision_events"]
+    assert len(events) == manifest["collisions"]
+    recorded = []
+    for job in sorted((out / ".jobs").glob("*.json")):
+        rec = json.loads(job.read_text())
+        recorded += [{"job": rec["key"], **c} for c in rec["collisions"]]
+    assert sorted(events, key=lambda e: (e["job"], e["time_s"])) == sorted(
+        recorded, key=lambda e: (e["job"], e["time_s"])
+    )
+    assert sumo_collisions(out) == events  # what beta calibration reads
