@@ -33,7 +33,7 @@ TARGET_STEPS_PER_S_PER_CORE = {"pora": 100.0, "ttc1": 200.0, "ttc2": 200.0, "den
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="production", help="what the server loads (production, NAME/VERSION, kinematic)")
     p.add_argument("--observation", choices=["state", "latent"], default="state")
-    p.add_argument("--steps", type=int, default=60, help="decision steps timed per metric (after 5 warm-up steps)")
+    p.add_argument("--steps", type=int, default=200, help="decision steps timed per metric (after 5 warm-up steps)")
     p.add_argument("--episodes", type=int, default=4, help="evaluation episodes per executor configuration")
     p.add_argument("--scenario", default="gen-highway-3lane")
 
