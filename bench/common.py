@@ -57,11 +57,8 @@ class CpuClock:
     def _read(self) -> tuple[float, float, float]:
         return time.perf_counter(), time.process_time(), process_cpu_s(self.server_pid)
 
-    def restart(self) -> None:
-        self._start = self._read()
-
     def cores_busy(self) -> dict[str, float]:
-        """Since the last (re)start: the cores this process (client) and the server kept busy on average."""
+        """Since construction: the cores this process (client) and the server kept busy on average."""
         wall, client, server = (b - a for a, b in zip(self._start, self._read(), strict=True))
         return {"client_cores_busy": client / wall, "server_cores_busy": server / wall}
 

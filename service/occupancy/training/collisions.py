@@ -89,18 +89,20 @@ def find_overlap_episodes(root: Path, horizon_s: float = 3.0, progress: bool = T
     return hits
 
 
-def sumo_collisions(root: Path) -> list[dict[str, Any]]:
+def sumo_collisions(root: Path, manifest: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """SUMO's collisions while a dataset was built: [{"job", "time_s", "collider", "victim", ...}].
 
-    From the manifest's `collision_events`, or, for a dataset written before the manifest carried
-    them, from the per-job records the build resumes from (`.jobs/*.json`).
+    From the manifest's `collision_events` (`manifest`: the dataset's, when the caller has read
+    it already), or, for a dataset written before the manifest carried them, from the per-job
+    records the build resumes from (`.jobs/*.json`).
     """
     root = Path(root)
-    manifest = root / "manifest.json"
-    if manifest.exists():
-        events = json.loads(manifest.read_text()).get("collision_events")
-        if events is not None:
-            return list(events)
+    path = root / "manifest.json"
+    if manifest is None and path.exists():
+        manifest = json.loads(path.read_text())
+    events = (manifest or {}).get("collision_events")
+    if events is not None:
+        return list(events)
     out = []
     for f in sorted((root / ".jobs").glob("*.json")):
         rec = json.loads(f.read_text())
@@ -121,9 +123,10 @@ def find_sumo_collision_episodes(
     manifest = root / "manifest.json"
     if not manifest.exists():
         raise FileNotFoundError(f"{root}: no manifest.json, so no SUMO collision list to label with")
-    samples = json.loads(manifest.read_text())["samples"]
+    record = json.loads(manifest.read_text())  # a few MB for a 20,000-sample dataset: read once
+    samples = record["samples"]
     by_job: dict[str, list[dict[str, Any]]] = {}
-    for c in sumo_collisions(root):
+    for c in sumo_collisions(root, record):
         by_job.setdefault(c["job"], []).append(c)
     hits = []
     for smp in samples:
