@@ -9,12 +9,14 @@ import time
 
 import grpc
 import httpx
+import numpy as np
 import pytest
 
 from service.api.grpc_stubs import pora_pb2 as pb
 from service.api.grpc_stubs import pora_pb2_grpc
 from tests.api.bodies import pora_body, slow_pora_body, small_scene
 from tests.api.protobodies import to_message
+from tests.float_bounds import as_float64, modelled_rounding_std, paths_tolerance
 
 
 async def _burst(url: str, n: int, body: dict, headers: dict | None = None) -> list[tuple[int, float]]:
@@ -124,7 +126,24 @@ def test_concurrent_encodes_are_batched_and_give_each_scene_its_own_latent(make_
     assert all(r.status_code == 200 for r in answers)
     one, total = _batch_sizes(url)
     assert total - total_before < 16 and one - one_before < total - total_before  # some batch held several
+    tolerance = [_latent_tolerance(sc) for sc in scenes]
     for i, r in enumerate(answers):  # batch-mates do not mix: each answer is its own scene's latent
-        got, want = r.json()["latent"], alone[i % 4]
-        assert len(got) == len(want)
-        assert max(abs(a - b) for a, b in zip(got, want, strict=True)) < 1e-4
+        got, want = np.asarray(r.json()["latent"]), np.asarray(alone[i % 4])
+        assert got.shape == want.shape
+        # Alone and in a batch differ by float32 rounding only; another scene's latent would not.
+        assert bool((np.abs(got - want) <= tolerance[i % 4]).all())
+        if i % 4:
+            assert bool((np.abs(np.asarray(alone[0]) - want) > tolerance[i % 4]).any())
+
+
+def _latent_tolerance(scene: dict) -> np.ndarray:  # type: ignore[type-arg]
+    """The served encoder's float32 rounding on this scene's latent, as modelled in tests/float_bounds.py
+    (the server's batch changes only the order of the encoder's sums)."""
+    from model_store.loader import load_predictor
+    from service.api.schemas import Scene
+    from service.occupancy.features import scene_features
+
+    pred = load_predictor("production")
+    inputs = as_float64(pred._tensors([scene_features(Scene.model_validate(scene), pred.cfg.features)]))
+    _, (std,) = modelled_rounding_std(pred.net, lambda net: [net.latents(inputs)[1]])
+    return paths_tolerance(std**2).numpy()[0]

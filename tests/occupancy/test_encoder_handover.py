@@ -10,13 +10,33 @@ import torch
 
 from service.occupancy.learned import LearnedPredictor
 from service.occupancy.networks import ModelConfig, OccupancyNet
+from tests.float_bounds import U32, as_float64, modelled_rounding_std, paths_tolerance
 from tests.occupancy.test_scene_vectorised import _random_scene
 
 
 @pytest.fixture(scope="module")
 def net() -> OccupancyNet:
     torch.manual_seed(0)
-    return OccupancyNet(ModelConfig())
+    m = OccupancyNet(ModelConfig()).eval()
+    # An untrained generator's last layer is zero, so its heatmaps would not depend on the latent
+    # at all and a wrong hand-over could not show: give every weight a value.
+    with torch.no_grad():
+        for p in m.parameters():
+            p.copy_(torch.randn_like(p) * (0.3 if p.dim() > 1 else 0.1))
+    return m
+
+
+def _probability_tolerance(pred: LearnedPredictor, scenes: list) -> np.ndarray:  # type: ignore[type-arg]
+    """|p(alone) - p(in a batch)| allowed by float32 rounding: the logits' modelled rounding
+    (tests/float_bounds.py) times the sigmoid's largest slope, 1/4, plus the sigmoid's own rounding."""
+    feats, prior, drivable = pred._context(scenes)
+    inputs = as_float64(pred._tensors(feats))
+
+    def logits(net: torch.nn.Module) -> list[torch.Tensor]:
+        return [net(inputs, prior.double(), drivable.double())]
+
+    _, (std,) = modelled_rounding_std(pred.net, logits)
+    return (paths_tolerance(std**2) / 4 + 4 * U32).numpy()
 
 
 @pytest.fixture
@@ -66,10 +86,15 @@ def test_a_batch_takes_what_it_can_and_encodes_the_rest(predictor: LearnedPredic
     calls = _encoder_calls(predictor)
     got = predictor.predict_trained([a, b])
     assert calls[0] == 1  # b only
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)  # b alone vs in a batch of two: float rounding
+    assert not np.array_equal(want[0], want[1])  # the heatmaps depend on the scene (and so on the latent)
+    # b encoded alone against b in a batch of two: equal to float32 rounding.
+    tol = _probability_tolerance(predictor, [a, b])
+    assert bool((np.abs(got - want) <= tol).all())
     assert len(predictor._handover) == 1  # c's entry is still there for c
     predictor._handover.take_all([predictor._context([c])[0][0]])
     assert len(predictor._handover) == 0
+    # The counter-test: another scene's heatmaps (what a mixed-up hand-over would give) are rejected.
+    assert bool((np.abs(predictor.predict_trained([a, c])[1] - want[1]) > tol[1]).any())
 
 
 def test_it_is_bounded(predictor: LearnedPredictor) -> None:

@@ -6,6 +6,15 @@ was (torch's float32 erf and float32 cell arithmetic, summed in log space); run 
 the exact closed form on the same windows. The compiled form (a rational erf evaluated in float64,
 one float32 product per cell) is within 2e-7 of exact where the previous one was within 1.4e-6,
 so the two agree to 2e-6, no longer to the previous test's 1e-6.
+
+Where the 3e-7 to exact comes from: a participant's cell probability is
+p = (erf(u+) - erf(u-)) (erf(v+) - erf(v-)) / 4 with the fit's error delta <= 1e-7 (tested
+below) in each erf, so p is off by at most (2 delta * 2 + 2 delta * 2) / 4 = 2 delta = 2e-7
+before one float32 rounding (<= 2^-24 / 2 = 3e-8 for p <= 1); 1 - prod(1 - p) adds each
+overlapping participant's error, and the random scenes' footprints, a few metres apart, rarely
+overlap where p is not tiny. The float64 intermediate arithmetic is exact by comparison. This
+follows from the fit and the float formats, on any CPU; the counter-test shows it still
+rejects a grid off by a tenth of a millimetre.
 """
 
 from __future__ import annotations
@@ -119,6 +128,15 @@ def test_heatmaps_equal_the_previous_form(seed: int) -> None:
         np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
         exact = _previous_heatmaps(arr, grid, times, cfg, np.float64)
         np.testing.assert_allclose(got, exact, rtol=0, atol=3e-7)
+
+
+def test_the_tolerance_rejects_a_grid_off_by_a_tenth_of_a_millimetre() -> None:
+    sc = _random_scene(1001)
+    arr = scene_arrays(sc)
+    grid = ego_grid(sc, GridSpec())
+    moved = ego_grid(sc, GridSpec(x_min=-24.0 + 1e-4))
+    exact = _previous_heatmaps(arr, grid, TIMES, KinematicConfig(), np.float64)
+    assert np.abs(kinematic_heatmaps(arr, moved, TIMES, KinematicConfig()) - exact).max() > 3e-7
 
 
 def test_the_predictor_equals_the_previous_form_on_the_bench_scene() -> None:

@@ -262,6 +262,32 @@ def test_a_huge_safety_box_costs_no_more_than_the_heatmap_it_can_see() -> None:
         assert np.all(out.coverage < 1.0) and np.all(out.score > 0)
 
 
+def _fused_vs_torch_tolerance(beta: float) -> float:
+    """How far the two PORA backends may differ, from float32 arithmetic alone.
+
+    Both sample the heatmap bilinearly at lattice points whose cell coordinates are computed in
+    float32: a rotation and a translation of metre coordinates (|x| < 128 m here: a few roundings
+    of at most ulp(128 m) / 2 = 3.8e-6 m = 7.6e-6 cells at 0.5 m) and the division into cells
+    (ulp(128 cells) / 2 = 3.8e-6 cells): at most about 1.2e-5 cells each. Heatmap values lie in
+    [0, 1], so bilinear interpolation moves by at most the coordinate error (its slope is at most
+    one per cell); P(C|O) <= 1 only scales that down. So each backend is within 1.2e-5 of the
+    exact value and they are within 2.4e-5 of each other; the Cox factor exp(beta (dP - 1)),
+    dP in [-1, 1], has slope at most beta in dP, which takes two such samples: up to
+    (1 + 2 beta) times more.
+    """
+    return 2.5e-5 * (1.0 + 2.0 * beta)
+
+
+def test_the_backend_tolerance_rejects_a_shifted_lattice() -> None:
+    # The counter-test: a lattice off by a millimetre (0.002 cells; an origin or half-cell slip
+    # in one backend) moves the scores far more than float32 rounding can.
+    rng = np.random.default_rng(5)
+    h, frame, x_min, y_min, pos, vel = random_case(rng, n=5, k=5)
+    ref = fast(h, frame, x_min, y_min, pos, vel, beta=1.0, backend="torch")
+    shifted = fast(h, frame, x_min + 1e-3, y_min, pos, vel, beta=1.0, backend="fused")
+    assert np.abs(shifted.per_step - ref.per_step).max() > _fused_vs_torch_tolerance(1.0)
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     seed=st.integers(0, 10_000),
@@ -286,9 +312,7 @@ def test_fused_kernel_matches_the_batched_torch_form(
     kw = {"init_heading": 0.3, "beta": beta, "lattice_res": lattice_res}
     fused = fast(*args, backend="fused", **kw)
     ref = fast(*args, backend="torch", **kw)
-    # Both sample with float32 coordinates, each about 1e-5 from exact, so they can differ by twice
-    # that (1.4e-5 at most over 1,600 seeded cases); the Cox factor scales it by up to about beta.
-    tol = 2.5e-5 * max(1.0, beta)
+    tol = _fused_vs_torch_tolerance(beta)
     np.testing.assert_allclose(fused.per_step, ref.per_step, atol=tol)
     np.testing.assert_allclose(fused.score, ref.score, atol=tol)
     np.testing.assert_allclose(fused.coverage, ref.coverage, atol=1e-12)
@@ -324,9 +348,8 @@ def test_fused_kernel_over_many_candidates_matches_torch() -> None:
     vel = np.stack([speed * np.cos(heading), speed * np.sin(heading)], -1)
     a = fast(h, (0, 0, 0), -24, -48, pos, vel, backend="fused")
     b = fast(h, (0, 0, 0), -24, -48, pos, vel, backend="torch")
-    # Cell-scale noise on a 192-cell grid: grid_sample's float32 index (ulp 1.5e-5 cells near 192)
-    # moves each form by up to ~1e-5 from the exact value, so the two may differ by twice that.
-    np.testing.assert_allclose(a.per_step, b.per_step, atol=3e-5)
+    # The derivation of _fused_vs_torch_tolerance, on a 192-cell grid (ulp(192 cells) / 2 = 7.6e-6).
+    np.testing.assert_allclose(a.per_step, b.per_step, atol=_fused_vs_torch_tolerance(1.0))
     np.testing.assert_allclose(a.coverage, b.coverage, atol=1e-12)
     np.testing.assert_allclose(a.peak_xy, b.peak_xy, atol=1e-6)
 
