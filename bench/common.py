@@ -12,7 +12,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RESULTS_DIR", "CpuClock", "machine", "print_table", "process_cpu_s", "time_call", "write_results"]
+__all__ = [
+    "RESULTS_DIR",
+    "CpuClock",
+    "machine",
+    "machine_key",
+    "print_table",
+    "process_cpu_s",
+    "time_call",
+    "write_results",
+]
 
 RESULTS_DIR = Path(__file__).parent / "results"
 
@@ -63,20 +72,47 @@ class CpuClock:
         return {"client_cores_busy": client / wall, "server_cores_busy": server / wall}
 
 
-def machine() -> dict[str, Any]:
-    import torch
+# The ISA features that decide which kernels oneDNN, OpenBLAS and numba run (and so the speed).
+ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
 
-    cpu = platform.processor() or ""
+
+def _cpuinfo() -> dict[str, str]:
+    """The first processor's fields of /proc/cpuinfo ('model name', 'vendor_id', 'flags', ...)."""
+    fields: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
+            if not line.strip():
                 break
+            key, _, value = line.partition(":")
+            fields[key.strip()] = value.strip()
     except OSError:
         pass
+    return fields
+
+
+def machine_key(cpu: str, vendor: str, cores: int | None) -> str:
+    """A folder name for one kind of machine: 'amd-epyc-2c', 'intel-xeon-2c' (vendor, family, cores)."""
+    name = cpu.lower().replace("(r)", " ").replace("(tm)", " ")
+    family = next((w for w in ("epyc", "xeon", "ryzen", "core") if w in name.split()), "cpu")
+    brand = {"authenticamd": "amd", "genuineintel": "intel"}.get(vendor.lower(), vendor.lower() or "unknown")
+    return f"{brand}-{family}-{cores or 0}c"
+
+
+def machine() -> dict[str, Any]:
+    """What a benchmark ran on: CPU model, vendor, the ISA flags that matter, cores, torch threads, load."""
+    import torch
+
+    info = _cpuinfo()
+    cpu = info.get("model name") or platform.processor() or ""
+    vendor = info.get("vendor_id", "")
+    flags = set(info.get("flags", "").split())
+    cores = os.cpu_count()
     return {
         "cpu": cpu,
-        "cores": os.cpu_count(),
+        "cpu_vendor": vendor,
+        "isa": {f: f in flags for f in ISA_FLAGS},
+        "machine_key": machine_key(cpu, vendor, cores),
+        "cores": cores,
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "python": platform.python_version(),
@@ -88,8 +124,14 @@ def machine() -> dict[str, Any]:
 
 
 def write_results(name: str, payload: dict[str, Any]) -> Path:
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    path = RESULTS_DIR / f"{name}.json"
+    """Write `payload` to bench/results/<machine_key>/<name>.json: one folder per kind of machine,
+    since figures from an Intel and an AMD VM are not comparable (compare ratios within one run)."""
+    facts = payload.get("machine")
+    if not isinstance(facts, dict) or "machine_key" not in facts:
+        raise ValueError(f"benchmark {name!r}: payload['machine'] must be bench.common.machine()'s facts")
+    folder = RESULTS_DIR / str(facts["machine_key"])
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}.json"
     path.write_text(json.dumps(payload, indent=2) + "\n")
     return path
 

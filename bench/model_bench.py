@@ -8,12 +8,20 @@ batch. Also timed: encoder + decoder together at batch 1 (target <= 15 ms) and t
 of `pora bench serve`'s /pora request (32 participants, no map), with the served predict's
 stages one by one at batch 1. Beside each, the paper's single-threaded CPU medians: encoder
 38.1 ms, decoder 85.3 ms (whole heatmap model 123.4 ms).
+
+The decoder's memory layout is measured on every run: the served channels-last copy against the
+training (contiguous) layout, alternating call by call so that the machine's drift hits both
+alike. oneDNN picks its kernels by ISA, so which layout is faster is a property of the CPU; the
+JSON records the ratio beside the machine's facts (docs/model.md, Speed).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
+import statistics
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -93,6 +101,37 @@ def _stages(pred: Any, scene: Any) -> dict[str, Callable[[], object]]:
     }
 
 
+def layout_ab(
+    served: torch.nn.Module, z: torch.Tensor, prior: torch.Tensor, drivable: torch.Tensor, repeats: int
+) -> dict[str, Any]:
+    """Median ms of the served (channels-last) decoder and a contiguous copy, calls alternating."""
+    from service.occupancy.networks.decoder import Generator
+
+    assert isinstance(served, Generator)
+    contiguous = Generator(served.cfg).eval()
+    contiguous.load_state_dict(copy.deepcopy(served.state_dict()))
+    pair = {"channels_last": served, "contiguous": contiguous}
+    times: dict[str, list[float]] = {k: [] for k in pair}
+    with torch.inference_mode():
+        for g in pair.values():
+            for _ in range(3):
+                g(z, prior, drivable)
+        for i in range(repeats):
+            order = list(pair.items()) if i % 2 else list(pair.items())[::-1]
+            for name, g in order:
+                t = time.perf_counter()
+                g(z, prior, drivable)
+                times[name].append((time.perf_counter() - t) * 1e3)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return {
+        "channels_last_median_ms": med["channels_last"],
+        "contiguous_median_ms": med["contiguous"],
+        "contiguous_over_channels_last": med["contiguous"] / med["channels_last"],
+        "served_layout": "channels_last" if served.nhwc else "contiguous",
+        "repeats": repeats,
+    }
+
+
 def main(args: argparse.Namespace) -> int:
     from model_store.store import ModelStore
     from service.occupancy.features import collate, scene_features
@@ -156,6 +195,18 @@ def main(args: argparse.Namespace) -> int:
 
             cases["served predict, /pora scene (32, no map)"] = served_serve
             cases.update(_stages(pred, scene))
+        reps_ab = args.repeats if batch == 1 else max(6, args.repeats // 5)
+        ab = layout_ab(net.generator, z, prior, drivable, reps_ab)
+        results[f"decoder_layout_b{batch}"] = {**ab, "batch": batch}
+        for layout in ("channels_last", "contiguous"):
+            rows.append(
+                {
+                    "case": f"decoder, {layout.replace('_', '-')} (A/B)",
+                    "batch": batch,
+                    "median_ms": ab[f"{layout}_median_ms"],
+                    "per_scene_ms": ab[f"{layout}_median_ms"] / batch,
+                }
+            )
         for name, fn in cases.items():
             reps = args.repeats if batch == 1 else max(5, args.repeats // 5)
             r = time_call(fn, repeats=reps, warmup=3)

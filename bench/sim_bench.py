@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import statistics
 import tempfile
@@ -32,7 +31,6 @@ import numpy as np
 __all__ = ["add_arguments", "main", "run"]
 
 INTERSECTION = "gen-signalised-4way"
-RESULTS = Path(__file__).resolve().parent / "results" / "sim.json"
 
 
 def _p95(xs: list[float]) -> float:
@@ -43,22 +41,17 @@ def _p05(xs: list[float]) -> float:
     return float(np.percentile(np.asarray(xs), 5)) if xs else float("nan")
 
 
-def machine() -> dict[str, Any]:
+def sim_machine() -> dict[str, Any]:
+    """The shared machine facts (bench.common.machine) plus what the simulation benchmark adds."""
     import sumolib
+
+    from bench.common import machine
 
     try:
         affinity = len(os.sched_getaffinity(0))
     except AttributeError:
         affinity = os.cpu_count() or 1
-    return {
-        "cores": os.cpu_count(),
-        "cores_usable": affinity,
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": platform.python_version(),
-        "sumo": getattr(sumolib, "__version__", "1.28.0"),
-        "loadavg_at_start": list(os.getloadavg()),
-    }
+    return {**machine(), "cores_usable": affinity, "sumo": getattr(sumolib, "__version__", "1.28.0")}
 
 
 def sim_steps(scenarios: list[Any], levels: tuple[str, ...], warmup_steps: int, steps: int) -> list[dict[str, Any]]:
@@ -163,7 +156,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             raise ValueError(f"the catalogue has no {INTERSECTION}")
         result: dict[str, Any] = {
             "benchmark": "sim",
-            "machine": machine(),
+            "machine": sim_machine(),
             "params": {k: v for k, v in vars(args).items() if k != "func"},
         }
         result["sim_steps"] = sim_steps(scenarios, levels, args.warmup_steps, args.steps)
@@ -200,7 +193,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def print_table(r: dict[str, Any]) -> None:
     m = r["machine"]
-    print(f"machine: {m['cores']} cores ({m['cores_usable']} usable), {m['processor']}, load {m['loadavg_at_start']}")
+    print(f"machine: {m['cpu']}, {m['cores']} cores ({m['cores_usable']} usable), load {m['load_avg_1_5_15']}")
     print(f"{'scenario':34} {'level':10} {'steps/s med':>12} {'p95 (slow)':>11} {'vehicles':>9} {'x realtime':>10}")
     for row in r["sim_steps"]:
         print(
@@ -236,14 +229,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference-samples", type=int, default=5, help="samples for the one-sim-per-sample reference")
     p.add_argument("--catalogue-samples", type=int, default=1500, help="samples over the whole catalogue (0: skip)")
     p.add_argument("--workers", type=int, default=2, help="workers for the catalogue run")
-    p.add_argument("--out", default=str(RESULTS), help="results JSON (default bench/results/sim.json)")
+    p.add_argument("--out", default=None, help="results JSON (default bench/results/<machine>/sim.json)")
 
 
 def main(args: argparse.Namespace) -> int:
+    from bench.common import write_results
+
     r = run(args)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(r, indent=2) + "\n")
+    if args.out is None:
+        out = write_results("sim", r)
+    else:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(r, indent=2) + "\n")
     print_table(r)
     print(f"\nwritten {out}")
     return 0

@@ -9,6 +9,7 @@ and for another grid by bilinear resampling of the trained grid (cells outside i
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -30,6 +31,8 @@ from service.scene_arrays import scene_arrays, scene_tracks
 
 __all__ = ["EncoderHandover", "LearnedPredictor", "model_grid"]
 
+log = logging.getLogger(__name__)
+
 
 def model_grid(cfg: ModelConfig) -> GridSpec:
     return GridSpec(cfg.resolution_m, cfg.rows, cfg.cols, cfg.x_min, cfg.y_min)
@@ -49,7 +52,10 @@ class LearnedPredictor:
         keep_freed_memory()  # per-request arrays would otherwise be paged in afresh each time
         self.net = net.to(device).eval()
         if torch.device(device).type == "cpu":
-            self.net.generator.use_channels_last()  # oneDNN's fast layout: the decoder 4.0 -> 3.3 ms here
+            # oneDNN's faster layout on both CPUs measured so far (docs/model.md, Speed); the same
+            # numbers to float32 rounding (tests/occupancy/test_decoder_layout.py).
+            self.net.generator.use_channels_last()
+            log.info("decoder layout: channels-last")
         self.cfg: ModelConfig = net.cfg
         self.name = name
         self.version = version
