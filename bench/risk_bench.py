@@ -20,6 +20,11 @@ from bench.common import machine, print_table, time_call, write_results
 
 PAPER_PORA_MS = 5.6
 TARGETS_MS = {"pora_1": 0.2, "pora_64": 2.0, "ttc2_64x32": 10.0, "kinematic_32": 10.0}
+# The targets were set on the 2-core Intel Xeon VM, where the loop reference took this long
+# (13 Dec 2026, bench/results/intel-xeon-2c/risk.json). On any other machine a target is checked
+# as a ratio to the reference measured in the same run: target / TARGET_REFERENCE_MS.
+TARGET_MACHINE = "intel-xeon-2c"
+TARGET_REFERENCE_MS = 57.9
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -144,29 +149,47 @@ def main(args: argparse.Namespace) -> int:
     req = SurrogatesRequest.model_validate({"scene": sc.model_dump(), "candidates": cands, "metrics": ["ttc1"]})
     results["ttc1_64x32_engine"] = time_call(lambda: engine.surrogates(req), max(args.repeats // 5, 5), 2)
 
+    facts = machine()
+    ref_ms = results["pora_1_reference"]["median_ms"]
+    # The targets in this machine's time: scaled by how fast the reference ran here.
+    scale = 1.0 if facts["machine_key"] == TARGET_MACHINE else ref_ms / TARGET_REFERENCE_MS
     for name, st in results.items():
         target = TARGETS_MS.get(name)
+        scaled = None if target is None else target * scale
         row = {
             "case": name,
             **{k: st[k] for k in ("median_ms", "p95_ms")},
             "target_ms": target,
-            "meets": None if target is None else st["median_ms"] <= target,
+            "target_here_ms": scaled,
+            "meets": None if scaled is None else st["median_ms"] <= scaled,
         }
+        if target is not None:
+            st["target_here_ms"] = scaled
         if name.startswith("pora_1") and name != "pora_1_reference":
             row["vs_reference"] = results["pora_1_reference"]["median_ms"] / st["median_ms"]
             row["vs_paper"] = PAPER_PORA_MS / st["median_ms"]
         rows.append(row)
     payload: dict[str, Any] = {
         "benchmark": "risk",
-        "machine": machine(),
+        "machine": facts,
         "results": results,
         "targets_ms": TARGETS_MS,
+        "targets_set_on": {"machine": TARGET_MACHINE, "reference_ms": TARGET_REFERENCE_MS},
+        "target_scale_here": scale,
         "paper_pora_1_ms": PAPER_PORA_MS,
         "notes": "pora_1_reference: the loop reference implementation from tests/risk/reference_pora.py; "
-        "ratios are speed-ups (reference or paper time / this time).",
+        "ratios are speed-ups (reference or paper time / this time); off the target machine, a target "
+        "is scaled by this run's reference / the target machine's reference.",
     }
     path = write_results("risk", payload)
-    print_table(rows, ["case", "median_ms", "p95_ms", "target_ms", "meets", "vs_reference", "vs_paper"])
+    print_table(
+        rows, ["case", "median_ms", "p95_ms", "target_ms", "target_here_ms", "meets", "vs_reference", "vs_paper"]
+    )
+    if scale != 1.0:
+        print(
+            f"targets set on {TARGET_MACHINE} (reference {TARGET_REFERENCE_MS} ms); here the reference took "
+            f"{ref_ms:.1f} ms, so each target is checked at x{scale:.2f}"
+        )
     print(
         f"machine: {payload['machine']['cpu']}, {payload['machine']['cores']} cores, "
         f"torch threads {payload['machine']['torch_threads']}; results: {path}"

@@ -11,7 +11,7 @@ Measures, on this machine:
 * samples per second over the whole catalogue (every scenario and level) with the given
   workers, and the time a default dataset (20,000 samples) would take at that rate.
 
-Results go to bench/results/sim.json.
+Results go to bench/results/<machine>/sim.json.
 """
 
 from __future__ import annotations
