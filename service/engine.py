@@ -42,7 +42,7 @@ from service.occupancy.kinematic import KinematicPredictor
 from service.occupancy.predictor import Predictor
 from service.risk.av_centred import HeatmapGeometry
 from service.risk.density import density
-from service.risk.motion import propagate_ctra_each
+from service.risk.motion import constant_velocity, propagate_ctra_each
 from service.risk.pora import PoraConfig, decide, pora
 from service.risk.safety_box import BoxGeometry
 from service.risk.trajectory import CandidateSpanError, CandidateStates, av_path_at, sample_candidates
@@ -274,7 +274,9 @@ class Engine:
                 tau = np.linspace(0.0, h_s, max(round(h_s / clock), 1) + 1)
                 path = av_path_at(arr.t0, start, cands, arr.t0 + tau, float(ego.heading[0]))
                 # A participant last seen before t0 is propagated from then (masked, not dropped).
-                prop = propagate_ctra_each(arr.others, arr.other_last_seen[:, None] + tau[None, :])
+                # TTC-2 extrapolates with acceleration and yaw rate; Hayward's TTC-1 at constant velocity.
+                state = arr.others if name == "ttc2" else constant_velocity(arr.others)
+                prop = propagate_ctra_each(state, arr.other_last_seen[:, None] + tau[None, :])
                 if name == "ttc2":
                     vals = ttc2(
                         tau,

@@ -15,6 +15,7 @@ __all__ = [
     "ACCEL_LIMITS_MPS2",
     "YAW_RATE_LIMIT",
     "MotionState",
+    "constant_velocity",
     "estimate_state",
     "propagate_ctra",
     "propagate_ctra_each",
@@ -130,6 +131,12 @@ def propagate_ctra(state: MotionState, times: np.ndarray, substep_s: float = 0.0
         np.broadcast_to(np.where(v[:, -1:] > 0, state.accel[:, None], 0.0), (n, times.size)).copy(),
         np.broadcast_to(state.yaw_rate[:, None], (n, times.size)).copy(),
     )
+
+
+def constant_velocity(state: MotionState) -> MotionState:
+    """The same participants with a = 0 and omega = 0: CTRA propagation becomes constant velocity."""
+    zero = np.zeros_like(state.speed)
+    return MotionState(state.x, state.y, state.heading, state.speed, zero, zero.copy())
 
 
 def propagate_ctra_each(state: MotionState, times: np.ndarray) -> MotionState:

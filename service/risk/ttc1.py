@@ -11,6 +11,8 @@ infinite when the AV is not closing, 0 when the footprints already overlap (SUMO
 device.ssm follow-TTC). A candidate's TTC-1 is the earliest projected collision time along
 it, min over tau of (tau + TTC(tau)), which is Hayward's TTC at the present when nothing
 changes and lets a braking or swerving candidate lower it no further than its own future.
+The caller extrapolates every other participant at constant velocity (Hayward's assumption;
+acceleration and yaw rate belong to TTC-2).
 """
 
 from __future__ import annotations

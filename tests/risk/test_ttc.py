@@ -33,6 +33,19 @@ def test_rear_end_twenty_metres_at_twenty_versus_ten() -> None:
     assert res.ttc2.risk == pytest.approx(1 - 2.0 / 5.0, abs=1e-3)
 
 
+def test_ttc1_extrapolates_a_braking_leader_at_constant_velocity() -> None:
+    # Issue 16: leader 24.5 m ahead centre to centre (4.5 m cars), 10 m/s braking at -2 m/s^2, AV at 20 m/s.
+    # Hayward: gap / closing speed = (24.5 - 4.5) / (20 - 10) = 2.0 s; with the braking propagated it would be 1.708 s.
+    sc = scene(
+        participant("av", 0, 0, 0, 20.0, length=4.5, width=W_AV),
+        participant("lead", 24.5, 0, 0, 10.0, length=4.5, width=1.9, accel=-2.0),
+    )
+    res = run(sc, [constant_candidate("keep", 0, 0, 0, 20.0)], metrics=("ttc1", "ttc2"))["keep"]
+    assert res.ttc1.status == "finite" and res.ttc1.ttc_s == pytest.approx(2.0, abs=1e-6)
+    # TTC-2 keeps the deceleration: gap(t) = 20 - 10 t - t^2 -> t = -5 + sqrt(45).
+    assert res.ttc2.ttc_s == pytest.approx(-5.0 + math.sqrt(45.0), abs=2e-3)
+
+
 def test_braking_leader_closed_form() -> None:
     # Leader at 15 m/s braking at 4 m/s^2 (stops at 3.75 s after 28.125 m); AV at 15 m/s constant.
     gap, v, b = 12.0, 15.0, 4.0
