@@ -93,6 +93,11 @@ def _scenarios(args: argparse.Namespace) -> int:
             progress=tick,
         )
     bar.close()
+    if args.stress:
+        from sim_client.stress import StressSpec, stress_catalogue
+
+        stress_catalogue(built, StressSpec(args.stress, args.severity, args.frequency, args.seed))
+        print(f"stressed: {','.join(args.stress)} at severity {args.severity}, frequency {args.frequency}")
     print(f"{'scenario':34} {'kind':8} {'low':>6} {'free':>6} {'cong.':>6} {'lanes':>6} {'tls':>4}")
     for s in built:
         lv = s.meta["levels"]
@@ -225,6 +230,9 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--holdout", action="store_true", help="build the separate evaluation-only catalogue from data/holdout/"
     )
+    from sim_client.study.cli import add_stress_args  # the stress families are shared with `pora study`
+
+    add_stress_args(p)
     p.set_defaults(func=_guard("scenarios", _scenarios))
 
     p = sub.add_parser(

@@ -43,6 +43,7 @@ __all__ = [
     "StressRuntime",
     "StressSpec",
     "parse_families",
+    "stress_catalogue",
     "stress_routes",
     "write_stressed_level",
 ]
@@ -369,3 +370,21 @@ class StressRuntime:
                 if v in live:
                     libsumo.vehicle.setLaneChangeMode(v, 0b011001010101)
                 del self._restore[v]
+
+
+def stress_catalogue(scenarios: Sequence[Any], spec: StressSpec) -> None:
+    """Stress every level of built scenarios in place: `<level>.rou.xml` rewritten, `<level>.stress.json`
+    beside it (the run-time plan) and `"stress"` in scenario.json."""
+    for sc in scenarios:
+        duration = float(sc.meta.get("duration_s", 3600.0))
+        for level in sc.meta["levels"]:
+            route = sc.route_file(level)
+            plan = write_stressed_level(route, route, spec, sc.net_file, duration)
+            sc.meta["levels"][level]["stress"] = {
+                "braking": len(plan.braking),
+                "cutins": len(plan.cutins),
+                "retyped": len(plan.retyped),
+                "persons": plan.persons,
+            }
+        sc.meta["stress"] = spec.as_dict()
+        (sc.path / "scenario.json").write_text(json.dumps(sc.meta, indent=2) + "\n")

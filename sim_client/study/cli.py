@@ -10,7 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["register"]
+__all__ = ["add_stress_args", "register"]
 
 LEVELS = ("low", "free", "congested")
 
@@ -190,6 +190,47 @@ def _print_table(rep: dict[str, Any]) -> None:
         print(f"{m:16}" + "".join(f"{_fmt(blk['overall'][c]):>26}" for c in cols))
 
 
+# ----------------------------------------------------------------------------- beta
+
+
+def _combos(betas: list[float], weightings: list[str]) -> list[tuple[float, str]]:
+    return [(b, w) for w in weightings for b in betas]
+
+
+def _beta(args: argparse.Namespace) -> int:
+    from sim_client.clients import PoraClient
+    from sim_client.study.beta import beta_sweep, choose_beta
+    from sim_client.study.scoring import read_labels
+    from sim_client.study.separation import assign_splits
+
+    corpus = Path(args.corpus)
+    if not (corpus / "labels.jsonl").is_file():
+        return _fail("beta", f"--corpus {corpus}: no labels.jsonl (build one with `pora study corpus`)")
+    if any(b < 0 or b > 50 for b in args.betas):
+        return _fail("beta", f"--betas: each in [0, 50]; got {args.betas}")
+    combos = _combos(sorted(set(args.betas) | {0.0}), args.weightings)
+    labels = read_labels(corpus, args.frame_stride)
+    splits = assign_splits([r["network"] for r in labels], args.test_networks)
+    t0 = time.perf_counter()
+    with PoraClient(args.server, api_key=args.api_key, timeout_s=120.0) as client:
+        client.wait_ready(60.0)
+        model = client.models()
+        scores = beta_sweep(corpus, labels, client, combos, progress=not args.quiet)
+    res = choose_beta(scores, labels, splits, combos, n_boot=args.bootstrap, seed=args.seed)
+    res["model"] = f"{model.get('name')}/{model.get('version')}"
+    res["served_default_beta"] = model.get("default_beta")
+    res["frame_stride"] = args.frame_stride
+    res["wall_s"] = round(time.perf_counter() - t0, 1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "beta.json").write_text(json.dumps(res, indent=1) + "\n")
+    print(f"{'weighting':10} {'beta':>6} {'cal ROC2':>9} {'test ROC2':>9}")
+    for g in res["grid"]:
+        print(f"{g['weighting']:10} {g['beta']:6.2f} {g['calibration']:9.4f} {g['test']:9.4f}")
+    print(f"chosen on calibration: {res['chosen']}; test {res['test']}")
+    return 0
+
+
 # ----------------------------------------------------------------------------- rates
 
 
@@ -239,11 +280,12 @@ def _rates(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- parser
 
 
-def _stress_args(p: argparse.ArgumentParser, many: bool = False) -> None:
+def add_stress_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument(
         "--stress",
         type=_families,
-        help="comma list of stress families: braking, cutin, violation, pedestrian (default: none, the plain demand)",
+        help="comma list of stress families: braking, cutin, violation, pedestrian (default: none, the plain "
+        "demand); see docs/sim_platform.md, Stress families",
     )
     if many:
         p.add_argument("--severity", type=_unit("--severity"), nargs="+", default=[0.8], help="severities in [0, 1]")
@@ -285,7 +327,7 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--only", nargs="+", metavar="NAME", help="use only these scenarios")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    _stress_args(p)
+    add_stress_args(p)
     p.set_defaults(func=_guard("corpus", _corpus))
 
     p = sub.add_parser(
@@ -309,6 +351,28 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=_guard("separation", _separation))
 
     p = sub.add_parser(
+        "beta",
+        help="separation-optimal beta and weighting f on the calibration split",
+        description="Fetch the served model's heatmaps once per frame, score the frame's candidate with /pora on "
+        "them for every (beta, weighting) of the grid, pick the pair with the largest ROC-AUC at 2 s on the "
+        "calibration networks and report it on the test networks beside beta = 0. Writes OUT/beta.json.",
+    )
+    p.add_argument("--corpus", required=True, help="a folder from `pora study corpus`")
+    p.add_argument("--server", required=True, help="the server's REST base URL")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--betas", type=float, nargs="+", default=[0.0, 0.5, 1.0, 2.0, 5.0, 10.0], help="beta grid")
+    p.add_argument(
+        "--weightings", nargs="+", default=["linear", "quadratic", "cosine", "uniform"], help="weightings f to try"
+    )
+    p.add_argument("--frame-stride", type=_positive_int, default=1, help="use every n-th frame (default 1)")
+    p.add_argument("--bootstrap", type=_positive_int, default=500, help="bootstrap resamples (default 500)")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--test-networks", nargs="+", metavar="NAME", help="the networks of the test split")
+    p.add_argument("--api-key", help="API key, when the server asks for one")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_guard("beta", _beta))
+
+    p = sub.add_parser(
         "rates",
         help="collision counts of stress families at given severities and frequencies",
         description="Simulate each scenario and level once per (severity, frequency) with SUMO's collision "
@@ -321,5 +385,5 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--work", default="/tmp/pora-study-rates", help="folder for the stressed route files")
     p.add_argument("--json", help="also write the rows as JSON here")
-    _stress_args(p, many=True)
+    add_stress_args(p, many=True)
     p.set_defaults(func=_guard("rates", _rates))

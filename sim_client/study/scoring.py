@@ -19,7 +19,7 @@ from service.occupancy.av2_format import read_map, read_scenario, to_scene
 from service.occupancy.ground_truth import find_sample_files
 from sim_client.clients import PendingCall, PoraClient
 
-__all__ = ["METRICS", "read_labels", "score_frames"]
+__all__ = ["METRICS", "frame_scenes", "read_labels", "score_frames"]
 
 METRICS: tuple[str, ...] = ("pora", "pora_kinematic", "ttc1", "ttc2", "density")
 HISTORY_STEPS = 20  # 2 s at 10 Hz
@@ -48,7 +48,7 @@ def _bodies(scene_json: str, label: dict[str, Any]) -> tuple[bytes, bytes, bytes
     return pora, kin, sur
 
 
-def _scenes(corpus: Path, labels: Sequence[dict[str, Any]]) -> Iterator[tuple[dict[str, Any], str]]:
+def frame_scenes(corpus: Path, labels: Sequence[dict[str, Any]]) -> Iterator[tuple[dict[str, Any], str]]:
     cache: tuple[str, Any, Any] | None = None
     for lab in labels:
         wid = lab["window_id"]
@@ -86,7 +86,7 @@ def score_frames(
     out: list[dict[str, Any]] = []
     inflight: list[tuple[dict[str, Any], Any]] = []
     bar = tqdm(total=len(labels), desc="scoring", unit="frame", disable=not progress, dynamic_ncols=True)
-    for lab, scene_json in _scenes(corpus, labels):
+    for lab, scene_json in frame_scenes(corpus, labels):
         pora, kin, sur = _bodies(scene_json, lab)
         calls = (
             client.start_json("/pora", pora, PoraResponse),
