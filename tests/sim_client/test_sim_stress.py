@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,12 +12,10 @@ import pytest
 from service.cli.main import main
 from service.occupancy.av2_format import read_map, read_scenario, to_scene
 from sim_client.scenarios import Scenario
+from sim_client.stress import StressSpec
 from sim_client.study.corpus import CorpusConfig, build_corpus
 from sim_client.study.episodes import Episode, run_episode
-from sim_client.stress import StressSpec
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "rl"))
-from rl_helpers import make_server  # noqa: E402
+from tests.rl.rl_helpers import make_server
 
 
 def _files(root: Path) -> dict[str, bytes]:

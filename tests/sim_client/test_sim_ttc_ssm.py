@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -12,9 +11,7 @@ import pytest
 from service.api.schemas import SurrogatesRequest
 from service.engine import Engine
 from sim_client.runner import SessionConfig, SumoSession
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "rl"))
-from rl_helpers import build_straight_road  # noqa: E402
+from tests.rl.rl_helpers import build_straight_road
 
 
 def _ssm_ttc(path: Path) -> dict[float, float]:
