@@ -231,6 +231,43 @@ def _beta(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- correlation
+
+
+def _correlation(args: argparse.Namespace) -> int:
+    from sim_client.clients import PoraClient
+    from sim_client.study.correlation import fisher_summary, frame_pairs
+    from sim_client.study.scoring import read_labels
+
+    corpus = Path(args.corpus)
+    if not (corpus / "labels.jsonl").is_file():
+        return _fail("correlation", f"--corpus {corpus}: no labels.jsonl (build one with `pora study corpus`)")
+    labels = read_labels(corpus, args.frame_stride)
+    t0 = time.perf_counter()
+    with PoraClient(args.server, api_key=args.api_key, timeout_s=120.0) as client:
+        client.wait_ready(60.0)
+        rows, dropped = frame_pairs(corpus, labels, client, progress=not args.quiet)
+    res = {
+        "definition": "Pearson r of dP at the peak cell (H_k(p) - H_{k-1}(p')) against the change of the "
+        "centre-to-centre distance from the ego to the participant occupying the peak cell, per family; "
+        "pooled with Fisher's z; 95 % intervals from z +- 1.96/sqrt(n-3)",
+        "frames": len(labels),
+        "used": len(rows),
+        "dropped": dropped,
+        "frame_stride": args.frame_stride,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        **fisher_summary(rows),
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "correlation.json").write_text(json.dumps(res, indent=1) + "\n")
+    for fam, v in res["families"].items():
+        print(f"{fam:12} n {v['n']:5d}  r {v['pearson_r']}  {v['ci95']}")
+    print(f"{'pooled':12} n {res['pooled']['n']:5d}  r {res['pooled']['pearson_r']}  {res['pooled']['ci95']}")
+    print(f"left out: {dropped}")
+    return 0
+
+
 # ----------------------------------------------------------------------------- rates
 
 
@@ -371,6 +408,21 @@ def register(subparsers: Any) -> None:
     p.add_argument("--api-key", help="API key, when the server asks for one")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_guard("beta", _beta))
+
+    p = sub.add_parser(
+        "correlation",
+        help="dP at the peak cell against the change in distance to its occupant (Pearson, Fisher z)",
+        description="For every frame, score the candidate with /pora (served model) and fetch the heatmaps; "
+        "correlate dP = H_k - H_{k-1} at the peak cell with the change of the centre-to-centre distance to "
+        "the participant occupying it, per family and pooled with Fisher's z. Writes OUT/correlation.json.",
+    )
+    p.add_argument("--corpus", required=True, help="a folder from `pora study corpus`")
+    p.add_argument("--server", required=True, help="the server's REST base URL")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--frame-stride", type=_positive_int, default=1, help="use every n-th frame (default 1)")
+    p.add_argument("--api-key", help="API key, when the server asks for one")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_guard("correlation", _correlation))
 
     p = sub.add_parser(
         "rates",

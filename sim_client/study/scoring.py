@@ -19,7 +19,7 @@ from service.occupancy.av2_format import read_map, read_scenario, to_scene
 from service.occupancy.ground_truth import find_sample_files
 from sim_client.clients import PendingCall, PoraClient
 
-__all__ = ["METRICS", "frame_scenes", "read_labels", "score_frames"]
+__all__ = ["METRICS", "frame_scenes", "read_labels", "request_bodies", "score_frames"]
 
 METRICS: tuple[str, ...] = ("pora", "pora_kinematic", "ttc1", "ttc2", "density")
 HISTORY_STEPS = 20  # 2 s at 10 Hz
@@ -34,7 +34,7 @@ def read_labels(corpus: Path, frame_stride: int = 1) -> list[dict[str, Any]]:
     return rows
 
 
-def _bodies(scene_json: str, label: dict[str, Any]) -> tuple[bytes, bytes, bytes]:
+def request_bodies(scene_json: str, label: dict[str, Any]) -> tuple[bytes, bytes, bytes]:
     fut = label["future"]
     states = [
         {"t_s": t, "x": x, "y": y, "vx": vx, "vy": vy}
@@ -87,7 +87,7 @@ def score_frames(
     inflight: list[tuple[dict[str, Any], Any]] = []
     bar = tqdm(total=len(labels), desc="scoring", unit="frame", disable=not progress, dynamic_ncols=True)
     for lab, scene_json in frame_scenes(corpus, labels):
-        pora, kin, sur = _bodies(scene_json, lab)
+        pora, kin, sur = request_bodies(scene_json, lab)
         calls = (
             client.start_json("/pora", pora, PoraResponse),
             client.start_json("/pora", kin, PoraResponse),

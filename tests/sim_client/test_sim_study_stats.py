@@ -76,3 +76,53 @@ def test_bootstrap_interval_covers_the_statistic_and_is_seeded() -> None:
     lo, hi = bootstrap(groups, lambda rows: float(x[rows].mean()), n=300, seed=1)
     assert lo < x.mean() < hi and hi - lo < 0.8
     assert (lo, hi) == bootstrap(groups, lambda rows: float(x[rows].mean()), n=300, seed=1)
+
+
+def test_fisher_pooling_by_hand() -> None:
+    from sim_client.study.correlation import fisher_summary
+
+    rng = np.random.default_rng(5)
+    rows = []
+    for fam, slope, n in (("a", -1.0, 60), ("b", -0.3, 40)):
+        x = rng.normal(size=n)
+        y = slope * x + rng.normal(size=n)
+        rows += [{"family": fam, "dP": float(u), "dd": float(v)} for u, v in zip(x, y, strict=True)]
+    res = fisher_summary(rows)
+    r = {
+        f: float(
+            np.corrcoef([q["dP"] for q in rows if q["family"] == f], [q["dd"] for q in rows if q["family"] == f])[0, 1]
+        )
+        for f in "ab"
+    }
+    assert res["families"]["a"]["pearson_r"] == pytest.approx(r["a"], abs=1e-4)
+    z = (57 * math.atanh(r["a"]) + 37 * math.atanh(r["b"])) / 94
+    assert res["pooled"]["pearson_r"] == pytest.approx(math.tanh(z), abs=1e-4)
+    lo, hi = res["pooled"]["ci95"]
+    assert lo == pytest.approx(math.tanh(z - 1.96 / math.sqrt(94)), abs=1e-4) and hi > res["pooled"]["pearson_r"]
+
+
+def test_bilinear_sampling_of_a_heatmap_in_world_coordinates() -> None:
+    import base64
+
+    from service.api.schemas import HeatmapsResponse
+    from sim_client.study.correlation import sample_world
+
+    grid = np.zeros((1, 4, 4), dtype=np.float32)
+    grid[0, 1, 2] = 1.0  # cell centre at frame (x_min + 2.5 res, y_min + 1.5 res) = (0.5, -0.5) with res 1
+    hm = HeatmapsResponse.model_validate(
+        {
+            "frame": {"origin_x": 10.0, "origin_y": 5.0, "yaw": math.pi / 2},
+            "resolution_m": 1.0,
+            "rows": 4,
+            "cols": 4,
+            "x_min": -2.0,
+            "y_min": -2.0,
+            "times_s": [0.5],
+            "encoding": "base64-f32",
+            "data": base64.b64encode(grid.tobytes()).decode(),
+        }
+    )
+    # frame (0.5, -0.5) rotated by 90 degrees is (0.5, 0.5) in the world, plus the origin.
+    assert sample_world(hm.array()[0], hm, np.array([10.5, 5.5])) == pytest.approx(1.0)
+    assert sample_world(hm.array()[0], hm, np.array([10.5, 6.0])) == pytest.approx(0.5)
+    assert sample_world(hm.array()[0], hm, np.array([100.0, 5.0])) == 0.0
