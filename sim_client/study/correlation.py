@@ -7,10 +7,11 @@ frame's candidate (the ego's actual future). With the served heatmaps (`/heatmap
 
 where p' is p carried to the AV frame at t_{k-1} (the same AV-relative offset, SPEC 6.7), and
 the participant occupying the peak cell at t_k (its recorded footprint contains p; else the
-nearest centre within 3 m) gives dd = d_k - d_{k-1}, the change of its centre-to-centre
-distance to the ego. Frames whose peak is at k = 1 (no Cox term there) or that no participant
-occupies are left out and counted. Per family: Pearson r with a Fisher-z 95 % interval
-(z +- 1.96 / sqrt(n - 3)); pooled: the (n - 3)-weighted mean of z, back-transformed.
+nearest centre within 10 m) gives dd = d_k - d_{k-1}, the change of its centre-to-centre
+distance to the ego. Frames whose PORA is below 0.01 (no participant's occupancy to speak
+of), whose peak is at k = 1 (no Cox term there) or that no participant occupies are left out
+and counted. Per family: Pearson r with a Fisher-z 95 % interval (z +- 1.96 / sqrt(n - 3));
+pooled: the (n - 3)-weighted mean of z, back-transformed.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ from sim_client.study.scoring import frame_scenes, request_bodies
 
 __all__ = ["fisher_summary", "frame_pairs", "sample_world"]
 
-OCCUPANT_RADIUS_M = 3.0
+OCCUPANT_RADIUS_M = 10.0
+MIN_SCORE = 0.01  # below it the peak cell is numerical dust, not a participant's occupancy
 
 
 def sample_world(heat: np.ndarray, hm: HeatmapsResponse, xy: np.ndarray) -> float:
@@ -91,7 +93,7 @@ def frame_pairs(
     from tqdm import tqdm
 
     rows: list[dict[str, Any]] = []
-    dropped = {"no_peak": 0, "peak_at_step_1": 0, "no_occupant": 0}
+    dropped = {"no_peak": 0, "score_below_0.01": 0, "peak_at_step_1": 0, "no_occupant": 0}
     tracks_of: dict[str, Any] = {}
     for lab, scene_json in tqdm(
         frame_scenes(corpus, labels), total=len(labels), desc="correlation", unit="frame", disable=not progress
@@ -102,6 +104,9 @@ def frame_pairs(
         hm = hm_call.result()
         if res.peak is None:
             dropped["no_peak"] += 1
+            continue
+        if res.score < MIN_SCORE:
+            dropped["score_below_0.01"] += 1
             continue
         k = res.peak.step
         if k < 2:
@@ -130,7 +135,7 @@ def frame_pairs(
             continue
         dd = float(np.linalg.norm(ck - xk) - np.linalg.norm(ck1 - xk1))
         rows.append(
-            {"family": lab["family"], "kind": lab["kind"], "episode_id": lab["episode_id"], "dP": d_p, "dd": dd}
+            {"family": lab["family"], "kind": lab["kind"], "episode_id": lab["episode_id"], "dP": float(d_p), "dd": dd}
         )
     return rows, dropped
 
