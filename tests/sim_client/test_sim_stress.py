@@ -148,3 +148,24 @@ def test_separation_through_a_real_server(corpus: Path, tmp_path: Path) -> None:
     assert set(fig) == {"value", "ci95"} and len(fig["ci95"]) == 2
     assert set(rep["metrics"]["pora"]["families"]) == {"braking"}
     assert (out / "hist_pora.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    ("argv", "field"),
+    [
+        (["study", "separation", "--corpus", "/nonexistent", "--out", "OUT"], "--corpus"),
+        (["study", "corpus", "--scenarios", "/nonexistent", "--out", "OUT", "--episodes", "1"], "--scenarios"),
+        (["study", "corpus", "--scenarios", "S", "--out", "O", "--episodes", "1", "--frequency", "2"], "--frequency"),
+        (["study", "corpus", "--scenarios", "S", "--out", "O", "--episodes", "0"], "--episodes"),
+    ],
+)
+def test_study_bad_input_exits_2(
+    argv: list[str], field: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = [a if a != "OUT" else str(tmp_path / "out") for a in argv]
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    assert code == 2
+    assert field in capsys.readouterr().err
