@@ -99,7 +99,9 @@ def frame_pairs(
         frame_scenes(corpus, labels), total=len(labels), desc="correlation", unit="frame", disable=not progress
     ):
         pora_body = request_bodies(scene_json, lab)[0]
-        hm_call = client.start_json("/heatmaps", ('{"scene":' + scene_json + "}").encode(), HeatmapsResponse)
+        hm_call = client.start_json(
+            "/heatmaps", ('{"scene":' + scene_json + ',"encoding":"base64-f16"}').encode(), HeatmapsResponse
+        )
         res = client.start_json("/pora", pora_body, PoraResponse).result().results[0]
         hm = hm_call.result()
         if res.peak is None:
