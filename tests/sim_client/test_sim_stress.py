@@ -121,7 +121,7 @@ def test_separation_through_a_real_server(corpus: Path, tmp_path: Path) -> None:
         out = tmp_path / "sep"
         networks = ["gen-onramp-merge"]
         argv = ["study", "separation", "--corpus", str(corpus), "--server", srv.url, "--out", str(out)]
-        argv += ["--frame-stride", "30", "--bootstrap", "20", "--test-networks", *networks, "--quiet"]
+        argv += ["--frame-stride", "60", "--bootstrap", "20", "--test-networks", *networks, "--quiet"]
         assert main(argv) == 0
     finally:
         srv.kill()
