@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 from service.api.schemas import Candidate, HeatmapsRequest, PoraRequest, Scene, SurrogatesRequest
 from service.errors import LimitExceeded
+from service.occupancy.polylines import map_points, resample_map
 
-__all__ = ["Limits", "check_limits"]
+T = TypeVar("T")
+
+__all__ = ["Limits", "admit_map", "check_limits"]
 
 
 @dataclass(frozen=True)
@@ -16,7 +20,8 @@ class Limits:
     max_participants: int = 256
     max_track_states: int = 200  # per participant, and per candidate
     max_map_polylines: int = 2048
-    max_polyline_points: int = 500
+    max_polyline_points: int = 500  # a longer polyline is resampled to the model's spacing (admit_map), not refused
+    max_map_points: int = 200_000  # every point of every map polyline together
     max_candidates: int = 1024
 
 
@@ -35,19 +40,9 @@ def _check_scene(scene: Scene, limits: Limits, prefix: str) -> None:
     n = scene.map.polyline_count()
     if n > limits.max_map_polylines:
         raise LimitExceeded(f"{prefix}.map", "max_map_polylines", n, limits.max_map_polylines)
-    groups: list[tuple[str, list[list[list[float]] | None]]] = [
-        ("lanes", [ln.centerline for ln in scene.map.lanes]),
-        ("lanes.left_boundary", [ln.left_boundary for ln in scene.map.lanes]),
-        ("lanes.right_boundary", [ln.right_boundary for ln in scene.map.lanes]),
-        ("drivable_areas", [a.polygon for a in scene.map.drivable_areas]),
-        ("crosswalks", [c.polygon for c in scene.map.crosswalks]),
-    ]
-    for name, lines in groups:
-        for i, line in enumerate(lines):
-            if line is not None and len(line) > limits.max_polyline_points:
-                raise LimitExceeded(
-                    f"{prefix}.map.{name}[{i}]", "max_polyline_points", len(line), limits.max_polyline_points
-                )
+    total = map_points(scene.map)
+    if total > limits.max_map_points:
+        raise LimitExceeded(f"{prefix}.map", "max_map_points", total, limits.max_map_points)
 
 
 def _check_candidates(cands: list[Candidate], limits: Limits) -> None:
@@ -56,6 +51,19 @@ def _check_candidates(cands: list[Candidate], limits: Limits) -> None:
     for i, c in enumerate(cands):
         if len(c.states) > limits.max_track_states:
             raise LimitExceeded(f"candidates[{i}].states", "max_track_states", len(c.states), limits.max_track_states)
+
+
+def admit_map(request: T, limits: Limits | None = None) -> T:
+    """The request with its scene's polylines of more than `max_polyline_points` points resampled
+    (`service.occupancy.polylines`); the request itself when there are none. After `check_limits`."""
+    lim = limits or Limits()
+    scene = getattr(request, "scene", None)
+    if not isinstance(scene, Scene) or scene.map is None:
+        return request
+    fitted = resample_map(scene.map, lim.max_polyline_points)
+    if fitted is scene.map:
+        return request
+    return request.model_copy(update={"scene": scene.model_copy(update={"map": fitted})})  # type: ignore[attr-defined]
 
 
 def check_limits(request: object, limits: Limits | None = None) -> None:

@@ -20,7 +20,7 @@ from pydantic import BaseModel
 from service.api.auth import ApiKeys, load_keys
 from service.api.collector import CollectorGate, collector_paused
 from service.api.inference import Batched, InferenceCore, PredictSpec, QueueFull
-from service.api.limits import check_limits
+from service.api.limits import admit_map, check_limits
 from service.api.metrics import ServerMetrics
 from service.api.model_loader import LoadedModel
 from service.api.schemas import (
@@ -182,6 +182,7 @@ class Runtime:
     async def execute(self, req: Request, render: Callable[[Any], T], timeout_s: float | None = None) -> T:
         """Check limits, plan, run on the inference core, render there; raises what `fault_for` maps."""
         check_limits(req, self.limits)
+        req = admit_map(req, self.limits)
         spec, finish = self.plan(req)
         return await self.core.run(lambda share: render(finish(share)), spec, self.timeout(timeout_s))
 

@@ -37,6 +37,7 @@ class ServerSettings(BaseSettings):
     max_track_states: int = Field(default=Limits().max_track_states, gt=0)
     max_map_polylines: int = Field(default=Limits().max_map_polylines, gt=0)
     max_polyline_points: int = Field(default=Limits().max_polyline_points, gt=0)
+    max_map_points: int = Field(default=Limits().max_map_points, gt=0)
     max_candidates: int = Field(default=Limits().max_candidates, gt=0)
     log_level: str = "info"
 
@@ -47,5 +48,6 @@ class ServerSettings(BaseSettings):
             max_track_states=self.max_track_states,
             max_map_polylines=self.max_map_polylines,
             max_polyline_points=self.max_polyline_points,
+            max_map_points=self.max_map_points,
             max_candidates=self.max_candidates,
         )

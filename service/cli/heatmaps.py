@@ -7,7 +7,7 @@ import sys
 
 from pydantic import ValidationError
 
-from service.api.limits import check_limits
+from service.api.limits import admit_map, check_limits
 from service.api.schemas import HeatmapsRequest
 from service.cli.io import BadInput, format_validation_error, read_json, run_guarded
 from service.cli.serving_engine import add_model_argument, engine_from_args
@@ -49,7 +49,7 @@ def _request(path: str, args: argparse.Namespace) -> HeatmapsRequest:
         lines = [f"{e['field']}: {e['message']}" for e in format_validation_error(exc)]
         raise BadInput("invalid request:\n  " + "\n  ".join(lines)) from None
     check_limits(req)
-    return req
+    return admit_map(req)
 
 
 def _run(args: argparse.Namespace) -> int:
