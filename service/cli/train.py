@@ -6,6 +6,7 @@
     pora train export --run RUN --name NAME --version VERSION --heldout DIR [--real DIR]
     pora train compare --data DIR --out RUN [--seeds 3 --scale 0.3]
     pora train calibrate-beta --model NAME/VERSION --data DIR [--labels sumo|overlap] [--write]
+    pora train fit-prior --data DIR [DIR ...] --out FILE [--validate DIR ...] [--report DIR] [--store NAME/VERSION]
 
 Datasets are folders in the Argoverse 2 layout (`pora sim dataset`, or the real data); each is
 cached once (features, kinematic prior, targets) under --cache-dir. Every PhaseConfig and
@@ -311,4 +312,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--write", action="store_true", help="record the result in the model's manifest")
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(func=_calibrate)
+    from service.cli.prior import register_fit_prior
+
+    register_fit_prior(sub)
     p.set_defaults(func=lambda a: (p.print_help(), 0)[1] if a.train_command is None else 2)

@@ -18,7 +18,7 @@ and participants combine as H = 1 - prod_n (1 - p_n).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numba
@@ -30,7 +30,10 @@ from service.occupancy.grid import GridSpec
 from service.risk.motion import propagate_ctra_each
 from service.scene_arrays import SceneArrays, scene_arrays
 
-__all__ = ["KinematicConfig", "KinematicPredictor", "kinematic_heatmaps"]
+__all__ = ["KinematicConfig", "KinematicPredictor", "Spread", "kinematic_heatmaps"]
+
+# (arrays, tau [M, K]) -> (sigma_long, sigma_lat) [M, K]: another spread model (the fitted prior)
+Spread = Callable[[SceneArrays, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass(frozen=True)
@@ -47,8 +50,12 @@ def kinematic_heatmaps(
     grid: GridSpec,
     times_s: Sequence[float],
     config: KinematicConfig | None = None,
+    spread: Spread | None = None,
 ) -> np.ndarray:
-    """Heatmaps [K, rows, cols] on `grid` (which carries the frame) at t0 + times_s."""
+    """Heatmaps [K, rows, cols] on `grid` (which carries the frame) at t0 + times_s.
+
+    `spread` replaces the config's sigma_long / sigma_lat growth (`service.occupancy.fitted_prior`);
+    propagation, truncation and rasterisation stay the same."""
     cfg = config or KinematicConfig()
     times = np.asarray(times_s, dtype=np.float64)
     k_len, rows, cols, res = times.size, grid.rows, grid.cols, grid.resolution_m
@@ -60,8 +67,11 @@ def kinematic_heatmaps(
     prop = propagate_ctra_each(arrays.others, tau)
     px, py, ph = prop.x, prop.y, prop.heading
 
-    sig_l = cfg.sigma_0_m + cfg.c_long_mps * tau + 0.5 * cfg.sigma_accel_mps2 * tau**2
-    sig_w = cfg.sigma_0_m + cfg.c_lat_mps * tau
+    if spread is None:
+        sig_l = cfg.sigma_0_m + cfg.c_long_mps * tau + 0.5 * cfg.sigma_accel_mps2 * tau**2
+        sig_w = cfg.sigma_0_m + cfg.c_lat_mps * tau
+    else:
+        sig_l, sig_w = spread(arrays, tau)
     half_l = 0.5 * arrays.other_lengths[:, None] + cfg.truncate_sigmas * sig_l
     half_w = 0.5 * arrays.other_widths[:, None] + cfg.truncate_sigmas * sig_w
 

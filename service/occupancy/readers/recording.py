@@ -93,25 +93,38 @@ def to_scene(rec: Recording, t0: float, ego_id: str | None = None, history_s: fl
     return Scene(scene_id=f"{rec.source}:{rec.recording_id}@{t0:.2f}", ego_id=ego, participants=parts, map=rec.map)
 
 
-def future_positions(rec: Recording, t0: float, times_s: Sequence[float], ids: Sequence[str]) -> np.ndarray:
+def future_positions(
+    rec: Recording, t0: float, times_s: Sequence[float], ids: Sequence[str], max_gap_s: float = 0.5
+) -> np.ndarray:
     """Recorded (x, y, heading) of `ids` at t0 + times_s: [len(ids), K, 3], NaN where not recorded.
 
-    Heading is the recorded one, else the direction of travel over the neighbouring states
-    (NaN where the participant does not move).
+    Between two recorded states at most `max_gap_s` apart the state is interpolated linearly
+    (the recordings' clocks are irregular, and ETH/UCY's steps are 0.4 s). Heading is the
+    recorded one (nearest state), else the direction of travel between the bracketing states
+    (NaN where the participant moves less than 5 cm/s).
     """
     out = np.full((len(ids), len(times_s), 3), np.nan)
+    q = t0 + np.asarray(times_s, dtype=np.float64)
     for n, tid in enumerate(ids):
         tr = rec.track(tid)
-        for k, dt in enumerate(times_s):
-            i = tr.index_at(t0 + dt)
-            if i is None:
-                continue
-            out[n, k, 0], out[n, k, 1] = tr.x[i], tr.y[i]
-            if tr.heading is not None:
-                out[n, k, 2] = tr.heading[i]
-            else:
-                a, b = max(i - 1, 0), min(i + 1, len(tr.t_s) - 1)
-                dx, dy = tr.x[b] - tr.x[a], tr.y[b] - tr.y[a]
-                if np.hypot(dx, dy) > 0.05 * (tr.t_s[b] - tr.t_s[a]):
-                    out[n, k, 2] = np.arctan2(dy, dx)
+        t = tr.t_s
+        hi = np.clip(np.searchsorted(t, q - TIME_TOL_S), 1, max(len(t) - 1, 1))
+        lo = hi - 1
+        if len(t) < 2:
+            continue
+        exact_hi = np.abs(t[hi] - q) <= TIME_TOL_S
+        exact_lo = np.abs(t[lo] - q) <= TIME_TOL_S
+        inside = (t[lo] <= q + TIME_TOL_S) & (t[hi] >= q - TIME_TOL_S) & ((t[hi] - t[lo]) <= max_gap_s + TIME_TOL_S)
+        ok = inside | exact_hi | exact_lo
+        w = np.where(exact_hi, 1.0, np.where(exact_lo, 0.0, (q - t[lo]) / np.maximum(t[hi] - t[lo], 1e-12)))
+        w = np.clip(w, 0.0, 1.0)
+        x = tr.x[lo] + w * (tr.x[hi] - tr.x[lo])
+        y = tr.y[lo] + w * (tr.y[hi] - tr.y[lo])
+        if tr.heading is not None:
+            h = np.where(w >= 0.5, tr.heading[hi], tr.heading[lo])
+        else:
+            dx, dy = tr.x[hi] - tr.x[lo], tr.y[hi] - tr.y[lo]
+            moving = np.hypot(dx, dy) > 0.05 * (t[hi] - t[lo])
+            h = np.where(moving, np.arctan2(dy, dx), np.nan)
+        out[n, ok, 0], out[n, ok, 1], out[n, ok, 2] = x[ok], y[ok], h[ok]
     return out
