@@ -73,7 +73,7 @@ def to_scene(rec: Recording, t0: float, ego_id: str | None = None, history_s: fl
         raise ValueError(f"recording {rec.recording_id}: no ego; name a perspective participant")
     parts = []
     for tr in rec.tracks:
-        sel = (tr.t_s > t0 - history_s - TIME_TOL_S) & (tr.t_s <= t0 + TIME_TOL_S)
+        sel = (tr.t_s > t0 - history_s + TIME_TOL_S) & (tr.t_s <= t0 + TIME_TOL_S)
         if not sel.any():
             continue
         states = []
