@@ -2,7 +2,7 @@
 
     pora train decoder-gan | encoder | finetune-decoder | end-to-end  --data DIR --out RUN [--init W]
     pora train pipeline --data DIR --out RUN [--export NAME/VERSION --heldout DIR ...]
-    pora train evaluate --weights W (or --model NAME/VERSION) --data DIR [--data DIR ...]
+    pora train evaluate [--model NAME/VERSION | --weights W] [--prior P] --data DIR ... --recordings DIR ...
     pora train export --run RUN --name NAME --version VERSION --heldout DIR [--real DIR]
     pora train compare --data DIR --out RUN [--seeds 3 --scale 0.3]
     pora train calibrate-beta --model NAME/VERSION --data DIR [--labels sumo|overlap] [--write]
@@ -161,22 +161,59 @@ def _pipeline(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from service.occupancy.training.evaluate import evaluate_weights
+    from service.occupancy.evaluation_report import evaluate_sets, format_tables
+    from service.occupancy.kinematic import KinematicPredictor
+    from service.occupancy.predictor import Predictor
+    from service.occupancy.prior_eval import ConstantVelocityFootprint
 
-    res = evaluate_weights(
-        args.weights,
-        args.model,
-        args.data,
-        cache_dir=args.cache_dir,
-        limit=args.limit,
-        progress=not args.quiet,
-        plots=args.plots,
-    )
-    text = json.dumps(res, indent=1)
+    if not args.data and not args.recordings:
+        print("error: --data: give at least one --data or --recordings set", file=sys.stderr)
+        return 2
+    predictors: dict[str, Predictor] = {}
+    if args.weights is not None or args.model is not None:
+        predictors["learned"] = _learned(args.weights, args.model)
+    if args.prior != "none":
+        try:
+            predictors["fitted-prior"] = _fitted_prior(args.prior)
+        except (LookupError, OSError, ValueError) as exc:
+            print(f"error: --prior: {exc}", file=sys.stderr)
+            return 2
+    predictors["kinematic"] = KinematicPredictor()
+    predictors["cv-footprint"] = ConstantVelocityFootprint()
+    res = evaluate_sets(predictors, args.data, args.recordings, args.limit, not args.quiet, plots=args.plots)
     if args.json:
-        Path(args.json).write_text(text + "\n")
-    print(text)
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+    print(format_tables(res))
     return 0
+
+
+def _learned(weights: Path | None, model: str | None) -> Any:
+    """A run's weights (its config.json beside them) or a stored model, as a LearnedPredictor."""
+    if model is not None:
+        from model_store.loader import load_predictor
+
+        return load_predictor(model)
+    from safetensors.torch import load_file
+
+    from service.occupancy.learned import LearnedPredictor
+    from service.occupancy.networks import ModelConfig, OccupancyNet
+
+    assert weights is not None
+    cfg = ModelConfig.from_dict(json.loads((Path(weights).parent / "config.json").read_text())["model"])
+    net = OccupancyNet(cfg)
+    net.load_state_dict(load_file(str(weights)))
+    return LearnedPredictor(net, "learned", Path(weights).parent.name)
+
+
+def _fitted_prior(spec: str) -> Any:
+    """A fit-prior JSON file, or a prior stored in the model store as NAME/VERSION."""
+    from service.occupancy.fitted_prior import FittedPriorParams, FittedPriorPredictor
+
+    if Path(spec).is_file():
+        return FittedPriorPredictor(FittedPriorParams.load(Path(spec)))
+    from service.occupancy.prior_store import load_prior
+
+    return FittedPriorPredictor(load_prior(spec))
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -261,13 +298,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--check-set", type=Path, default=None, help="small held-out set whose figures the tests reproduce")
     q.add_argument("--promote", action="store_true", help="make it production if it beats the kinematic baseline")
     q.set_defaults(func=_pipeline)
-    q = sub.add_parser("evaluate", help="metrics per waypoint and averaged, beside the kinematic predictor")
+    q = sub.add_parser(
+        "evaluate",
+        help="per set and waypoint: learned, fitted prior, kinematic and constant-velocity side by side",
+        description="Score each predictor through its serving path on each set and print, per set and per "
+        "waypoint (0.5 ... 3 s) and averaged, PR-AUC, soft-IoU, Brier, ECE (15 bins) and the non-drivable "
+        "share: the learned model (--weights or --model; left out without either), the fitted prior "
+        "(--prior), today's kinematic predictor and the constant-velocity footprint. --data takes Argoverse 2 "
+        "layout datasets, --recordings any recordings folder the readers know (ScenarioNet pickles, "
+        "CommonRoad, ETH/UCY, Argoverse 1).",
+    )
     q.add_argument("--weights", type=Path, default=None, help="a run's model.safetensors (with its config.json)")
     q.add_argument("--model", default=None, help="or a stored model: production or NAME/VERSION")
-    q.add_argument("--data", type=Path, action="append", required=True, help="evaluation dataset(s)")
+    q.add_argument(
+        "--prior",
+        default="pora-prior/1",
+        help="the fitted prior: a stored NAME/VERSION or a fit-prior JSON file; 'none' to leave it out "
+        "(default pora-prior/1)",
+    )
+    q.add_argument("--data", type=Path, action="append", default=[], help="Argoverse 2 layout dataset(s)")
+    q.add_argument("--recordings", type=Path, action="append", default=[], help="recordings folder(s) or files")
     q.add_argument("--cache-dir", type=Path, default=None)
-    q.add_argument("--limit", type=int, default=None, help="score only the first N samples of each dataset")
-    q.add_argument("--plots", type=Path, default=None, help="write reliability diagram and example heatmaps here")
+    q.add_argument("--limit", type=int, default=None, help="score only the first N samples of each set")
+    q.add_argument("--plots", type=Path, default=None, help="write reliability diagrams and example heatmaps here")
     q.add_argument("--json", type=Path, default=None, help="also write the result here")
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(func=_evaluate)
