@@ -60,4 +60,9 @@ def load_engine(spec: str = "production", root: Path | str | None = None, device
         predictor.name: predictor,
         "kinematic": KinematicPredictor(),
     }
+    if "prior" in store.aliases():  # the fitted kinematic prior (docs/model.md), by name
+        from service.occupancy.fitted_prior import FittedPriorPredictor
+        from service.occupancy.prior_store import load_prior
+
+        predictors["fitted-prior"] = FittedPriorPredictor(load_prior("prior", store.root))
     return Engine(predictors=predictors, default="learned", default_beta=beta, device=device)

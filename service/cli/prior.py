@@ -105,8 +105,8 @@ def _table(name: str, accs: dict[str, Any]) -> dict[str, Any]:
 def _fit_prior(args: argparse.Namespace) -> int:
     from service.occupancy.fitted_prior import FittedPriorPredictor
     from service.occupancy.kinematic import KinematicPredictor
-    from service.occupancy.prior_eval import ConstantVelocityFootprint, reliability_png, score
     from service.occupancy.predictor import Predictor
+    from service.occupancy.prior_eval import ConstantVelocityFootprint, reliability_png, score
     from service.occupancy.prior_fit import collect, fit_prior, source_kind
 
     for d in args.data:
@@ -158,6 +158,8 @@ def _fit_prior(args: argparse.Namespace) -> int:
             png = args.report / ("reliability-" + label.replace(" ", "-").replace("/", "_") + ".png")
             reliability_png(accs, png, title=f"{label}: reliability per horizon")
             report["sets"][label]["reliability_png"] = str(png)
+    report["verdict"] = verdict(report)
+    report["passes"] = bool(report["verdict"]) and all(v["beats"] for v in report["verdict"].values())
     if args.report:
         (args.report / "report.json").write_text(json.dumps(report, indent=1, default=_jsonable) + "\n")
         print(f"wrote {args.report / 'report.json'}", file=sys.stderr)
@@ -167,6 +169,23 @@ def _fit_prior(args: argparse.Namespace) -> int:
         spec = store_prior(params, args.store, report, root=args.store_root)
         print(f"stored {spec}", file=sys.stderr)
     return 0
+
+
+def verdict(report: dict[str, Any]) -> dict[str, Any]:
+    """Per evaluation set (the --validate ones, not the validation splits): does the fitted prior beat
+    today's kinematic predictor in mean PR-AUC and soft-IoU? `passes` (what `pora models promote`
+    checks) is every set's yes."""
+    out: dict[str, Any] = {}
+    for name, s in report["sets"].items():
+        if not name.startswith("evaluation "):
+            continue
+        f, k = s["fitted-prior"]["mean"], s["kinematic"]["mean"]
+        out[name] = {
+            "pr_auc": [f["pr_auc"], k["pr_auc"]],
+            "soft_iou": [f["soft_iou"], k["soft_iou"]],
+            "beats": bool(f["pr_auc"] > k["pr_auc"] and f["soft_iou"] > k["soft_iou"]),
+        }
+    return out
 
 
 def _jsonable(o: object) -> object:
