@@ -55,3 +55,47 @@ def test_total_map_points_are_bounded_naming_the_field(waymo_body: dict) -> None
     with pytest.raises(LimitExceeded) as err:
         check_limits(req, Limits(max_map_points=n - 1))
     assert err.value.field == "scene.map" and "max_map_points" in str(err.value)
+
+
+def _first_scene(kind: str, path: Path) -> dict:
+    """The first scene the fit would read from `path`; for a recording too short for that (the
+    1 s MONA scenarios), its first file at mid-time, seen from an obstacle present then."""
+    from service.occupancy.prior_fit import recording_views
+    from service.occupancy.readers.commonroad import read_commonroad
+    from service.occupancy.readers.recording import present_ids
+
+    view = next(iter(recording_views(path, limit=1, with_map=True)), None)
+    if view is None:
+        rec = read_commonroad(sorted(path.glob("*.xml"))[0])
+        times = np.unique(np.concatenate([t.t_s for t in rec.tracks]))
+        t0 = float(times[len(times) // 2])
+        view = (rec, t0, present_ids(rec, t0)[0])
+    rec, t0, ego = view
+    return {"scene": to_scene(rec, t0, ego).model_dump(mode="json", exclude_none=True)}
+
+
+REAL = default_data_dir()
+RECORDINGS = (
+    [("scenarionet", p) for p in sorted((REAL / "holdout" / "realworld").glob("*.pkl"))]
+    + [("commonroad", d) for d in sorted((REAL / "real" / "commonroad").iterdir()) if d.is_dir()]
+    + [("ethucy", REAL / "real" / "eth-ucy"), ("argoverse1", REAL / "real" / "argoverse1")]
+    + [("av2", REAL / "av2" / "austin-0a1e6f0a")]
+)
+
+
+@pytest.mark.parametrize(("kind", "path"), RECORDINGS, ids=[f"{k}-{p.name}" for k, p in RECORDINGS])
+def test_every_kind_of_recording_loads_through_heatmaps(http: httpx.Client, kind: str, path: Path) -> None:
+    body = _first_scene(kind, path)
+    r = http.post("/heatmaps", json=body)
+    assert r.status_code == 200, r.text
+    assert np.isfinite(HeatmapsResponse.model_validate(r.json()).array()).all()
+
+
+def test_the_learned_model_reads_the_resampled_waymo_map(waymo_body: dict) -> None:
+    """The encoder's polyline features on the admitted (resampled) map: finite heatmaps."""
+    from model_store.loader import load_engine
+
+    req = admit_map(HeatmapsRequest.model_validate(waymo_body))
+    engine = load_engine("production")
+    pred = engine.predict([req.scene], "learned")[0]
+    assert np.isfinite(pred.array).all() and pred.array.shape == (6, 192, 192)
