@@ -42,3 +42,33 @@ def test_params_round_trip_and_the_store_refuses_a_tampered_prior(tmp_path: Path
     w.write_bytes(bytes(raw))
     with pytest.raises(ModelRefused):
         load_prior(spec, root=store)
+
+
+def test_the_served_fitted_prior_keeps_a_stopped_car(tmp_path: Path) -> None:
+    """Through the product: `pora heatmaps --predictor fitted-prior` on this checkout's store (the
+    'prior' alias), in a subprocess so that the repository's model_store package is the one imported."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from service.api.schemas import HeatmapsResponse
+
+    scene = tmp_path / "stopped.json"
+    scene.write_text(_stopped_scene().model_dump_json())
+    repo = Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        [sys.executable, "-m", "service.cli.main", "heatmaps", str(scene), "--predictor", "fitted-prior"],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PORA_MODEL_STORE": str(SHIPPED)},
+        check=True,
+    )
+    resp = HeatmapsResponse.model_validate(json.loads(out.stdout))
+    assert resp.model is not None and resp.model.name == "fitted-prior"
+    g = GridSpec()
+    h = resp.array()
+    centre = h[:, int((0.0 - g.y_min) / g.resolution_m), int((22.0 - g.x_min) / g.resolution_m)]
+    assert (centre >= 0.8).all(), centre
