@@ -122,8 +122,14 @@ def _fit_prior(args: argparse.Namespace) -> int:
             source_kind(d)
         except ValueError as exc:
             return _bad("--validate", str(exc))
-    if args.store is not None and (args.store.count("/") != 1 or not all(args.store.split("/"))):
-        return _bad("--store", f"{args.store!r} is not NAME/VERSION")
+    if args.store is not None:
+        from model_store.store import ModelStore
+
+        if args.store.count("/") != 1 or not all(args.store.split("/")):
+            return _bad("--store", f"{args.store!r} is not NAME/VERSION")
+        target = ModelStore(args.store_root).path(*args.store.split("/"))
+        if target.exists():
+            return _bad("--store", f"{args.store} exists in {target.parent.parent} (models are immutable)")
     try:
         ms = collect(args.data, "train", args.limit, progress=not args.quiet)
     except ValueError as exc:

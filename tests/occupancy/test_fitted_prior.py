@@ -155,6 +155,10 @@ def test_fit_prior_cli_refuses_holdout_and_fits_a_folder(tmp_path: Path, capsys:
     held.mkdir(parents=True)
     assert main(["train", "fit-prior", "--data", str(held), "--out", str(tmp_path / "p.json")]) == 2
     assert "--data" in capsys.readouterr().err
+    (tmp_path / "store" / "taken" / "1").mkdir(parents=True)
+    taken = ["--store", "taken/1", "--store-root", str(tmp_path / "store")]
+    assert main(["train", "fit-prior", "--data", str(FIXTURES / "train-mini"), "--out", "x.json", *taken]) == 2
+    assert "--store" in capsys.readouterr().err
     out = tmp_path / "prior.json"
     args = ["--data", str(FIXTURES / "train-mini"), "--out", str(out), "--min-count", "5", "--eval-limit", "2"]
     rc = main(["train", "fit-prior", *args, "--quiet"])
