@@ -163,7 +163,7 @@ def main(args: argparse.Namespace) -> int:
             "target_here_ms": scaled,
             "meets": None if scaled is None else st["median_ms"] <= scaled,
         }
-        if target is not None:
+        if scaled is not None:
             st["target_here_ms"] = scaled
         if name.startswith("pora_1") and name != "pora_1_reference":
             row["vs_reference"] = results["pora_1_reference"]["median_ms"] / st["median_ms"]
