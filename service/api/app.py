@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import replace
 from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, FastAPI, Header, Request
@@ -46,22 +47,29 @@ __all__ = ["create_app"]
 
 KEEP_KEY = "pora.keep"  # scope key: what a request keeps alive until its answer is sent
 ROUTES = {"/pora", "/surrogates", "/heatmaps", "/encode", "/healthz", "/readyz", "/models", "/metrics"}
+# Every status a scoring route can answer, so the document is the whole contract (schemathesis checks it).
 _ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorBody, "description": what}
     for code, what in {
-        401: "missing or wrong API key",
+        400: "a bad `x-request-timeout-ms` header (not a number of at least 1 ms); `errors` names it",
+        401: "missing or wrong API key (only when the server has keys configured)",
         409: "the loaded predictor has no encoder",
         413: "body over the size limit",
         422: "invalid request; `errors` names each field",
-        429: "the inference queue is full; retry later",
-        503: "shutting down",
-        504: "deadline exceeded",
+        429: "the inference queue is full; retry later (`Retry-After`)",
+        500: "an unexpected server fault (logged)",
+        503: "shutting down (`Retry-After`)",
+        504: "the request's deadline passed before its answer was ready",
     }.items()
 }
 
 
 class Unauthenticated(Exception):
     pass
+
+
+class BadHeader(RequestError):
+    """A header the route reads is malformed: 400, not 422, since the body itself may be fine."""
 
 
 # ----------------------------------------------------------------------------- ASGI middleware
@@ -196,10 +204,10 @@ _api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="an API 
 
 
 def _check_key(rt: Runtime, request: Request) -> None:
-    """401 unless auth is off or the request carries a valid key (`X-API-Key`, else `Authorization: Bearer`)."""
+    """401 unless auth is off or the request has a valid key (X-API-Key or Authorization: Bearer) and no wrong one."""
     if rt.keys.enabled:
         headers = request.headers
-        if not rt.keys.valid(ApiKeys.from_headers(headers.get("authorization"), headers.get("x-api-key"))):
+        if not rt.keys.valid_all(ApiKeys.from_headers(headers.get("authorization"), headers.get("x-api-key"))):
             raise Unauthenticated()
 
 
@@ -217,6 +225,9 @@ Authorized = Annotated[None, Depends(_authorize)]
 
 
 TIMEOUT_HEADER = "x-request-timeout-ms"
+# A deadline under a millisecond cannot be met by any route (the transport alone takes longer), so it is
+# a malformed header, refused before the body is read, not a 504 after the server tried.
+MIN_TIMEOUT_MS = 1.0
 
 
 def _client_timeout_s(value: str | None) -> float | None:
@@ -226,8 +237,10 @@ def _client_timeout_s(value: str | None) -> float | None:
         ms = float(value)
     except ValueError:
         ms = float("nan")
-    if not math.isfinite(ms) or ms <= 0:
-        raise RequestError(TIMEOUT_HEADER, f"must be a positive number of milliseconds, got {value!r}")
+    if not math.isfinite(ms) or ms < MIN_TIMEOUT_MS:
+        raise BadHeader(
+            TIMEOUT_HEADER, f"must be a number of milliseconds of at least {MIN_TIMEOUT_MS:g}, got {value!r}"
+        )
     return ms / 1e3
 
 
@@ -291,13 +304,17 @@ TIMEOUT_PARAMETER: dict[str, Any] = {
     "name": TIMEOUT_HEADER,
     "in": "header",
     "required": False,
-    "schema": {"type": "number", "exclusiveMinimum": 0},
-    "description": "this request's deadline in ms (at most the server's default)",
+    "schema": {"type": "number", "minimum": MIN_TIMEOUT_MS},
+    "description": "this request's deadline in ms (at most the server's default; under 1 ms: 400)",
 }
 
 
-def _openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
-    """FastAPI's document plus what the routes read themselves: the bodies (`_body`), key and deadline (`_guard`)."""
+def _openapi(app: FastAPI, auth: bool) -> Callable[[], dict[str, Any]]:
+    """FastAPI's document plus what the routes read themselves: the bodies (`_body`), key and deadline (`_guard`).
+
+    Security is declared only when the server has keys (`auth`): a document that asks for a key the
+    server never checks is a broken promise (a client, or schemathesis, sends a wrong one and is served).
+    """
 
     def build() -> dict[str, Any]:
         if app.openapi_schema is None:
@@ -314,6 +331,12 @@ def _openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
                 # What `_guard` reads by hand, declared as FastAPI would declare its own dependencies.
                 op["security"] = [{"HTTPBearer": []}, {"APIKeyHeader": []}]
                 op["parameters"] = [TIMEOUT_PARAMETER, *op.get("parameters", [])]
+            if not auth:
+                doc["components"].pop("securitySchemes", None)
+                for ops in doc["paths"].values():
+                    for op in ops.values():
+                        op.pop("security", None)
+                        op.get("responses", {}).pop("401", None)
             app.openapi_schema = doc
         return app.openapi_schema
 
@@ -339,7 +362,7 @@ def create_app(rt: Runtime) -> FastAPI:
         description="Occupancy heatmaps, PORA risk scores and surrogate safety metrics (TTC-1, TTC-2, density).",
     )
     app.state.runtime = rt
-    app.openapi = _openapi(app)  # type: ignore[method-assign]
+    app.openapi = _openapi(app, rt.keys.enabled)  # type: ignore[method-assign]
     app.add_middleware(BodyLimit, max_bytes=rt.limits.max_body_bytes)
     app.add_middleware(RequestMetrics, runtime=rt)
 
@@ -357,6 +380,8 @@ def create_app(rt: Runtime) -> FastAPI:
 
     async def _fault(request: Request, exc: Exception) -> JSONResponse:
         fault = fault_for(exc)
+        if isinstance(exc, BadHeader):
+            fault = replace(fault, http_status=400)
         headers = {"Retry-After": "1"} if fault.http_status in (429, 503) else None
         return JSONResponse(fault.body.model_dump(), status_code=fault.http_status, headers=headers)
 

@@ -43,13 +43,27 @@ class ApiKeys:
             ok |= hmac.compare_digest(given, key)
         return ok
 
+    def valid_all(self, candidates: list[str]) -> bool:
+        """At least one key, and every one valid: a request that also carries a wrong key is refused.
+
+        Taking whichever header happened to hold a right key would let a client (or a proxy in front
+        of it) send a wrong credential and be served anyway, which is what the OpenAPI document's
+        alternative schemes promise against.
+        """
+        if not self._keys:
+            return True
+        return bool(candidates) and all([self.valid(c) for c in candidates])  # a list: no early exit
+
     @staticmethod
-    def from_headers(authorization: str | None, x_api_key: str | None) -> str | None:
-        """The key a request carries: `X-API-Key`, else the token of `Authorization: Bearer`."""
-        if x_api_key:
-            return x_api_key.strip()
-        if authorization:
+    def from_headers(authorization: str | None, x_api_key: str | None) -> list[str]:
+        """The keys a request carries: `X-API-Key`, and the token of `Authorization: Bearer`.
+
+        A present but empty or non-bearer value counts as a wrong key (an empty string), not as none.
+        """
+        keys = []
+        if x_api_key is not None:
+            keys.append(x_api_key.strip())
+        if authorization is not None:
             scheme, _, token = authorization.strip().partition(" ")
-            if scheme.lower() == "bearer" and token.strip():
-                return token.strip()
-        return None
+            keys.append(token.strip() if scheme.lower() == "bearer" else "")
+        return keys

@@ -15,8 +15,10 @@ from typing import Annotated, Any, Literal, NotRequired, Self
 import numpy as np
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
+    JsonValue,
     PrivateAttr,
     field_validator,
     model_validator,
@@ -64,10 +66,25 @@ __all__ = [
     "TrackState",
 ]
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Probability = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+
+def _integral(v: object) -> object:
+    # JSON Schema's "integer" admits 2.0 but not "2" or true; pydantic's lax int admits all three, its
+    # strict int refuses 2.0. This keeps lax (2.0 -> 2, 2.5 refused) without the string and bool forms.
+    if isinstance(v, bool | str | bytes):
+        raise ValueError("must be an integer")
+    return v
+
+
+# Numbers are strict: a number, never the string "1.5" or the bool false that lax mode would turn into one,
+# so the body the server accepts is exactly what the JSON schema in /openapi.json says (ints still pass).
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False, strict=True)]
+Probability = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False, strict=True)]
+Count = Annotated[int, BeforeValidator(_integral)]
+# The bounds before the validator: either other order (or `Count | None = Field(gt=0)`) makes pydantic write
+# its own "gt"/"le" into the JSON schema instead of "exclusiveMinimum"/"maximum".
+Steps = Annotated[int, Field(gt=0, le=50), BeforeValidator(_integral)]
 Point = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 
 ParticipantType = Literal["vehicle", "bus", "truck", "motorcyclist", "cyclist", "pedestrian", "unknown"]
@@ -217,8 +234,8 @@ class GridParams(_Model):
     """Heatmap grid geometry in the ego frame at t0 (SPEC section 5 defaults)."""
 
     resolution_m: Positive = 0.5
-    rows: int = Field(default=192, gt=0, le=2048)
-    cols: int = Field(default=192, gt=0, le=2048)
+    rows: Count = Field(default=192, gt=0, le=2048)
+    cols: Count = Field(default=192, gt=0, le=2048)
     x_min: Finite = -24.0
     y_min: Finite = -48.0
 
@@ -226,8 +243,8 @@ class GridParams(_Model):
 class HeatmapSet(_Model):
     frame: Frame = Field(default_factory=Frame)
     resolution_m: Positive
-    rows: int = Field(gt=0, le=2048)
-    cols: int = Field(gt=0, le=2048)
+    rows: Count = Field(gt=0, le=2048)
+    cols: Count = Field(gt=0, le=2048)
     x_min: Finite
     y_min: Finite
     times_s: list[Finite] = Field(min_length=1)
@@ -364,12 +381,19 @@ class Candidate(_Model):
         return v
 
 
+def _weighting_names() -> list[JsonValue]:
+    from service.risk.collision_probability import WEIGHTINGS  # lazily, as in the validator below
+
+    return list(sorted(WEIGHTINGS))
+
+
 class PoraParams(_Model):
     # Cox coefficient in [0, 50]: >= 0 keeps the normalised risk in [0, 1]; None: the served model's calibrated one.
-    beta: Annotated[float, Field(ge=0, le=50, allow_inf_nan=False)] | None = None
+    beta: Annotated[float, Field(ge=0, le=50, allow_inf_nan=False, strict=True)] | None = None
     reaction_time_s: NonNegative = 1.0  # r in the AASHTO stopping sight distance
     decel_mps2: Positive = 3.4  # a in the AASHTO stopping sight distance
-    weighting: str = "linear"  # name of f, the P(C|O) fall-off between phi and Phi
+    # Name of f, the P(C|O) fall-off between phi and Phi; the schema lists the registered names.
+    weighting: str = Field(default="linear", json_schema_extra=lambda s: s.update(enum=_weighting_names()))
     abort_threshold: Probability = 0.65
     brake_threshold: Probability = 0.9
     resolution_m: Positive | None = None  # AV-centred sampling; None: the heatmap resolution
@@ -387,7 +411,40 @@ class PoraParams(_Model):
         return self
 
 
+def _one_source_schema(schema: dict[str, Any]) -> None:
+    """State `_exactly_one_source` in the JSON schema, so a schema-valid body is one the model accepts.
+
+    Either a scene (and no heatmaps), or heatmaps with `av` and `participants` (and no scene); "no"
+    is null or left out. Built from the generated property schemas, so the branches cannot drift.
+    """
+    props = schema["properties"]
+
+    def present(name: str) -> dict[str, Any]:
+        return next(s for s in props[name]["anyOf"] if s.get("type") != "null")
+
+    absent = {"type": "null"}
+    schema["oneOf"] = [
+        {
+            "title": "scored on a scene",
+            "required": ["scene"],
+            "properties": {"scene": present("scene"), "heatmaps": absent},
+        },
+        {
+            "title": "scored on precomputed heatmaps",
+            "required": ["heatmaps", "av", "participants"],
+            "properties": {
+                "heatmaps": present("heatmaps"),
+                "scene": absent,
+                "av": present("av"),
+                "participants": present("participants"),
+            },
+        },
+    ]
+
+
 class PoraRequest(_Model):
+    model_config = ConfigDict(json_schema_extra=_one_source_schema)
+
     request_id: str | None = None
     scene: Scene | None = None
     predictor: str | None = None
@@ -396,7 +453,7 @@ class PoraRequest(_Model):
     participants: ParticipantDimensions | None = None
     candidates: list[Candidate] = Field(min_length=1)
     params: PoraParams = Field(default_factory=PoraParams)
-    steps: int | None = Field(default=None, gt=0, le=50)  # K when heatmaps are predicted
+    steps: Steps | None = None  # K when heatmaps are predicted
     dt_s: Positive | None = None
     grid: GridParams | None = None
 
@@ -450,7 +507,7 @@ class HeatmapsRequest(_Model):
     request_id: str | None = None
     scene: Scene
     predictor: str | None = None
-    steps: int | None = Field(default=None, gt=0, le=50)
+    steps: Steps | None = None
     dt_s: Positive | None = None
     grid: GridParams | None = None
     encoding: HeatmapEncoding = "base64-f32"

@@ -69,9 +69,4 @@ def test_rest_malformed_json_and_wrong_types(http: httpx.Client) -> None:
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "metrics[0]"
 
 
-@pytest.mark.parametrize("value", ["soon", "0", "-5", "nan", "inf"])
-def test_rest_a_bad_deadline_header_is_422_naming_it(http: httpx.Client, value: str) -> None:
-    r = http.post("/pora", json=pora_body(1), headers={"x-request-timeout-ms": value})
-    assert r.status_code == 422, r.text
-    assert [e["field"] for e in r.json()["errors"]] == ["x-request-timeout-ms"]
-    assert http.post("/pora", json=pora_body(1), headers={"x-request-timeout-ms": "5000"}).status_code == 200
+# A bad deadline header (under 1 ms, not a number) is a 400 naming it: tests/api/test_schemathesis.py.
