@@ -15,16 +15,25 @@ and split a call into sending and collecting, so the caller can work while the s
 computes. They run over the standard library's keep-alive connections (one per request in
 flight, TCP_NODELAY; http.client writes the headers, then the body); a first attempt that
 fails to connect or is refused with a retryable status continues in the retrying path above.
+
+Several servers: every client takes one address or several (a list, or one string with commas:
+`"http://a:8000,http://b:8000"`, so a `--server` flag or a config field carries them as they are)
+and sends each call to the next address in turn (round robin). A retry goes to the next address
+too, so a replica that is down or refusing costs one attempt, not the call; a stream is opened on
+the next address and stays there. This is for replicas without a load balancer in front (docker
+compose, several `pora serve` on one host, a headless Kubernetes Service); behind one, give its
+single address.
 """
 
 from __future__ import annotations
 
 import asyncio
 import http.client
+import itertools
 import random
 import socket
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
@@ -54,9 +63,11 @@ __all__ = [
     "PoraGrpcClient",
     "Retry",
     "StreamResult",
+    "addresses",
 ]
 
 M = TypeVar("M", bound=BaseModel)
+E = TypeVar("E")
 _RETRY_STATUS = {429, 502, 503}
 _RETRY_CODES = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.RESOURCE_EXHAUSTED}
 
@@ -80,6 +91,26 @@ class Retry:
     def delay(self, attempt: int) -> float:
         """Exponential backoff with full jitter (attempt 0 is the first retry)."""
         return random.uniform(0, min(self.max_s, self.base_s * 2**attempt))
+
+
+def addresses(where: str | Sequence[str]) -> list[str]:
+    """One address or several: a list, or one string with commas; blanks dropped, order kept."""
+    parts = where.split(",") if isinstance(where, str) else list(where)
+    out = [a.strip() for a in parts if a.strip()]
+    if not out:
+        raise ValueError(f"no server address in {where!r}")
+    return out
+
+
+class _RoundRobin(Generic[E]):
+    """The next of several endpoints, in turn; `next()` on an itertools.cycle is atomic under the GIL."""
+
+    def __init__(self, items: Sequence[E]):
+        self.items = list(items)
+        self._cycle = itertools.cycle(self.items)
+
+    def next(self) -> E:
+        return next(self._cycle)
 
 
 def _auth_headers(api_key: str | None) -> dict[str, str]:
@@ -113,18 +144,49 @@ _CONNECTION_ERRORS = (httpx.ConnectError, httpx.RemoteProtocolError, httpx.ReadE
 _RAW_ERRORS = (OSError, http.client.HTTPException)
 
 
+class _Endpoint:
+    """One server of a `PoraClient`: its httpx client, and its stdlib keep-alive connections for `start_json`."""
+
+    def __init__(self, base_url: str, headers: dict[str, str], timeout_s: float):
+        self.http = httpx.Client(base_url=base_url, headers=headers, timeout=timeout_s)
+        url = httpx.URL(base_url)
+        self.https = url.scheme == "https"
+        self.host = url.host
+        self.port = url.port or (443 if self.https else 80)
+        self.prefix = url.path.rstrip("/")
+        self.timeout_s = timeout_s
+        self.idle: list[http.client.HTTPConnection] = []  # keep-alive connections not in use
+
+    def connection(self) -> http.client.HTTPConnection:
+        if self.idle:
+            return self.idle.pop()
+        cls = http.client.HTTPSConnection if self.https else http.client.HTTPConnection
+        conn = cls(self.host, self.port, timeout=self.timeout_s)
+        conn.connect()
+        # Requests are small and answered at once: no Nagle wait for an ACK the server delays.
+        conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return conn
+
+    def close(self) -> None:
+        self.http.close()
+        while self.idle:
+            self.idle.pop().close()
+
+
 class PendingCall(Generic[M]):
     """A request sent and not yet collected; `result()` reads the answer (retrying as `PoraClient` does)."""
 
     def __init__(
         self,
         client: PoraClient,
+        endpoint: _Endpoint,
         path: str,
         body: bytes,
         model: type[M],
         conn: http.client.HTTPConnection | None,
     ):
-        self._client, self._path, self._body, self._model, self._conn = client, path, body, model, conn
+        self._client, self._endpoint, self._conn = client, endpoint, conn
+        self._path, self._body, self._model = path, body, model
 
     def result(self) -> M:
         conn, self._conn = self._conn, None
@@ -136,7 +198,7 @@ class PendingCall(Generic[M]):
                 conn.close()
             else:
                 if resp.status < 400:
-                    self._client._idle.append(conn)
+                    self._endpoint.idle.append(conn)
                     return self._model.model_validate_json(content)
                 conn.close()
                 if resp.status not in _RETRY_STATUS:
@@ -150,48 +212,41 @@ class PendingCall(Generic[M]):
 
 
 class PoraClient:
-    """Synchronous REST client. `timeout_s` bounds each attempt; the server also gets it as the deadline."""
+    """Synchronous REST client of one server or several (round robin; see the module's docstring).
+
+    `timeout_s` bounds each attempt; the server also gets it as the deadline.
+    """
 
     def __init__(
-        self, base_url: str, *, api_key: str | None = None, timeout_s: float = 30.0, retry: Retry | None = None
+        self,
+        base_url: str | Sequence[str],
+        *,
+        api_key: str | None = None,
+        timeout_s: float = 30.0,
+        retry: Retry | None = None,
     ):
         self.retry = retry or Retry()
         self.timeout_s = timeout_s
-        self._http = httpx.Client(base_url=base_url, headers=_auth_headers(api_key), timeout=timeout_s)
-        url = httpx.URL(base_url)
-        self._raw_https = url.scheme == "https"
-        self._raw_host = url.host
-        self._raw_port = url.port or (443 if self._raw_https else 80)
-        self._raw_prefix = url.path.rstrip("/")
+        self.urls = addresses(base_url)
+        self._endpoints = _RoundRobin([_Endpoint(u, _auth_headers(api_key), timeout_s) for u in self.urls])
         self._raw_headers = {**_auth_headers(api_key), **self._json()}
-        self._idle: list[http.client.HTTPConnection] = []  # keep-alive connections not in use
 
     def close(self) -> None:
-        self._http.close()
-        while self._idle:
-            self._idle.pop().close()
-
-    def _connection(self) -> http.client.HTTPConnection:
-        if self._idle:
-            return self._idle.pop()
-        cls = http.client.HTTPSConnection if self._raw_https else http.client.HTTPConnection
-        conn = cls(self._raw_host, self._raw_port, timeout=self.timeout_s)
-        conn.connect()
-        # Requests are small and answered at once: no Nagle wait for an ACK the server delays.
-        conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        return conn
+        for ep in self._endpoints.items:
+            ep.close()
 
     def start_json(self, path: str, body: bytes, model: type[M]) -> PendingCall[M]:
         """POST an already serialised JSON body and return at once; collect with `.result()`."""
+        ep = self._endpoints.next()
         conn: http.client.HTTPConnection | None = None
         try:
-            conn = self._connection()
-            conn.request("POST", self._raw_prefix + path, body=body, headers=self._raw_headers)
+            conn = ep.connection()
+            conn.request("POST", ep.prefix + path, body=body, headers=self._raw_headers)
         except _RAW_ERRORS:
             if conn is not None:
                 conn.close()
             conn = None  # collected through the retrying path
-        return PendingCall(self, path, body, model, conn)
+        return PendingCall(self, ep, path, body, model, conn)
 
     def post_json(self, path: str, body: bytes, model: type[M]) -> M:
         """POST an already serialised JSON body and wait for the answer."""
@@ -206,7 +261,7 @@ class PoraClient:
     def _request(self, method: str, path: str, **kw: Any) -> httpx.Response:
         for attempt in range(self.retry.retries + 1):
             try:
-                resp = self._http.request(method, path, **kw)
+                resp = self._endpoints.next().http.request(method, path, **kw)
             except _CONNECTION_ERRORS:
                 if attempt == self.retry.retries:
                     raise
@@ -246,18 +301,28 @@ class PoraClient:
         data: dict[str, Any] = self._request("GET", "/models").json()
         return data
 
+    def not_ready(self) -> list[str]:
+        """The addresses whose /readyz does not answer 200."""
+        out = []
+        for ep in self._endpoints.items:
+            try:
+                ok = ep.http.get("/readyz").status_code == 200
+            except httpx.HTTPError:
+                ok = False
+            if not ok:
+                out.append(str(ep.http.base_url))
+        return out
+
     def ready(self) -> bool:
-        try:
-            return self._http.get("/readyz").status_code == 200
-        except httpx.HTTPError:
-            return False
+        """Every server ready (a run started against N replicas means to use all N)."""
+        return not self.not_ready()
 
     def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.2) -> None:
-        """Block until /readyz answers 200 (e.g. a compose service waiting for the server)."""
+        """Block until every server's /readyz answers 200 (e.g. a compose service waiting for the server)."""
         deadline = time.monotonic() + timeout_s
-        while not self.ready():
+        while waiting := self.not_ready():
             if time.monotonic() > deadline:
-                raise TimeoutError(f"the server at {self._http.base_url} was not ready within {timeout_s} s")
+                raise TimeoutError(f"the server(s) at {', '.join(waiting)} were not ready within {timeout_s} s")
             time.sleep(poll_s)
 
 
@@ -265,17 +330,26 @@ class PoraClient:
 
 
 class AsyncPoraClient:
-    """Asynchronous REST client, method for method the same as `PoraClient`."""
+    """Asynchronous REST client, method for method the same as `PoraClient` (one server or several)."""
 
     def __init__(
-        self, base_url: str, *, api_key: str | None = None, timeout_s: float = 30.0, retry: Retry | None = None
+        self,
+        base_url: str | Sequence[str],
+        *,
+        api_key: str | None = None,
+        timeout_s: float = 30.0,
+        retry: Retry | None = None,
     ):
         self.retry = retry or Retry()
         self.timeout_s = timeout_s
-        self._http = httpx.AsyncClient(base_url=base_url, headers=_auth_headers(api_key), timeout=timeout_s)
+        self.urls = addresses(base_url)
+        self._clients = _RoundRobin(
+            [httpx.AsyncClient(base_url=u, headers=_auth_headers(api_key), timeout=timeout_s) for u in self.urls]
+        )
 
     async def close(self) -> None:
-        await self._http.aclose()
+        for c in self._clients.items:
+            await c.aclose()
 
     async def __aenter__(self) -> AsyncPoraClient:
         return self
@@ -286,7 +360,7 @@ class AsyncPoraClient:
     async def _request(self, method: str, path: str, **kw: Any) -> httpx.Response:
         for attempt in range(self.retry.retries + 1):
             try:
-                resp = await self._http.request(method, path, **kw)
+                resp = await self._clients.next().request(method, path, **kw)
             except _CONNECTION_ERRORS:
                 if attempt == self.retry.retries:
                     raise
@@ -325,17 +399,25 @@ class AsyncPoraClient:
         data: dict[str, Any] = (await self._request("GET", "/models")).json()
         return data
 
+    async def not_ready(self) -> list[str]:
+        out = []
+        for c in self._clients.items:
+            try:
+                ok = (await c.get("/readyz")).status_code == 200
+            except httpx.HTTPError:
+                ok = False
+            if not ok:
+                out.append(str(c.base_url))
+        return out
+
     async def ready(self) -> bool:
-        try:
-            return (await self._http.get("/readyz")).status_code == 200
-        except httpx.HTTPError:
-            return False
+        return not await self.not_ready()
 
     async def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.2) -> None:
         deadline = time.monotonic() + timeout_s
-        while not await self.ready():
+        while waiting := await self.not_ready():
             if time.monotonic() > deadline:
-                raise TimeoutError(f"the server at {self._http.base_url} was not ready within {timeout_s} s")
+                raise TimeoutError(f"the server(s) at {', '.join(waiting)} were not ready within {timeout_s} s")
             await asyncio.sleep(poll_s)
 
 
@@ -353,11 +435,16 @@ class StreamResult:
 
 
 class PoraGrpcClient:
-    """Synchronous gRPC client (unary RPCs and the planner stream), over TLS when `root_cert` is given."""
+    """Synchronous gRPC client (unary RPCs and the planner stream), over TLS when `root_cert` is given.
+
+    One channel per address, calls in turn (round robin). Each channel also balances over every
+    address its name resolves to (`round_robin` policy), so one `dns:///pora-grpc:50051` target
+    naming a headless Service spreads calls over its replicas by itself.
+    """
 
     def __init__(
         self,
-        target: str,
+        target: str | Sequence[str],
         *,
         api_key: str | None = None,
         timeout_s: float = 30.0,
@@ -367,15 +454,27 @@ class PoraGrpcClient:
         self.retry = retry or Retry()
         self.timeout_s = timeout_s
         self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
-        opts = [("grpc.max_receive_message_length", 64 * 1024 * 1024)]
-        if root_cert is not None:
-            self._channel = grpc.secure_channel(target, grpc.ssl_channel_credentials(root_cert), options=opts)
-        else:
-            self._channel = grpc.insecure_channel(target, options=opts)
-        self._stub = pb_grpc.PoraServiceStub(self._channel)
+        opts: list[tuple[str, Any]] = [
+            ("grpc.max_receive_message_length", 64 * 1024 * 1024),
+            ("grpc.lb_policy_name", "round_robin"),
+        ]
+        self.targets = addresses(target)
+        self._channels: list[grpc.Channel] = []
+        for t in self.targets:
+            if root_cert is not None:
+                self._channels.append(grpc.secure_channel(t, grpc.ssl_channel_credentials(root_cert), options=opts))
+            else:
+                self._channels.append(grpc.insecure_channel(t, options=opts))
+        self._stubs = _RoundRobin([pb_grpc.PoraServiceStub(ch) for ch in self._channels])
+
+    @property
+    def _stub(self) -> pb_grpc.PoraServiceStub:
+        """The next server's stub: each call (and each retry, and each stream) takes the next one."""
+        return self._stubs.next()
 
     def close(self) -> None:
-        self._channel.close()
+        for ch in self._channels:
+            ch.close()
 
     def __enter__(self) -> PoraGrpcClient:
         return self
@@ -383,8 +482,9 @@ class PoraGrpcClient:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _call(self, method: Callable[..., Any], request: Any) -> Any:
+    def _call(self, rpc: str, request: Any) -> Any:
         for attempt in range(self.retry.retries + 1):
+            method: Callable[..., Any] = getattr(self._stub, rpc)  # a retry goes to the next server
             try:
                 return method(request, timeout=self.timeout_s, metadata=self._metadata, wait_for_ready=False)
             except grpc.RpcError as exc:
@@ -395,18 +495,18 @@ class PoraGrpcClient:
         raise AssertionError("unreachable")
 
     def pora(self, req: PoraRequest) -> PoraResponse:
-        return from_proto(self._call(self._stub.ScorePora, to_proto(req, pb.PoraRequest)), PoraResponse)
+        return from_proto(self._call("ScorePora", to_proto(req, pb.PoraRequest)), PoraResponse)
 
     def surrogates(self, req: SurrogatesRequest) -> SurrogatesResponse:
-        msg = self._call(self._stub.ScoreSurrogates, to_proto(req, pb.SurrogatesRequest))
+        msg = self._call("ScoreSurrogates", to_proto(req, pb.SurrogatesRequest))
         return from_proto(msg, SurrogatesResponse)
 
     def heatmaps(self, req: HeatmapsRequest) -> HeatmapsResponse:
-        msg = self._call(self._stub.PredictHeatmaps, to_proto(req, pb.HeatmapsRequest))
+        msg = self._call("PredictHeatmaps", to_proto(req, pb.HeatmapsRequest))
         return from_proto(msg, HeatmapsResponse)
 
     def encode(self, req: EncodeRequest) -> EncodeResponse:
-        return from_proto(self._call(self._stub.Encode, to_proto(req, pb.EncodeRequest)), EncodeResponse)
+        return from_proto(self._call("Encode", to_proto(req, pb.EncodeRequest)), EncodeResponse)
 
     def stream(
         self, frames: Iterable[tuple[int, PoraRequest]], *, latest_only: bool = False, timeout_s: float | None = None
@@ -442,8 +542,8 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m sim_client.clients", description=main.__doc__)
     p.add_argument("request", help="a PoraRequest JSON file")
-    p.add_argument("--url", default="http://127.0.0.1:8000")
-    p.add_argument("--grpc", default="127.0.0.1:50051")
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="REST base URL(s), comma-separated")
+    p.add_argument("--grpc", default="127.0.0.1:50051", help="gRPC target(s), comma-separated")
     p.add_argument("--wait-s", type=float, default=60.0, help="how long to wait for /readyz")
     args = p.parse_args(argv)
     key = os.environ.get("PORA_API_KEY") or None

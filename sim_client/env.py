@@ -76,7 +76,7 @@ class EnvConfig:
 
     scenario_dir: Path  # one folder of `pora sim scenarios`
     level: str = "free"  # demand level: low | free | congested
-    server_url: str = "http://127.0.0.1:8000"
+    server_url: str = "http://127.0.0.1:8000"  # or several, comma-separated: calls go round robin
     api_key: str | None = None
     metric: Metric | None = "pora"  # None: no risk term (the metric-free evaluation reward)
     control: Literal["agent", "sumo"] = "agent"  # "sumo": SUMO's own driver drives the AV (a fixed policy)

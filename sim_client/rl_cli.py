@@ -38,7 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--level", default="free", choices=["low", "free", "congested"])
     t.add_argument("--timesteps", type=int, default=20_000, help="decision steps (0.5 s each) in total")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--server", default="http://127.0.0.1:8000", help="the PORA server's base URL")
+    t.add_argument(
+        "--server",
+        default="http://127.0.0.1:8000",
+        help="the PORA server's base URL, or several comma-separated (calls go round robin)",
+    )
     t.add_argument("--api-key", default=None)
     t.add_argument("--out", type=Path, help="run folder (default runs/rl/<metric>-seed<seed>)")
     t.add_argument(
@@ -74,7 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--levels", default="free", help="comma-separated demand levels")
     e.add_argument("--episodes", type=int, default=10, help="episodes per controller, scenario and level")
     e.add_argument("--seed", type=int, default=1000, help="first episode seed (the same for every controller)")
-    e.add_argument("--server", default="http://127.0.0.1:8000")
+    e.add_argument("--server", default="http://127.0.0.1:8000", help="base URL(s), comma-separated")
     e.add_argument("--api-key", default=None)
     e.add_argument("--observation", choices=["latent", "state"], default="latent")
     e.add_argument("--out", type=Path, default=Path("runs/eval"))
@@ -224,7 +228,7 @@ def add_sim_evaluate(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--levels", default="low,free,congested")
     e.add_argument("--episodes", type=int, default=10)
     e.add_argument("--seed", type=int, default=1000)
-    e.add_argument("--server", default="http://127.0.0.1:8000")
+    e.add_argument("--server", default="http://127.0.0.1:8000", help="base URL(s), comma-separated")
     e.add_argument("--api-key", default=None)
     e.add_argument("--out", type=Path, default=Path("runs/sim-eval"))
     e.add_argument("--executor", choices=["local", "ray"], default="local")
