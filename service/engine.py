@@ -36,6 +36,7 @@ from service.api.schemas import (
     SurrogatesResponse,
     ttc_value,
 )
+from service.api.state_columns import CandidateColumns
 from service.errors import RequestError
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicPredictor
@@ -93,11 +94,22 @@ _HEADING = operator.methodcaller("get", "heading", math.nan)  # absent, or given
 _RESULTS = TypeAdapter(list[CandidateResult])
 
 
+def _candidate_rows(c: Candidate) -> np.ndarray:
+    """One candidate's states given as objects: [n, 6] as `CandidateColumns.matrix()` lays them out."""
+    rows = [(*_KINEMATICS(s), s.get("heading")) for s in c.states]
+    return np.array(rows, dtype=np.float64).reshape(-1, 6)
+
+
 def _candidate_arrays(cands: Sequence[Candidate]) -> tuple[CandidateStates, list[str]]:
     """The candidates' states, padded (`CandidateStates`), and their ids."""
     # One conversion for every state of every candidate, then a gather into rows: a planner request
     # carries thousands of states, and a flat stream of floats converts faster than an array per
     # candidate or a list of rows.
+    if any(isinstance(c.states, CandidateColumns) for c in cands):
+        # Candidates as columns are one array each already (t_s, x, y, vx, vy, heading: this layout).
+        blocks = [c.states.matrix() if isinstance(c.states, CandidateColumns) else _candidate_rows(c) for c in cands]
+        lengths = np.array([len(c.states) for c in cands])
+        return CandidateStates.from_flat(np.concatenate(blocks), lengths), [c.id for c in cands]
     every = [s for c in cands for s in c.states]
     n = len(every)
     kin = np.fromiter(chain.from_iterable(map(_KINEMATICS, every)), dtype=np.float64, count=5 * n)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.api.schemas import Participant, Scene
+from service.api.state_columns import TrackColumns
 from service.occupancy.grid import GridSpec
 from service.risk.motion import (
     ACCEL_LIMITS_MPS2,
@@ -83,14 +84,27 @@ class SceneTracks:
     complete: np.ndarray  # [M] every state gives heading, vx and vy (the vectorised paths need them)
 
 
+def _track_matrix(p: Participant) -> np.ndarray:
+    """[n, 6] t_s, x, y, heading, vx, vy; NaN where absent (the same numbers from either form of states)."""
+    if isinstance(p.track, TrackColumns):
+        return p.track.matrix()
+    rows = [(*_POSITION(s), s.get("heading"), s.get("vx"), s.get("vy")) for s in p.track]
+    return np.array(rows, dtype=np.float64).reshape(-1, 6)
+
+
 def scene_tracks(scene: Scene) -> SceneTracks:
     ego = scene.ego
     parts = [ego, *scene.others]
     count = np.array([len(p.track) for p in parts], dtype=np.int64)
-    # One pass over the states; None (or an absent key) becomes NaN in the float conversion.
-    flat = np.array(
-        [(*_POSITION(s), s.get("heading"), s.get("vx"), s.get("vy")) for p in parts for s in p.track], dtype=np.float64
-    ).reshape(-1, 6)
+    if any(isinstance(p.track, TrackColumns) for p in parts):
+        # Tracks as columns are already one array each, in this very column order.
+        flat = np.concatenate([_track_matrix(p) for p in parts])
+    else:
+        # One pass over the states; None (or an absent key) becomes NaN in the float conversion.
+        flat = np.array(
+            [(*_POSITION(s), s.get("heading"), s.get("vx"), s.get("vy")) for p in parts for s in p.track],
+            dtype=np.float64,
+        ).reshape(-1, 6)
     m, width = len(parts), int(count.max())
     valid = np.arange(width)[None, :] < count[:, None]
     padded = np.full((m, width, 6), np.nan)

@@ -43,7 +43,7 @@ def loc_to_field(loc: Sequence[int | str]) -> str:
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
-        elif part.startswith(("function-", "tagged-union")) or part in {"str", "list[any]"}:
+        elif part.startswith(("function-", "tagged-union")) or part in {"str", "list[any]", "records", "columns"}:
             continue  # validator and union steps, not fields
         else:
             out += f".{part}" if out else str(part)

@@ -6,7 +6,9 @@ bodies, so one walk per direction, planned once per message type from its descri
 what json_format would (the tests check against json_format) at a fraction of its cost on
 a planner request's thousands of states. The shapes that differ: polylines (`[[x, y], ...]`
 vs `repeated Point`) and heatmap data (base64 or nested JSON vs packed floats, copied as
-numpy arrays, never as Python lists).
+numpy arrays, never as Python lists), and states as columns (JSON `"track": {"t_s": [...]}`,
+proto `StateColumns` in `track_columns`): packed doubles, read as `numpy.frombuffer` views over the
+message's bytes and written from the arrays' bytes, never a Python object per state.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ from service.api import schemas as s
 from service.api.grpc_stubs import pora_pb2 as pb
 
 __all__ = [
+    "columns_from_proto",
+    "columns_to_proto",
     "from_proto",
     "heatmaps_response_from_proto",
     "heatmaps_response_to_proto",
@@ -45,6 +49,7 @@ class _Field:
     presence: bool
     points: bool  # repeated Point: JSON [[x, y], ...]
     leaf: bool  # a message field whose type has scalar fields only (states, params, ...)
+    columns: bool  # a StateColumns field `<name>_columns`: JSON's `<name>` given as columns
 
 
 @dataclass(frozen=True)
@@ -59,6 +64,70 @@ class _Plan:
 
 _PLANS: dict[str, _Plan] = {}
 _OPTIONAL_POLYLINES = ("left_boundary", "right_boundary")
+_COLUMNS = "pora.v1.StateColumns"
+_COLUMN_NUMBERS = {f.name: f.number for f in pb.StateColumns.DESCRIPTOR.fields}
+_COLUMN_NAMES = {n: name for name, n in _COLUMN_NUMBERS.items()}
+
+
+def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+    out = shift = 0
+    while True:
+        b = buf[pos]
+        pos += 1
+        out |= (b & 0x7F) << shift
+        if b < 0x80:
+            return out, pos
+        shift += 7
+
+
+def _encode_varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def columns_from_proto(msg: Message) -> dict[str, np.ndarray]:
+    """A StateColumns message -> {column: float64 array}, arrays over its serialised bytes.
+
+    protobuf hands packed doubles out one Python float at a time; its wire format is the raw
+    little-endian doubles behind a tag and a length, so each column is one `np.frombuffer` view.
+    Serialising re-encodes packed (proto3's rule for repeated doubles) whatever the sender used.
+    """
+    raw = msg.SerializeToString()
+    out: dict[str, np.ndarray] = {}
+    pos = 0
+    while pos < len(raw):
+        key, pos = _varint(raw, pos)
+        number, wire = key >> 3, key & 7
+        if wire != 2:  # not length-delimited: only an unknown field could be; the schema has none
+            raise ValueError(f"StateColumns: field {number} is not a packed column")
+        size, pos = _varint(raw, pos)
+        name = _COLUMN_NAMES.get(number)
+        if name is not None:
+            out[name] = np.frombuffer(raw, dtype="<f8", count=size // 8, offset=pos)
+        pos += size
+    return out
+
+
+def columns_to_proto(columns: dict[str, Any], target: Message) -> None:
+    """{column: array or list} -> `target` (a StateColumns), from the arrays' bytes in one merge."""
+    parts = []
+    for name, values in columns.items():
+        if values is None:
+            continue
+        number = _COLUMN_NUMBERS.get(name)
+        if number is None:
+            raise ValueError(f"{_COLUMNS} has no field {name!r}")
+        data = np.asarray(values, dtype="<f8").tobytes()  # a JSON null (absent there) is NaN
+        parts += [_encode_varint(number << 3 | 2), _encode_varint(len(data)), data]
+    target.SetInParent()
+    target.MergeFromString(b"".join(parts))
 
 
 def _is_leaf(desc: Descriptor) -> bool:
@@ -75,7 +144,8 @@ def _plan(desc: Descriptor) -> _Plan:
             repeated = bool(f.is_repeated)
             points = repeated and is_msg and f.message_type.full_name.endswith(".Point")
             leaf = is_msg and not is_map and _is_leaf(f.message_type)
-            fields.append(_Field(f.name, is_msg, is_map, repeated, f.has_presence, points, leaf))
+            columns = is_msg and f.message_type.full_name == _COLUMNS and f.name.endswith("_columns")
+            fields.append(_Field(f.name, is_msg, is_map, repeated, f.has_presence, points, leaf, columns))
         # Fields without presence are always in the JSON shape; proto3 `optional` ones only when set.
         plain = tuple(f.name for f in fields if not f.presence)
         optional = tuple(f.name for f in fields if f.presence)
@@ -122,6 +192,10 @@ def _message_to_dict(msg: Message) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in plan.fields:
         value = getattr(msg, f.name)
+        if f.columns:
+            if msg.HasField(f.name):  # the states as columns: JSON's field of that name holds them
+                out[f.name.removesuffix("_columns")] = columns_from_proto(value)
+            continue
         if f.points:
             if value or f.name not in _OPTIONAL_POLYLINES:  # an empty boundary is an absent one
                 out[f.name] = [[p.x, p.y] for p in value]
@@ -158,7 +232,11 @@ def _fill(msg: Message, data: dict[str, Any]) -> None:
         value = data.get(f.name)
         if value is None:
             continue
-        if f.points:
+        if f.columns:
+            continue  # filled from JSON's field of the other name, below
+        if f.repeated and f.leaf and isinstance(value, dict):  # states given as columns
+            columns_to_proto(value, getattr(msg, f"{f.name}_columns"))
+        elif f.points:
             target = getattr(msg, f.name)
             for x, y in value:
                 target.add(x=x, y=y)
@@ -209,7 +287,8 @@ def to_proto(body: BaseModel, message: type[P]) -> P:
         return heatmaps_response_to_proto(body)
     heatmaps = getattr(body, "heatmaps", None)
     exclude = {"heatmaps": {"data", "encoding"}} if isinstance(heatmaps, s.HeatmapSet) else None
-    d = body.model_dump(mode="json", exclude_none=True, exclude=exclude)
+    # Python mode (the same dict as JSON mode for this contract) with the columns kept as arrays.
+    d = body.model_dump(exclude_none=True, exclude=exclude, context={"arrays": True})
     d.pop("encoding", None)  # HeatmapsRequest.encoding: gRPC always sends packed floats
     out = message()
     _fill(out, d)

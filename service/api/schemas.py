@@ -17,14 +17,18 @@ from pydantic import (
     BaseModel,
     BeforeValidator,
     ConfigDict,
+    Discriminator,
     Field,
     JsonValue,
     PrivateAttr,
+    Tag,
     field_validator,
     model_validator,
     with_config,
 )
 from typing_extensions import TypedDict  # pydantic refuses typing.TypedDict before Python 3.12
+
+from service.api.state_columns import CandidateColumns, TrackColumns, is_columns, states_form
 
 __all__ = [
     "DEFAULT_FOOTPRINTS",
@@ -33,6 +37,7 @@ __all__ = [
     "CalibrationRequest",
     "CalibrationResponse",
     "Candidate",
+    "CandidateColumns",
     "CandidateResult",
     "CandidateState",
     "Crosswalk",
@@ -63,6 +68,7 @@ __all__ = [
     "SurrogatesResponse",
     "TTCStatus",
     "TTCValue",
+    "TrackColumns",
     "TrackState",
 ]
 
@@ -141,17 +147,30 @@ class TrackState(TypedDict):
     vy: NotRequired[Finite | None]  # m/s
 
 
+# States as a list of objects ("records") or as columns (service/api/state_columns.py). The tag picks
+# the form from the JSON type, so an error names the field in the form given ("records"/"columns"
+# are dropped from the error paths), never both forms' complaints at once.
+TrackStates = Annotated[
+    Annotated[list[TrackState], Field(min_length=1), Tag("records")] | Annotated[TrackColumns, Tag("columns")],
+    Discriminator(states_form),
+]
+
+
+def _times(states: Any) -> list[float]:
+    return states.times() if is_columns(states) else [s["t_s"] for s in states]
+
+
 class Participant(_Model):
     id: str = Field(min_length=1)
     type: ParticipantType = "vehicle"
     length_m: Positive | None = None
     width_m: Positive | None = None
-    track: list[TrackState] = Field(min_length=1)
+    track: TrackStates
 
     @field_validator("track")
     @classmethod
-    def _times_increase(cls, v: list[TrackState]) -> list[TrackState]:
-        _strictly_increasing([s["t_s"] for s in v], "track timestamps")
+    def _times_increase(cls, v: list[TrackState] | TrackColumns) -> list[TrackState] | TrackColumns:
+        _strictly_increasing(_times(v), "track timestamps")
         return v
 
     @property
@@ -370,14 +389,20 @@ class CandidateState(TypedDict):
     heading: NotRequired[Finite | None]  # used only while the speed is below 0.1 m/s
 
 
+CandidateStates = Annotated[
+    Annotated[list[CandidateState], Field(min_length=1), Tag("records")] | Annotated[CandidateColumns, Tag("columns")],
+    Discriminator(states_form),
+]
+
+
 class Candidate(_Model):
     id: str = Field(min_length=1)
-    states: list[CandidateState] = Field(min_length=1)
+    states: CandidateStates
 
     @field_validator("states")
     @classmethod
-    def _times_increase(cls, v: list[CandidateState]) -> list[CandidateState]:
-        _strictly_increasing([s["t_s"] for s in v], "candidate states")
+    def _times_increase(cls, v: list[CandidateState] | CandidateColumns) -> list[CandidateState] | CandidateColumns:
+        _strictly_increasing(_times(v), "candidate states")
         return v
 
 

@@ -21,6 +21,9 @@ class BadInput(Exception):
     """Input the user must fix: printed on stderr, exit code 2."""
 
 
+_UNION_STEPS = frozenset({"str", "list[any]", "records", "columns"})
+
+
 def _loc(loc: tuple[int | str, ...]) -> str:
     out = ""
     for part in loc:
@@ -37,7 +40,8 @@ def format_validation_error(exc: ValidationError) -> list[dict[str, str]]:
     """Pydantic errors as [{'field': 'scene.participants[1].track', 'message': ...}]."""
     out = []
     for err in exc.errors():
-        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p in {"str", "list[any]"}))
+        # Union steps, not fields: "records"/"columns" are the two forms of states (schemas.TrackStates).
+        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p in _UNION_STEPS))
         msg = err["msg"]
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
