@@ -75,6 +75,22 @@ def _request(seed: int) -> dict[str, Any]:
     return {"request_id": "bench", "scene": scene, "candidates": cands}
 
 
+def _columnar(body: dict[str, Any]) -> dict[str, Any]:
+    """The same request with every track and candidate as columns (SPEC section 4): the same numbers."""
+    out = dict(body)
+
+    def columns(states: list[dict[str, Any]], names: tuple[str, ...]) -> dict[str, list[Any]]:
+        cols = {n: [st.get(n) for st in states] for n in names}
+        return {n: v for n, v in cols.items() if any(x is not None for x in v)}
+
+    parts = body["scene"]["participants"]
+    track = ("t_s", "x", "y", "heading", "vx", "vy")
+    out["scene"] = {**body["scene"], "participants": [{**p, "track": columns(p["track"], track)} for p in parts]}
+    cand = ("t_s", "x", "y", "vx", "vy", "heading")
+    out["candidates"] = [{**c, "states": columns(c["states"], cand)} for c in body["candidates"]]
+    return out
+
+
 def _stats(samples_ms: list[float], elapsed_s: float, codes: dict[str, int]) -> dict[str, Any]:
     a = np.asarray(samples_ms) if samples_ms else np.asarray([np.nan])
     ok = codes.get("200", 0) + codes.get("OK", 0)
@@ -348,6 +364,14 @@ def _paired_c1(
     engine = load_model(args.model).engine
     req = PoraRequest.model_validate(req_body)
     wire = msg.SerializeToString()
+    # The same request with its states as columns: JSON columns over REST, packed doubles over gRPC.
+    col_req = PoraRequest.model_validate(_columnar(req_body))
+    col_raw = col_req.model_dump_json(exclude_none=True).encode()
+    col_msg = to_proto(col_req, pb.PoraRequest)
+    col_wire = col_msg.SerializeToString()
+    same = [r.model_dump() for r in engine.pora(req).results] == [r.model_dump() for r in engine.pora(col_req).results]
+    if not same:
+        raise AssertionError("the columnar request does not give the object form's numbers")
     http = httpx.Client(base_url=server.url, timeout=60)
     channel = grpc.insecure_channel(server.target)
     stub = pora_pb2_grpc.PoraServiceStub(channel)
@@ -356,21 +380,24 @@ def _paired_c1(
     def rest() -> None:
         http.post("/pora", content=raw, headers=headers).raise_for_status()
 
+    def rest_columnar() -> None:
+        http.post("/pora", content=col_raw, headers=headers).raise_for_status()
+
     # The converting references handle garbage as the server does: the collector held off while the
     # request lives (service/api/collector.py), and the parsed request freed after the answer is out,
     # which the server does once the response is sent (REST) and these do after the clock stops.
     gate = CollectorGate()
     done: list[Any] = []
 
-    def via_json() -> str:
+    def via_json(body: bytes = raw) -> str:
         with gate.held():
-            parsed = PoraRequest.model_validate_json(raw)
+            parsed = PoraRequest.model_validate_json(body)
             done.append(parsed)
             return engine.pora(parsed).model_dump_json()
 
-    def via_proto() -> bytes:
+    def via_proto(message: bytes = wire) -> bytes:
         with gate.held():
-            parsed = request_from_proto(pb.PoraRequest.FromString(wire), PoraRequest)
+            parsed = request_from_proto(pb.PoraRequest.FromString(message), PoraRequest)
             done.append(parsed)
             out: bytes = to_proto(engine.pora(parsed), pb.PoraResponse).SerializeToString()
             return out
@@ -381,6 +408,10 @@ def _paired_c1(
         "in-process+proto": via_proto,
         "rest": rest,
         "grpc": lambda: stub.ScorePora(msg, timeout=60),
+        "in-process+json-columnar": lambda: via_json(col_raw),
+        "in-process+proto-packed": lambda: via_proto(col_wire),
+        "rest-columnar": rest_columnar,
+        "grpc-packed": lambda: stub.ScorePora(col_msg, timeout=60),
     }
     samples: dict[str, list[float]] = {name: [] for name in cases}
     rng = np.random.default_rng(args.seed)
@@ -391,7 +422,6 @@ def _paired_c1(
                 fn()
         gc.collect()
         gc.freeze()  # as the server does once warmed up, so both pay the same for garbage collection
-        before = {k: _server_buckets(server.url).get(k, []) for k in (("rest", "/pora"), ("grpc", "ScorePora"))}
         stop_at = time.perf_counter() + 5 * args.seconds
         while time.perf_counter() < stop_at:
             for name in rng.permutation(names):
@@ -400,16 +430,16 @@ def _paired_c1(
                 samples[name].append((time.perf_counter() - t0) * 1e3)
                 with gate.held():
                     done.clear()
-        after = _server_buckets(server.url)
     finally:
         http.close()
         channel.close()
     rows = []
+    sizes = {"rest": len(raw), "grpc": len(wire), "rest-columnar": len(col_raw), "grpc-packed": len(col_wire)}
     for name, xs in samples.items():
         row = _stats(xs, sum(xs) / 1e3, {"OK": len(xs)})  # closed loop at c=1: throughput is 1 / latency
-        if name in ("rest", "grpc"):
-            key = ("rest", "/pora") if name == "rest" else ("grpc", "ScorePora")
-            row.update(_server_quantiles(before[key], after.get(key, [])))
+        if name in sizes:
+            # No server-side quantiles here: its histogram mixes the object and column forms' calls.
+            row["wire_bytes"] = sizes[name]
         else:
             row["torch_threads"] = torch.get_num_threads()
         rows.append({"transport": name, "concurrency": 1, "mode": "paired", "overload": False, **row})
@@ -504,6 +534,18 @@ def main(args: argparse.Namespace) -> int:
                 "conversion_p50_ms": level(conv, 1, "paired")["p50_ms"] - inproc["p50_ms"],
                 "overhead_beyond_conversion_p50_ms": same["p50_ms"] - level(conv, 1, "paired")["p50_ms"],
             }
+    if paired:
+        inproc = level("in-process", 1, "paired")
+        for t, conv in (("rest-columnar", "in-process+json-columnar"), ("grpc-packed", "in-process+proto-packed")):
+            same = level(t, 1, "paired")
+            summary[t] = {
+                "overhead_p50_ms": same["p50_ms"] - inproc["p50_ms"],
+                "overhead_ratio_p50": same["p50_ms"] / inproc["p50_ms"],
+                "conversion_reference": conv,
+                "conversion_p50_ms": level(conv, 1, "paired")["p50_ms"] - inproc["p50_ms"],
+                "overhead_beyond_conversion_p50_ms": same["p50_ms"] - level(conv, 1, "paired")["p50_ms"],
+                "wire_bytes": same["wire_bytes"],
+            }
     machine_info: dict[str, Any] = {
         **machine(),
         "server_torch_threads": server_threads,
@@ -537,6 +579,13 @@ def main(args: argparse.Namespace) -> int:
     )
     print()
     for t, s in summary.items():
+        if f"p50_c{c_lo}_alone_ms" not in s:  # the column forms: measured paired only
+            print(
+                f"{t}: overhead p50 {s['overhead_p50_ms']:.2f} ms (paired, x{s['overhead_ratio_p50']:.2f} of "
+                f"in-process; converting {s['conversion_p50_ms']:.2f} ms of it, "
+                f"{s['overhead_beyond_conversion_p50_ms']:.2f} ms beyond; {s['wire_bytes'] / 1024:.0f} KiB)"
+            )
+            continue
         line = f"{t}: p50 at c={c_lo} alone {s[f'p50_c{c_lo}_alone_ms']:.2f} ms"
         if "overhead_p50_ms" in s:
             line += (
