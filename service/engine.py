@@ -36,7 +36,7 @@ from service.api.schemas import (
     SurrogatesResponse,
     ttc_value,
 )
-from service.api.state_columns import CandidateColumns
+from service.api.state_columns import CandidateColumns, stack
 from service.errors import RequestError
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicPredictor
@@ -106,10 +106,15 @@ def _candidate_arrays(cands: Sequence[Candidate]) -> tuple[CandidateStates, list
     # carries thousands of states, and a flat stream of floats converts faster than an array per
     # candidate or a list of rows.
     if any(isinstance(c.states, CandidateColumns) for c in cands):
-        # Candidates as columns are one array each already (t_s, x, y, vx, vy, heading: this layout).
-        blocks = [c.states.matrix() if isinstance(c.states, CandidateColumns) else _candidate_rows(c) for c in cands]
         lengths = np.array([len(c.states) for c in cands])
-        return CandidateStates.from_flat(np.concatenate(blocks), lengths), [c.id for c in cands]
+        cols = [c.states for c in cands if isinstance(c.states, CandidateColumns)]
+        if len(cols) == len(cands):  # all columns: one conversion per column name (t_s, x, y, vx, vy, heading)
+            flat = stack(cols, CandidateColumns.COLUMNS)
+        else:  # both forms: a block per candidate in that layout
+            flat = np.concatenate(
+                [c.states.matrix() if isinstance(c.states, CandidateColumns) else _candidate_rows(c) for c in cands]
+            )
+        return CandidateStates.from_flat(flat, lengths), [c.id for c in cands]
     every = [s for c in cands for s in c.states]
     n = len(every)
     kin = np.fromiter(chain.from_iterable(map(_KINEMATICS, every)), dtype=np.float64, count=5 * n)

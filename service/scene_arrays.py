@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.api.schemas import Participant, Scene
-from service.api.state_columns import TrackColumns
+from service.api.state_columns import TrackColumns, stack
 from service.occupancy.grid import GridSpec
 from service.risk.motion import (
     ACCEL_LIMITS_MPS2,
@@ -96,8 +96,10 @@ def scene_tracks(scene: Scene) -> SceneTracks:
     ego = scene.ego
     parts = [ego, *scene.others]
     count = np.array([len(p.track) for p in parts], dtype=np.int64)
-    if any(isinstance(p.track, TrackColumns) for p in parts):
-        # Tracks as columns are already one array each, in this very column order.
+    tracks = [p.track for p in parts if isinstance(p.track, TrackColumns)]
+    if len(tracks) == len(parts):  # all columns, in this very order: one conversion per column name
+        flat = stack(tracks, TrackColumns.COLUMNS)
+    elif tracks:  # both forms: a block per participant
         flat = np.concatenate([_track_matrix(p) for p in parts])
     else:
         # One pass over the states; None (or an absent key) becomes NaN in the float conversion.

@@ -15,47 +15,37 @@ optional column null (JSON) or NaN (an array) means "absent at that state".
 
 from __future__ import annotations
 
+import math
 import operator
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from itertools import chain, repeat
 from typing import Annotated, Any, ClassVar, Self, SupportsIndex
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, GetCoreSchemaHandler, PrivateAttr, SerializationInfo, model_validator
 from pydantic_core import core_schema as cs
 
-__all__ = ["CandidateColumns", "StateColumns", "TrackColumns", "is_columns", "states_form"]
+__all__ = ["CandidateColumns", "Column", "StateColumns", "TrackColumns", "is_columns", "stack", "states_form"]
 
 
-def _array_from_python(v: Any, optional: bool) -> np.ndarray:
-    """A column from Python: an array (checked whole) or a list of numbers (each checked, as JSON's are)."""
+Column = list[float | None] | np.ndarray
+
+
+def _python_column(v: Any, handler: cs.ValidatorFunctionWrapHandler) -> Column:
+    """An array as it is (the gRPC path's views; checked once per set of columns, `StateColumns._check`),
+    anything else through the list schema JSON uses (so errors name the index)."""
     if isinstance(v, np.ndarray):
-        if v.ndim != 1 or v.dtype.kind not in "fiu":
-            raise ValueError(f"must be a 1-D array of numbers, got shape {list(v.shape)} of {v.dtype}")
-        arr = v.astype(np.float64, copy=False)
-    elif isinstance(v, list | tuple):
-        for i, x in enumerate(v):
-            if not (isinstance(x, float | int) and not isinstance(x, bool)) and not (optional and x is None):
-                raise ValueError(f"[{i}]: {x!r} is not a number")
-        arr = np.array(v, dtype=np.float64)  # None -> NaN: absent
-    else:
-        raise ValueError("must be an array of numbers")
-    return _checked(arr, optional)
-
-
-def _checked(arr: np.ndarray, optional: bool) -> np.ndarray:
-    if arr.size == 0:
-        raise ValueError("must have at least one value")
-    bad = ~np.isfinite(arr)
-    if optional:
-        bad &= ~np.isnan(arr)  # NaN in an optional column (a JSON null): absent there; infinity never a number
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise ValueError(f"[{i}]: {arr[i]} is not a finite number")
-    return arr
+        if v.ndim != 1 or v.dtype.kind not in "fiu" or v.size == 0:
+            raise ValueError(f"must be a non-empty 1-D array of numbers, got shape {list(v.shape)} of {v.dtype}")
+        return v.astype(np.float64, copy=False)
+    out: list[float | None] = handler(v)
+    return out
 
 
 class _ColumnType:
-    """A float64 array in Python, a JSON array of numbers on the wire (`optional`: numbers or nulls)."""
+    """A column: from JSON a list of numbers (`optional`: or nulls), kept as the list pydantic-core built;
+    from Python that or a float64 array. No numpy per column here: at 35 states a column, numpy's
+    per-call cost is more than the list costs, so arrays are made once for all columns (`stack`)."""
 
     optional = False
 
@@ -64,16 +54,10 @@ class _ColumnType:
         item: cs.CoreSchema = cs.float_schema(strict=True, allow_inf_nan=False)
         if cls.optional:
             item = cs.nullable_schema(item)
-        opt = cls.optional
-        from_json = cs.chain_schema(
-            [
-                cs.list_schema(item, min_length=1),
-                cs.no_info_plain_validator_function(lambda v: _checked(np.array(v, dtype=np.float64), opt)),
-            ]
-        )
+        as_list = cs.list_schema(item, min_length=1)
         return cs.json_or_python_schema(
-            json_schema=from_json,
-            python_schema=cs.no_info_plain_validator_function(lambda v: _array_from_python(v, opt)),
+            json_schema=as_list,
+            python_schema=cs.no_info_wrap_validator_function(_python_column, as_list),
             serialization=cs.plain_serializer_function_ser_schema(_serialise, info_arg=True),
         )
 
@@ -89,15 +73,45 @@ class _OptionalColumnType(_ColumnType):
     optional = True
 
 
-def _serialise(arr: np.ndarray, info: SerializationInfo) -> Any:
-    # `context={"arrays": True}` keeps the arrays (proto_convert packs them as they are); else JSON's list.
+def _serialise(col: Column, info: SerializationInfo) -> Any:
+    # `context={"arrays": True}` hands columns out as arrays (proto_convert packs their bytes); else JSON's list.
     if isinstance(info.context, dict) and info.context.get("arrays"):
-        return arr
-    return [None if np.isnan(x) else x for x in arr.tolist()] if np.isnan(arr).any() else arr.tolist()
+        return np.asarray(col, dtype=np.float64)  # a null becomes NaN: absent there, as on the wire
+    if isinstance(col, np.ndarray):
+        return [None if x != x else x for x in col.tolist()]  # NaN: absent, null in JSON
+    return col
 
 
-_Column = Annotated[np.ndarray, _ColumnType]
-_OptionalColumn = Annotated[np.ndarray, _OptionalColumnType]
+_Column = Annotated[Column, _ColumnType]
+_OptionalColumn = Annotated[Column, _OptionalColumnType]
+
+
+def stack(models: Sequence[StateColumns], names: Sequence[str]) -> np.ndarray:
+    """The states of several column sets, one after another, as [total, len(names)] float64; NaN: absent.
+
+    One conversion per column name over all the sets (not one per set and column): a planner
+    request has 64 candidates of 5 columns, and a numpy call per column would cost more than
+    the whole conversion.
+    """
+    n = sum(len(m) for m in models)
+    out = np.empty((n, len(names)))
+    for j, name in enumerate(names):
+        cols = [getattr(m, name) for m in models]
+        values = chain.from_iterable(
+            c if c is not None else repeat(math.nan, len(m)) for c, m in zip(cols, models, strict=True)
+        )
+        try:
+            out[:, j] = np.fromiter(values, dtype=np.float64, count=n)
+        except TypeError:  # a null inside a column: the slower conversion turns None into NaN
+            out[:, j] = np.array(
+                list(
+                    chain.from_iterable(
+                        c if c is not None else repeat(None, len(m)) for c, m in zip(cols, models, strict=True)
+                    )
+                ),
+                dtype=np.float64,
+            )
+    return out
 
 
 class StateColumns(BaseModel):
@@ -112,29 +126,35 @@ class StateColumns(BaseModel):
     _matrix: np.ndarray | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")
-    def _equal_lengths(self) -> Self:
+    def _check(self) -> Self:
         n = len(self.t_s)  # type: ignore[attr-defined]
         for name in self.COLUMNS:
             col = getattr(self, name)
             if col is not None and len(col) != n:
                 # "name: reason": the error reporting folds the column into the field's path.
                 raise ValueError(f"{name}: {len(col)} values where t_s has {n}; columns must have equal lengths")
+        # Lists passed the schema's finite-number check item by item; arrays are checked here, whole.
+        arrays = [(name, col) for name in self.COLUMNS if isinstance(col := getattr(self, name), np.ndarray)]
+        if arrays and not np.isfinite(np.concatenate([c for _, c in arrays])).all():
+            for name, col in arrays:
+                bad = ~np.isfinite(col)
+                if name in self.OPTIONAL:
+                    bad &= ~np.isnan(col)  # NaN in an optional column: absent at that state
+                if bad.any():
+                    i = int(np.argmax(bad))
+                    raise ValueError(f"{name}: [{i}] {col[i]} is not a finite number")
         return self
 
     def matrix(self) -> np.ndarray:
         """[n, len(COLUMNS)] float64 in `COLUMNS` order; NaN where an optional value is absent (computed once)."""
         if self._matrix is None:
-            n = len(self)
-            cols = []
-            for name in self.COLUMNS:
-                col = getattr(self, name)
-                cols.append(np.full(n, np.nan) if col is None else col)
-            self._matrix = np.column_stack(cols) if cols else np.empty((n, 0))
+            self._matrix = stack([self], self.COLUMNS)
         return self._matrix
 
     def times(self) -> list[float]:
-        t: list[float] = self.t_s.tolist()  # type: ignore[attr-defined]
-        return t
+        t = self.t_s  # type: ignore[attr-defined]
+        out: list[float] = t.tolist() if isinstance(t, np.ndarray) else t
+        return out
 
     # ------------------------------------------------------------------ the object form's view
 
@@ -149,9 +169,9 @@ class StateColumns(BaseModel):
         state: dict[str, Any] = {}
         for name in self.COLUMNS:
             col = getattr(self, name)
-            if col is not None:
-                v = float(col[i])
-                if v == v:  # NaN: absent at this state, as a key left out of an object
+            if col is not None and (v := col[i]) is not None:
+                v = float(v)
+                if v == v:  # NaN (an array's "absent"), as a key left out of an object
                     state[name] = v
         return state
 
