@@ -52,6 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-batch", type=int, default=8)
     p.add_argument("--max-wait-ms", type=float, default=2.0)
     p.add_argument("--queue-size", type=int, default=32)
+    p.add_argument("--queue-wait-factor", type=float, default=0.0, help="as pora serve (0: the length bound only)")
     p.add_argument("--model", default="production", help="as pora serve --model")
     p.add_argument("--stream-seconds", type=float, default=10.0, help="length of the 20 Hz planner stream")
     p.add_argument("--stream-hz", type=float, default=20.0)
@@ -112,6 +113,7 @@ class _Server:
         cmd = [sys.executable, "-m", "service.cli.main", "serve", "--http-port", "0", "--grpc-port", "0"]
         cmd += ["--model", args.model, "--max-batch", str(args.max_batch), "--max-wait-ms", str(args.max_wait_ms)]
         cmd += ["--queue-size", str(args.queue_size), "--workers", str(args.workers), "--log-level", "info"]
+        cmd += ["--queue-wait-factor", str(args.queue_wait_factor)]
         if args.threads:
             cmd += ["--threads", str(args.threads)]
         self.proc = subprocess.Popen(

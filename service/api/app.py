@@ -39,6 +39,7 @@ from service.api.schemas import (
     SurrogatesRequest,
     SurrogatesResponse,
 )
+from service.api.wait_bound import WaitBound
 from service.errors import EncoderUnavailable, LimitExceeded, RequestError
 from service.occupancy.grid import GridSpec
 from service.occupancy.plot import heatmaps_png
@@ -382,7 +383,7 @@ def create_app(rt: Runtime) -> FastAPI:
         fault = fault_for(exc)
         if isinstance(exc, BadHeader):
             fault = replace(fault, http_status=400)
-        headers = {"Retry-After": "1"} if fault.http_status in (429, 503) else None
+        headers = {"Retry-After": WaitBound.retry_after_header(exc)} if fault.http_status in (429, 503) else None
         return JSONResponse(fault.body.model_dump(), status_code=fault.http_status, headers=headers)
 
     # Each expected refusal by class; anything else stays a logged 500.

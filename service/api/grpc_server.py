@@ -28,6 +28,7 @@ from service.api.grpc_stubs import pora_pb2_grpc as pb_grpc
 from service.api.proto_convert import request_from_proto, to_proto
 from service.api.runtime import Runtime
 from service.api.schemas import EncodeRequest, HeatmapsRequest, PoraRequest, SurrogatesRequest
+from service.api.wait_bound import Overloaded, WaitBound
 from service.errors import RequestError
 
 __all__ = ["SERVICE_NAME", "GrpcServer", "build_grpc_server"]
@@ -137,6 +138,8 @@ class PoraServicer(pb_grpc.PoraServiceServicer):
             code = fault.grpc_code
             if code == grpc.StatusCode.INTERNAL:
                 log.exception("%s failed", route)
+            if isinstance(exc, Overloaded):  # when to come back, as REST's Retry-After says it
+                context.set_trailing_metadata((("retry-after", WaitBound.retry_after_header(exc)),))
             await context.abort(code, fault.body.message)
             raise  # abort raises; this line is never reached
         finally:

@@ -12,6 +12,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import logging
+import time
 from collections.abc import Callable, Iterator
 from typing import Any, NoReturn, TypeVar
 
@@ -34,6 +35,7 @@ from service.api.schemas import (
     SurrogatesResponse,
 )
 from service.api.settings import ServerSettings
+from service.api.wait_bound import WaitBound
 
 __all__ = ["INLINE_ALONE_BYTES", "INLINE_PARSE_BYTES", "Request", "Runtime", "warmup_request"]
 
@@ -87,6 +89,7 @@ class Runtime:
         # Queued plus what the workers can hold at once.
         self.max_in_flight = settings.queue_size + settings.workers * settings.max_batch
         self.in_flight = 0
+        self.wait = WaitBound(settings.workers, settings.max_queue_wait_ms, settings.queue_wait_factor)
         self.http_port: int | None = None
         self.grpc_port: int | None = None
         info = self.engine.model_info()
@@ -95,10 +98,17 @@ class Runtime:
         )
 
     def at_capacity(self) -> bool:
-        return self.in_flight >= self.max_in_flight
+        if self.in_flight >= self.max_in_flight:
+            return True
+        try:
+            self.wait.check(self.in_flight)
+        except QueueFull:
+            return True
+        return False
 
     def refuse(self) -> NoReturn:
         self.metrics.rejected.labels("queue_full").inc()
+        self.wait.check(self.in_flight)  # over the wait bound: refused with its expected wait (Retry-After)
         raise QueueFull(f"the server is at capacity ({self.max_in_flight} requests in flight); retry later")
 
     @contextlib.contextmanager
@@ -184,7 +194,15 @@ class Runtime:
         check_limits(req, self.limits)
         req = admit_map(req, self.limits)
         spec, finish = self.plan(req)
-        return await self.core.run(lambda share: render(finish(share)), spec, self.timeout(timeout_s))
+
+        def job(share: Batched) -> T:
+            t0 = time.perf_counter()
+            out = render(finish(share))
+            # The request's service time: its own work and its share of the batch's model call.
+            self.wait.observe(time.perf_counter() - t0 + share.predict_ms / 1e3 / max(share.batch_size, 1))
+            return out
+
+        return await self.core.run(job, spec, self.timeout(timeout_s))
 
 
 def warmup_request() -> PoraRequest:

@@ -34,6 +34,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-batch", type=int, help="most requests per batched model call (default 8)")
     p.add_argument("--max-wait-ms", type=float, help="longest wait for a batch to fill, ms (default 2)")
     p.add_argument("--queue-size", type=int, help="queued requests before 429 / RESOURCE_EXHAUSTED (default 32)")
+    p.add_argument(
+        "--max-queue-wait-ms",
+        type=float,
+        help="refuse at once (429 with Retry-After) a request that would wait longer than this (default 0: off)",
+    )
+    p.add_argument(
+        "--queue-wait-factor",
+        type=float,
+        help="the same bound in measured service times, e.g. 2 (default 0: off); with both, the smaller wins",
+    )
     p.add_argument("--workers", type=int, help="inference threads (default 1)")
     p.add_argument("--threads", type=int, help="torch threads (default: the CPUs this process may run on)")
     p.add_argument("--request-timeout-s", type=float, help="default per-request deadline, s (default 30)")
