@@ -55,8 +55,8 @@ def main(args: argparse.Namespace) -> int:
     for form in wire:
         got = parse(form)
         assert got.scene is not None and ref.scene is not None
-        a, b = scene_tracks(got.scene), scene_tracks(ref.scene)
-        assert np.array_equal(a.x, b.x, equal_nan=True) and np.array_equal(a.heading, b.heading, equal_nan=True)
+        ta, tb = scene_tracks(got.scene), scene_tracks(ref.scene)
+        assert np.array_equal(ta.x, tb.x, equal_nan=True) and np.array_equal(ta.heading, tb.heading, equal_nan=True)
         ca, cb = _candidate_arrays(got.candidates)[0], _candidate_arrays(ref.candidates)[0]
         assert np.array_equal(ca.states, cb.states, equal_nan=True), form
 
