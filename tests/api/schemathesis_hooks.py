@@ -1,8 +1,9 @@
 """Checks loaded by `SCHEMATHESIS_HOOKS` in `test_schemathesis.py`: when a 422 or a 504 is the contract.
 
-JSON Schema cannot state every rule of the contract: timestamps strictly increasing, the ego among
-the participants, unique ids, heatmap data of K x rows x cols values, a candidate spanning the
-heatmaps' horizon, thresholds in order, predictors the loaded model has, deployment size limits.
+JSON Schema cannot state every rule of the contract: timestamps strictly increasing, columns of
+equal lengths, the ego among the participants, unique ids, heatmap data of K x rows x cols values,
+a candidate spanning the heatmaps' horizon, thresholds in order, predictors the loaded model has,
+deployment size limits.
 schemathesis' `positive_data_acceptance` is told to accept a 422 (`schemathesis.toml`); this check
 takes back that allowance for everything else: a schema-valid body refused for any rule not on
 this list fails the run, so a rule the schema could state (the scene-or-heatmaps one-of was one)
@@ -26,6 +27,7 @@ INEXPRESSIBLE = [
     re.compile(p)
     for p in (
         r"must be strictly increasing",  # track, candidate and trajectory t_s; heatmap times_s
+        r"columns must have equal lengths",  # states as columns (service/api/state_columns.py)
         r"ego_id .* is not among the participants' ids",
         r"(participant|candidate) ids must be unique",
         r"^heatmaps\.data: ",  # base64 that decodes to K x rows x cols values in [0, 1]
