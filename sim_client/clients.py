@@ -235,6 +235,11 @@ class PoraClient:
         for ep in self._endpoints.items:
             ep.close()
 
+    @property
+    def idle_connections(self) -> int:
+        """Keep-alive connections of `start_json` waiting for the next call, over all the servers."""
+        return sum(len(ep.idle) for ep in self._endpoints.items)
+
     def start_json(self, path: str, body: bytes, model: type[M]) -> PendingCall[M]:
         """POST an already serialised JSON body and return at once; collect with `.result()`."""
         ep = self._endpoints.next()

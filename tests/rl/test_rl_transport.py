@@ -112,7 +112,7 @@ def test_pipelined_calls_answer_as_the_client_does(server) -> None:
         answers = [p.result() for p in pending]
         direct = client.pora(PoraRequest.model_validate_json(body))
         assert all(a.results == direct.results for a in answers)
-        assert len(client._idle) == 3  # each connection kept alive for the next call
+        assert client.idle_connections == 3  # each connection kept alive for the next call
         req = PoraRequest.model_validate_json(body)
         sur = SurrogatesRequest(scene=req.scene, candidates=req.candidates, metrics=["ttc2"])
         again = client.post_json("/surrogates", sur.model_dump_json(exclude_none=True).encode(), SurrogatesResponse)
