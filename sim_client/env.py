@@ -103,6 +103,7 @@ class EnvConfig:
     # "around_av": SUMO reports only the vehicles near enough to the AV to reach its scene (a
     # context subscription, see _watch_range); "all": every vehicle (the same episodes, slower).
     sumo_states: Literal["around_av", "all"] = "around_av"
+    sumo_args: tuple[str, ...] = ()  # extra SUMO options (the planner's device.ssm cross-check)
 
 
 def _find(folder: Path, suffix: str) -> Path:
@@ -215,6 +216,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 seed=rng.randrange(1 << 30),
                 step_length=self.cfg.sumo_step_s,
                 states_of="watched" if self.cfg.sumo_states == "around_av" else "all",
+                extra_args=list(self.cfg.sumo_args),
             )
         ).start()
         for _ in range(round(self.cfg.warmup_s / self.cfg.sumo_step_s)):

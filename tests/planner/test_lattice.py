@@ -1,0 +1,165 @@
+"""The lattice and the cost against the slow reference, and the physics they promise."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from service.api.grpc_stubs import pora_pb2 as pb
+from sim_client.planner import wire
+from sim_client.planner.cost import CostWeights, off_road, total_cost
+from sim_client.planner.lattice import (
+    FrenetState,
+    LatticeConfig,
+    build_lattice,
+    reference_line,
+    to_frenet,
+)
+from sim_client.planner.transport import candidates_pb
+from tests.planner import reference_planner as ref_impl
+
+CFG = LatticeConfig()
+
+
+def _road(kind: str):
+    if kind == "straight":
+        xy = np.array([[0.0, 0.0], [300.0, 0.0]])
+    else:  # a right-angle left turn at x = 100
+        xy = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 200.0]])
+    margins = np.tile([[1.6, 4.8]], (len(xy), 1))  # one lane to the left of the reference lane
+    return reference_line(xy, margins)
+
+
+@pytest.mark.parametrize("kind", ["straight", "turn"])
+@pytest.mark.parametrize(
+    "start",
+    [
+        FrenetState(10.0, 12.0, 0.0, 0.0, 0.0, 0.0),
+        FrenetState(60.0, 8.0, -1.0, 0.4, 0.3, 0.2),
+        FrenetState(5.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+    ],
+)
+def test_lattice_matches_the_slow_reference(kind: str, start: FrenetState) -> None:
+    road = _road(kind)
+    lat = build_lattice(CFG, road, start, 7.0, 13.89)
+    want = ref_impl.lattice(CFG, road, start, 7.0, 13.89, 3.2)
+    assert len(lat) == len(want) + 1 and lat.ids[-1] == "stop"
+    assert len(lat) >= 45
+    for c, (cid, st, fr, jerk, lat_acc, ok) in enumerate(want):
+        assert lat.ids[c] == cid
+        np.testing.assert_allclose(lat.states[c], st, atol=1e-6)
+        np.testing.assert_allclose(lat.frenet[c], fr, atol=1e-6)
+        np.testing.assert_allclose(lat.jerk[c], jerk, atol=1e-6)
+        np.testing.assert_allclose(lat.lat_accel[c], lat_acc, atol=1e-6)
+        assert bool(lat.feasible[c]) == ok, cid
+
+
+def test_states_are_3_s_at_10_hz_and_kinematically_consistent() -> None:
+    road = _road("straight")
+    lat = build_lattice(CFG, road, FrenetState(10.0, 10.0, 0.0, 0.0, 0.0, 0.0), 2.0, 13.89)
+    assert lat.states.shape == (len(lat), 30, 6)
+    np.testing.assert_allclose(lat.states[0, :, 0], 2.0 + 0.1 * np.arange(1, 31))
+    # Lane keep at the current speed is a straight line at 10 m/s along +x.
+    keep = lat.ids.index("v10.4_d+0.00_T3.0")
+    assert abs(lat.states[keep, -1, 2]) < 1e-9 and lat.feasible[keep]
+    # Positions agree with the velocities (trapezoidal integration), for every feasible candidate.
+    for c in np.flatnonzero(lat.feasible):
+        xy = lat.states[c, :, 1:3]
+        v = lat.states[c, :, 3:5]
+        step = np.diff(xy, axis=0)
+        np.testing.assert_allclose(step, 0.05 * (v[1:] + v[:-1]), atol=0.05)
+
+
+def test_feasible_candidates_respect_the_limits_measured_in_the_plane() -> None:
+    road = _road("turn")
+    lat = build_lattice(CFG, road, FrenetState(80.0, 10.0, 0.0, 0.0, 0.0, 0.0), 0.0, 13.89)
+    assert lat.feasible.sum() >= 5
+    for c in np.flatnonzero(lat.feasible[:-1]):
+        speed = np.hypot(lat.states[c, :, 3], lat.states[c, :, 4])
+        acc = np.diff(speed) / CFG.dt_s
+        assert acc.max() <= CFG.max_accel_mps2 + 0.3 and acc.min() >= -CFG.max_decel_mps2 - 0.3
+        assert np.abs(lat.lat_accel[c]).max() <= CFG.max_lat_accel_mps2
+
+
+def test_the_emergency_stop_stops_within_its_braking_distance() -> None:
+    road = _road("straight")
+    lat = build_lattice(CFG, road, FrenetState(0.0, 12.0, 0.0, 0.5, 0.0, 0.0), 0.0, 13.89)
+    stop = lat.states[-1]
+    assert np.hypot(stop[-1, 3], stop[-1, 4]) == 0.0
+    assert stop[-1, 1] == pytest.approx(12.0**2 / (2 * CFG.max_decel_mps2))
+    assert np.allclose(stop[:, 2], 0.5)
+
+
+def test_adjacent_lanes_only_where_the_road_has_them() -> None:
+    xy = np.array([[0.0, 0.0], [300.0, 0.0]])
+    one_lane = reference_line(xy, np.tile([[1.6, 1.6]], (2, 1)))
+    three = reference_line(xy, np.tile([[4.8, 4.8]], (2, 1)))
+    start = FrenetState(10.0, 10.0, 0.0, 0.0, 0.0, 0.0)
+    ends = lambda lat: {round(float(d), 2) for d in lat.frenet[:-1, -1, 3]}  # noqa: E731
+    assert ends(build_lattice(CFG, one_lane, start, 0.0, 13.89)) == {-0.75, 0.0, 0.75}
+    assert ends(build_lattice(CFG, three, start, 0.0, 13.89)) == {-3.2, -0.75, 0.0, 0.75, 3.2}
+
+
+def test_to_frenet_inverts_the_mapping() -> None:
+    road = _road("turn")
+    lat = build_lattice(CFG, road, FrenetState(90.0, 8.0, 0.0, 0.3, 0.0, 0.0), 0.0, 13.89)
+    # Where the frame does not fold (kappa * d well below 1) the mapping is one-to-one.
+    for c in np.flatnonzero(lat.feasible):
+        for k in (5, 25):
+            s, d, _err = to_frenet(road, *lat.states[c, k, 1:3], float(lat.states[c, k, 5]))
+            assert s == pytest.approx(lat.frenet[c, k, 0], abs=0.05)
+            assert d == pytest.approx(lat.frenet[c, k, 3], abs=0.05)
+
+
+def test_cost_matches_the_slow_reference_and_its_constraints() -> None:
+    road = _road("straight")
+    start = FrenetState(10.0, 10.0, 0.0, 0.0, 0.0, 0.0)
+    lat = build_lattice(CFG, road, start, 0.0, 13.89)
+    w = CostWeights(w_risk=2.0, w_comfort=0.3)
+    rng = np.random.default_rng(3)
+    risk = rng.uniform(0, 1, len(lat))
+    s, d = lat.frenet[..., 0], lat.frenet[..., 3]
+    right, left = road.margins(s)
+    road_ok = ~off_road(d, right, left, 1.9, w.road_tolerance_m)
+    got = total_cost(w, risk, s[:, -1] - 10.0, 13.89 * 3, lat.jerk, lat.lat_accel, d[:, -1], lat.feasible, road_ok)
+    for c in range(len(lat)):
+        want = ref_impl.cost(
+            w,
+            risk[c],
+            s[c, -1] - 10.0,
+            13.89 * 3,
+            lat.jerk[c],
+            lat.lat_accel[c],
+            d[c, -1],
+            bool(lat.feasible[c] and road_ok[c]),
+        )
+        assert got[c] == pytest.approx(want) if math.isfinite(want) else got[c] == math.inf
+    # The road extends 1.6 m right of the reference line: a nudge fits, a whole lane to the right does not.
+    assert road_ok[lat.ids.index("v10.4_d-0.75_T3.0")]  # a nudge stays within the 1.6 m
+    assert off_road(np.full((1, 30), -1.6), np.full((1, 30), 1.6), np.full((1, 30), 4.8), 1.9, 0.3).all()
+    # More risk never makes a candidate cheaper.
+    more = total_cost(w, risk + 0.1, s[:, -1] - 10.0, 41.7, lat.jerk, lat.lat_accel, d[:, -1], lat.feasible, road_ok)
+    fin = np.isfinite(got)
+    assert (more[fin] > got[fin]).all()
+
+
+def test_wire_bytes_parse_as_the_messages_built_the_obvious_way() -> None:
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(7, 30, 6)) * 100
+    ids = [f"cand-{i}" for i in range(7)]
+    scene = pb.Scene(ego_id="av", participants=[pb.Participant(id="av", track=[pb.TrackState(t_s=0.1, x=1, y=2)])])
+    sb = scene.SerializeToString()
+    sur = pb.SurrogatesRequest.FromString(
+        wire.surrogates_request(sb, wire.candidates_field(3, ids, states), ["ttc2", "density"], 5.0)
+    )
+    assert sur == pb.SurrogatesRequest(
+        scene=scene, candidates=candidates_pb(ids, states), metrics=["ttc2", "density"], horizon_s=5.0
+    )
+    frame = pb.StreamFrame.FromString(
+        wire.frame_bytes(2**40 + 3, wire.pora_request(sb, wire.candidates_field(7, ids, states)), True)
+    )
+    assert frame == pb.StreamFrame(
+        frame_id=2**40 + 3, latest_only=True, request=pb.PoraRequest(scene=scene, candidates=candidates_pb(ids, states))
+    )
