@@ -37,7 +37,7 @@ from sim_client.planner.lattice import FrenetState, Lattice, LatticeConfig, buil
 from sim_client.planner.transport import PlannerTransport, scene_bytes
 from sim_client.runner import footprint_overlaps
 
-__all__ = ["DRIVERS", "Decision", "EpisodeResult", "PlannerConfig", "run_episode"]
+__all__ = ["DRIVERS", "Decision", "EpisodeResult", "EpisodeRun", "PlannerConfig", "run_episode"]
 
 Driver = Literal["pora", "ttc1", "ttc2", "density", "sumo"]
 DRIVERS: tuple[Driver, ...] = ("pora", "ttc1", "ttc2", "density", "sumo")
@@ -56,6 +56,10 @@ class PlannerConfig:
     seed: int = 0  # the episode's seed (traffic, route): the same for every driver
     decision_dt_s: float = 0.1  # s between decisions (10 Hz); a multiple of the SUMO step
     cycle_budget_s: float | None = None  # s the server has per decision (default decision_dt_s)
+    # "wall": a decision not answered within the budget is a miss (the previous plan is kept);
+    # "lockstep": the simulation waits for every answer and a late one counts as an overrun, so
+    # an episode depends on its seed only (not on the machine's load) and repeats exactly.
+    timing: Literal["wall", "lockstep"] = "wall"
     sumo_step_s: float = 0.1  # s per SUMO step
     warmup_s: float = 60.0  # s of traffic before the AV enters
     max_episode_s: float = 40.0  # s from the AV's entry to the time limit
@@ -103,10 +107,21 @@ class EpisodeResult:
     arrived: bool
     time_s: float  # s driven
     decisions: int
-    decision_misses: int
+    decision_misses: int  # wall timing: cycles without an answer in time
+    decision_overruns: int  # decisions that took longer than the budget (answered or not)
     decision_ms_p50: float
     decision_ms_p99: float
     stream_dropped: int  # frames the server skipped as stale (PORA)
+
+
+@dataclass(frozen=True)
+class EpisodeRun:
+    """An episode's row, its kept decisions, and the AV's path as SUMO reported it after each
+    step: [N, 4] (t, x, y, speed), the footprint centre."""
+
+    result: EpisodeResult
+    decisions: list[Decision]
+    trace: np.ndarray
 
 
 def _ssm_args(path: Path, threshold_s: float) -> tuple[str, ...]:
@@ -180,8 +195,8 @@ def _speed_limit(previous: float) -> float:
     return previous
 
 
-def run_episode(cfg: PlannerConfig) -> tuple[EpisodeResult, list[Decision]]:
-    """Drive one episode; its row and (with keep_decisions) the decisions."""
+def run_episode(cfg: PlannerConfig) -> EpisodeRun:
+    """Drive one episode in this process (libsumo: one simulation at a time)."""
     with tempfile.TemporaryDirectory(prefix="pora-plan-") as tmp:
         ep = _Episode(cfg, Path(tmp))
         try:
@@ -190,7 +205,7 @@ def run_episode(cfg: PlannerConfig) -> tuple[EpisodeResult, list[Decision]]:
             ep.close()
 
 
-def _drive(ep: _Episode) -> tuple[EpisodeResult, list[Decision]]:
+def _drive(ep: _Episode) -> EpisodeRun:
     cfg, env = ep.cfg, ep.env
     env.reset(seed=cfg.seed)
     assert env.session is not None
@@ -209,9 +224,10 @@ def _drive(ep: _Episode) -> tuple[EpisodeResult, list[Decision]]:
     speed_limit = 13.89
     decisions: list[Decision] = []
     dec_ms: list[float] = []
-    misses = frame = conflicts = 0
+    misses = frame = conflicts = overruns = 0
     conflict_steps = 0
     in_conflict = collided = off = arrived = removed = False
+    trace: list[tuple[float, float, float, float]] = []
 
     while True:
         t0 = env._history[-1].time_s
@@ -231,7 +247,8 @@ def _drive(ep: _Episode) -> tuple[EpisodeResult, list[Decision]]:
                 s0, d0, err = to_frenet(ref, env.x, env.y, env.heading)
                 start = FrenetState(s0, env.speed * math.cos(err), 0.0, d0, env.speed * math.sin(err), 0.0)
             lat = build_lattice(cfg.lattice, ref, start, t0, speed_limit, w.lane_width_m)
-            deadline = tic + (budget if frame > 0 else FIRST_DECISION_S)
+            timed = frame > 0 and cfg.timing == "wall"
+            deadline = tic + (budget if timed else FIRST_DECISION_S)
             if metric == "pora":
                 risk = ep.transport.pora(frame, scene, lat.ids, lat.states, deadline)
             else:
@@ -252,6 +269,7 @@ def _drive(ep: _Episode) -> tuple[EpisodeResult, list[Decision]]:
                     plan_states, plan_frenet, idx = lat.states[-1], lat.frenet[-1], 0
             if frame > 1:
                 dec_ms.append((time.perf_counter() - tic) * 1e3)
+                overruns += int(dec_ms[-1] > budget * 1e3)
             if cfg.keep_decisions:
                 decisions.append(Decision(t0, lat.ids, lat.states, risk, cost, chosen, scene_json))
             assert plan_states is not None
@@ -266,6 +284,10 @@ def _drive(ep: _Episode) -> tuple[EpisodeResult, list[Decision]]:
                 _place(env, plan_states[idx], cfg.av_length_m)
                 idx += 1
             collided, off, arrived, removed = _sumo_step(env)
+            last = env._history[-1]
+            if AV_ID in last.ids:
+                i = last.ids.index(AV_ID)
+                trace.append((last.time_s, float(last.xy[i, 0]), float(last.xy[i, 1]), float(last.speed[i])))
             if collided or off or arrived or removed:
                 break
         if meas is not None:
@@ -281,7 +303,7 @@ def _drive(ep: _Episode) -> tuple[EpisodeResult, list[Decision]]:
     s_end = env._route_progress(env.x, env.y)[0] if not arrived else route_len
     driven = max(s_end - s_start, 0.0)
     env._close_session()  # SUMO writes the ssm file on close
-    return (
+    return EpisodeRun(
         EpisodeResult(
             metric=metric,
             scenario=cfg.scenario_dir.name,
@@ -301,11 +323,13 @@ def _drive(ep: _Episode) -> tuple[EpisodeResult, list[Decision]]:
             time_s=elapsed,
             decisions=frame,
             decision_misses=misses,
+            decision_overruns=overruns,
             decision_ms_p50=_percentile(dec_ms, 50),
             decision_ms_p99=_percentile(dec_ms, 99),
             stream_dropped=ep.transport.dropped,
         ),
         decisions,
+        np.array(trace, dtype=np.float64).reshape(-1, 4),
     )
 
 

@@ -1,0 +1,75 @@
+"""The planner in the loop: real SUMO, a real `pora serve` (kinematic predictor) on loopback."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim_client.planner.loop import PlannerConfig, run_episode
+from tests.rl.rl_helpers import Server, build_straight_road, make_server
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[Server]:
+    srv = make_server().start()
+    yield srv
+    srv.kill()
+
+
+@pytest.fixture(scope="module")
+def road(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_straight_road(tmp_path_factory.mktemp("planner-road"))
+
+
+def _cfg(road: Path, server: Server, **kw: object) -> PlannerConfig:
+    base = PlannerConfig(
+        road, level="low", grpc_target=f"127.0.0.1:{server.grpc_port}", seed=3, warmup_s=5.0, max_episode_s=12.0
+    )
+    return dataclasses.replace(base, **kw)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("driver", ["pora", "ttc1", "ttc2", "density"])
+def test_every_metric_drives_behind_a_slow_leader_without_hitting_it(road: Path, server: Server, driver: str) -> None:
+    run = run_episode(_cfg(road, server, driver=driver, timing="lockstep"))
+    r = run.result
+    assert r.collisions == 0 and not r.off_road
+    assert r.decisions == round(r.time_s / 0.1) and r.decisions >= 100  # 10 Hz
+    assert r.mean_speed_mps > 3.0  # it drives: the leader does 6 m/s
+    # Each metric sees the leader: the AV ends up slower than the lane's 25 m/s and stays on the lane.
+    assert run.trace[-1, 3] < 15.0
+    assert np.abs(run.trace[:, 2] + 1.6).max() < 1.0  # the lane centre is at y = -1.6
+
+
+def test_the_av_is_where_the_chosen_plan_puts_it_and_a_miss_keeps_that_plan(road: Path, server: Server) -> None:
+    # A budget no server meets: the first (untimed) decision is the only one answered.
+    run = run_episode(_cfg(road, server, driver="ttc2", cycle_budget_s=1e-6, keep_decisions=True, max_episode_s=4.0))
+    r = run.result
+    assert r.decision_misses == r.decisions - 1
+    first = run.decisions[0]
+    assert first.chosen is not None and all(d.chosen is None for d in run.decisions[1:])
+    plan = first.states[first.chosen]
+    n = min(len(plan), len(run.trace))
+    # SUMO reports the AV where the plan said, step by step (SUMO rounds positions to 1e-3 m or so).
+    np.testing.assert_allclose(run.trace[:n, 1:3], plan[:n, 1:3], atol=0.01)
+    np.testing.assert_allclose(run.trace[:n, 0], plan[:n, 0], atol=1e-6)
+
+
+def test_sumo_driver_baseline_repeats_exactly_for_its_seed(road: Path, server: Server) -> None:
+    a = run_episode(_cfg(road, server, driver="sumo", max_episode_s=6.0)).result
+    b = run_episode(_cfg(road, server, driver="sumo", max_episode_s=6.0)).result
+    assert a == dataclasses.replace(b, decision_ms_p50=a.decision_ms_p50, decision_ms_p99=a.decision_ms_p99)
+    assert a.decisions == 0 and a.time_s == pytest.approx(6.0) and a.collisions == 0  # SUMO decides itself
+    assert a.mean_speed_mps > 3.0
+
+
+def test_lockstep_episodes_repeat_exactly(road: Path, server: Server) -> None:
+    cfg = _cfg(road, server, driver="pora", timing="lockstep", max_episode_s=5.0)
+    a, b = run_episode(cfg), run_episode(cfg)
+    np.testing.assert_array_equal(a.trace, b.trace)
+    assert dataclasses.replace(
+        a.result, decision_ms_p50=0, decision_ms_p99=0, decision_overruns=0
+    ) == dataclasses.replace(b.result, decision_ms_p50=0, decision_ms_p99=0, decision_overruns=0)
