@@ -26,6 +26,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("service.cli.train", "train and evaluate the learned occupancy predictor"),
     "sim": ("sim_client.cli", "SUMO scenarios, datasets, sumo2argo and fixed-policy evaluation"),
     "rl": ("sim_client.rl_cli", "train and evaluate PPO controllers against the server"),
+    "plan": ("sim_client.planner.cli", "a sampling planner driving a SUMO car through the server at 10 Hz"),
     "bench": ("bench.cli", "run benchmarks (JSON under bench/results/ and a printed table)"),
 }
 

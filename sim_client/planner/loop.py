@@ -37,10 +37,20 @@ from sim_client.planner.lattice import FrenetState, Lattice, LatticeConfig, buil
 from sim_client.planner.transport import PlannerTransport, scene_bytes
 from sim_client.runner import footprint_overlaps
 
-__all__ = ["DRIVERS", "Decision", "EpisodeResult", "EpisodeRun", "PlannerConfig", "run_episode"]
+__all__ = ["DRIVERS", "Decision", "EpisodeResult", "EpisodeRun", "PlannerConfig", "as_driver", "run_episode"]
 
 Driver = Literal["pora", "ttc1", "ttc2", "density", "sumo"]
 DRIVERS: tuple[Driver, ...] = ("pora", "ttc1", "ttc2", "density", "sumo")
+
+
+def as_driver(name: str) -> Driver:
+    """A driver's name checked against DRIVERS (ValueError naming it otherwise)."""
+    for d in DRIVERS:
+        if d == name:
+            return d
+    raise ValueError(f"unknown driver {name!r}: one of {', '.join(DRIVERS)}")
+
+
 FIRST_DECISION_S = 30.0  # s: the untimed first decision's limit
 
 

@@ -1,0 +1,301 @@
+"""Monte Carlo over scenarios x demand levels x seeds (x w_risk) for every metric's planner and
+SUMO's own driver on the same seeds; episodes.csv, the choice of w_risk on calibration seeds, and
+the table in the paper's layout (mixed, urban, highway).
+
+Resumable: each finished episode is appended to episodes.csv at once, and a rerun of the same
+command skips the episodes already there (the key: metric, scenario, level, family, seed, w_risk).
+The rows are rewritten in task order at the end, so a local and a Ray run of the same command
+write the same file (with lockstep timing, where an episode depends on its seed only).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from scipy import stats
+
+from sim_client.planner.loop import EpisodeResult, PlannerConfig, as_driver, run_episode
+
+__all__ = [
+    "EvalPlan",
+    "best_w_risk",
+    "evaluate",
+    "mean_ci",
+    "read_rows",
+    "summarise",
+    "wilson",
+    "write_table",
+]
+
+KEY = ("metric", "scenario", "level", "family", "seed", "w_risk")
+FIELDS = [f.name for f in dataclasses.fields(EpisodeResult)]
+
+
+@dataclass(frozen=True)
+class EvalPlan:
+    """What to run: every metric at every w_risk, SUMO's driver once, on the same seeds."""
+
+    base: PlannerConfig  # the shared settings (server, timing, lattice, other weights)
+    scenarios: tuple[Path, ...]
+    levels: tuple[str, ...]
+    seeds: tuple[int, ...]
+    metrics: tuple[str, ...]
+    w_risks: tuple[float, ...]
+    sumo_baseline: bool = True
+
+    def tasks(self) -> list[PlannerConfig]:
+        out = []
+        for scen in self.scenarios:
+            for level in self.levels:
+                for seed in self.seeds:
+                    drivers: list[tuple[str, float]] = [(m, w) for m in self.metrics for w in self.w_risks]
+                    if self.sumo_baseline:
+                        drivers.append(("sumo", self.base.weights.w_risk))
+                    for m, w in drivers:
+                        weights = dataclasses.replace(self.base.weights, w_risk=w)
+                        out.append(
+                            dataclasses.replace(
+                                self.base,
+                                scenario_dir=scen,
+                                level=level,
+                                seed=seed,
+                                driver=as_driver(m),
+                                weights=weights,
+                            )
+                        )
+        return out
+
+
+def task_key(cfg: PlannerConfig) -> tuple[str, ...]:
+    return (cfg.driver, cfg.scenario_dir.name, cfg.level, "none", str(cfg.seed), f"{cfg.weights.w_risk:g}")
+
+
+def row_key(row: dict[str, Any]) -> tuple[str, ...]:
+    return (
+        str(row["metric"]),
+        str(row["scenario"]),
+        str(row["level"]),
+        str(row["family"]),
+        str(int(row["seed"])),
+        f"{float(row['w_risk']):g}",
+    )
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """episodes.csv as typed rows."""
+    if not path.exists():
+        return []
+    types = {f.name: f.type for f in dataclasses.fields(EpisodeResult)}
+    out = []
+    with path.open() as f:
+        for raw in csv.DictReader(f):
+            row: dict[str, Any] = {}
+            for k, v in raw.items():
+                t = str(types.get(k, "str"))
+                if t == "int":
+                    row[k] = int(v)
+                elif t == "float":
+                    row[k] = float(v)
+                elif t == "bool":
+                    row[k] = v == "True"
+                else:
+                    row[k] = v
+            out.append(row)
+    return out
+
+
+def _episode_row(cfg: PlannerConfig) -> dict[str, Any]:
+    """One task, run in whichever process the executor picked (a Ray task or this one)."""
+    r = run_episode(cfg).result
+    row = dataclasses.asdict(r)
+    row["arrived"] = bool(row["arrived"])
+    row["off_road"] = bool(row["off_road"])
+    return row
+
+
+def evaluate(
+    plan: EvalPlan,
+    out_dir: Path,
+    executor: Literal["local", "ray"] = "local",
+    workers: int = 1,
+    address: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run what episodes.csv lacks; the rows of every task, in task order."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "episodes.csv"
+    done = {row_key(r): r for r in read_rows(path)}
+    tasks = plan.tasks()
+    todo = [t for t in tasks if task_key(t) not in done]
+    new_file = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        if new_file:
+            writer.writeheader()
+            f.flush()
+
+        def record(_i: int, row: dict[str, Any]) -> None:
+            writer.writerow(row)
+            f.flush()  # a killed run keeps every finished episode
+            done[row_key(row)] = row
+            if progress is not None:
+                progress(len(tasks) - len(todo) + sum(1 for t in todo if task_key(t) in done), len(tasks))
+
+        if progress is not None:
+            progress(len(tasks) - len(todo), len(tasks))
+        if executor == "ray" and todo:
+            from sim_client.ray_exec import run_tasks
+
+            run_tasks(_episode_row, [(t,) for t in todo], workers, address, record)
+        else:
+            for i, t in enumerate(todo):
+                record(i, _episode_row(t))
+    rows = [done[task_key(t)] for t in tasks]
+    with path.open("w", newline="") as f:  # task order, whatever order they finished in
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def mean_ci(x: Sequence[float]) -> tuple[float, float]:
+    """Mean and the half-width of its 95 % Student's t interval (nan with fewer than 2)."""
+    a = np.asarray(x, dtype=float)
+    if a.size < 2:
+        return (float(a.mean()) if a.size else float("nan")), float("nan")
+    return float(a.mean()), float(stats.t.ppf(0.975, a.size - 1) * a.std(ddof=1) / math.sqrt(a.size))
+
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    """The 95 % Wilson interval of a proportion k / n."""
+    if n == 0:
+        return float("nan"), float("nan")
+    z = 1.959963984540054
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(centre - half, 0.0), min(centre + half, 1.0)
+
+
+def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The table's cells of a set of episodes."""
+    n = len(rows)
+    col = sum(int(r["collisions"]) > 0 for r in rows)
+    lo, hi = wilson(col, n)
+    out: dict[str, Any] = {"episodes": n, "collisions_per_100": 100.0 * col / n if n else float("nan")}
+    out["collisions_lo"], out["collisions_hi"] = 100 * lo, 100 * hi
+    for name in ("conflicts", "ssm_conflicts", "route_completion", "mean_speed_mps", "decision_misses"):
+        out[name], out[name + "_ci95"] = mean_ci([float(r[name]) for r in rows])
+    decided = [r for r in rows if int(r["decisions"]) > 0]
+    out["miss_share"] = (
+        sum(int(r["decision_misses"]) for r in decided) / max(sum(int(r["decisions"]) for r in decided), 1)
+        if decided
+        else float("nan")
+    )
+    p50 = [float(r["decision_ms_p50"]) for r in decided if math.isfinite(float(r["decision_ms_p50"]))]
+    out["decision_ms_p50"] = float(np.median(p50)) if p50 else float("nan")
+    return out
+
+
+def best_w_risk(rows: Sequence[dict[str, Any]], metric: str, seeds: set[int]) -> float | None:
+    """The w_risk a metric does best with on the calibration seeds: the fewest collisions plus
+    conflicts per episode among the weights whose route completion is at least half SUMO's
+    driver's on the same seeds (all weights if none is), ties to the larger route completion."""
+    cal = [r for r in rows if int(r["seed"]) in seeds]
+    mine = [r for r in cal if r["metric"] == metric]
+    if not mine:
+        return None
+    sumo = [float(r["route_completion"]) for r in cal if r["metric"] == "sumo"]
+    floor = 0.5 * float(np.mean(sumo)) if sumo else 0.0
+    scored = []
+    for w in sorted({float(r["w_risk"]) for r in mine}):
+        sel = [r for r in mine if float(r["w_risk"]) == w]
+        comp = float(np.mean([float(r["route_completion"]) for r in sel]))
+        harm = float(np.mean([int(r["collisions"]) + int(r["conflicts"]) for r in sel]))
+        scored.append((comp < floor, harm, -comp, w))
+    return min(scored)[3]
+
+
+def _fmt(m: float, half: float, digits: int = 2) -> str:
+    if not math.isfinite(m):
+        return "-"
+    return f"{m:.{digits}f}" if not math.isfinite(half) else f"{m:.{digits}f} ± {half:.{digits}f}"
+
+
+def write_table(
+    rows: Sequence[dict[str, Any]], out: Path, calibration_seeds: set[int], title: str, notes: Sequence[str] = ()
+) -> tuple[Path, dict[str, float]]:
+    """results.md: per metric at its best w_risk (chosen on the calibration seeds), on the test
+    seeds, in the paper's layout; then every w_risk on every seed (the sweep). Also summary.csv."""
+    metrics = [m for m in ("pora", "ttc1", "ttc2", "density") if any(r["metric"] == m for r in rows)]
+    chosen = {m: w for m in metrics if (w := best_w_risk(rows, m, calibration_seeds)) is not None}
+    all_seeds = {int(r["seed"]) for r in rows}
+    test_seeds = all_seeds - calibration_seeds or all_seeds
+    lines = [f"# {title}", ""]
+    lines += list(notes)
+    lines += [
+        "",
+        f"Calibration seeds {sorted(calibration_seeds) or 'none'}; test seeds {sorted(test_seeds)}. Each "
+        "metric's w_risk is the one with the fewest collisions + conflicts per episode on the calibration "
+        "seeds among those whose route completion is at least half SUMO's driver's: "
+        + ", ".join(f"{m} {w:g}" for m, w in chosen.items())
+        + ". Collisions per 100 episodes with a Wilson 95 % interval; means ± 95 % Student's t half-widths.",
+        "",
+    ]
+    header = (
+        "| driver | w_risk | episodes | collisions / 100 | conflicts / episode | SUMO ssm conflicts / episode "
+        "| route completion | mean speed (m/s) | missed decisions |\n"
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+    )
+    summary_rows: list[dict[str, Any]] = []
+
+    def line(name: str, w: str, sel: Sequence[dict[str, Any]], part: str, kind: str) -> str:
+        s = summarise(sel)
+        summary_rows.append({"part": part, "kind": kind, "driver": name, "w_risk": w, **s})
+        miss = "-" if name == "sumo" else f"{100 * s['miss_share']:.1f} %"
+        return (
+            f"| {name} | {w} | {s['episodes']} | {s['collisions_per_100']:.1f} "
+            f"[{s['collisions_lo']:.1f}, {s['collisions_hi']:.1f}] | {_fmt(s['conflicts'], s['conflicts_ci95'])} | "
+            f"{_fmt(s['ssm_conflicts'], s['ssm_conflicts_ci95'])} | "
+            f"{_fmt(s['route_completion'], s['route_completion_ci95'])} | "
+            f"{_fmt(s['mean_speed_mps'], s['mean_speed_mps_ci95'], 1)} | {miss} |"
+        )
+
+    for kind in ("mixed", "urban", "highway"):
+        sel_kind = [r for r in rows if int(r["seed"]) in test_seeds and (kind == "mixed" or r["kind"] == kind)]
+        if not sel_kind:
+            continue
+        lines += [f"## {kind} (test seeds)", "", header]
+        for m, w in chosen.items():
+            lines.append(
+                line(m, f"{w:g}", [r for r in sel_kind if r["metric"] == m and float(r["w_risk"]) == w], "test", kind)
+            )
+        sumo = [r for r in sel_kind if r["metric"] == "sumo"]
+        if sumo:
+            lines.append(line("sumo", "-", sumo, "test", kind))
+        lines.append("")
+    lines += ["## the w_risk sweep (every seed, mixed)", "", header]
+    for m in metrics:
+        for w in sorted({float(r["w_risk"]) for r in rows if r["metric"] == m}):
+            lines.append(
+                line(m, f"{w:g}", [r for r in rows if r["metric"] == m and float(r["w_risk"]) == w], "sweep", "mixed")
+            )
+    lines.append("")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+    if summary_rows:
+        with (out.parent / "summary.csv").open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(summary_rows[0].keys()))
+            writer.writeheader()
+            writer.writerows(summary_rows)
+    return out, chosen

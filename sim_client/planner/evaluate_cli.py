@@ -1,0 +1,136 @@
+"""`pora plan evaluate`: the Monte Carlo benchmark of the four metrics' planners and SUMO's driver."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+__all__ = ["register"]
+
+METRICS = ("pora", "ttc1", "ttc2", "density")
+
+
+def register(psub: argparse._SubParsersAction, common: Callable[[argparse.ArgumentParser], None]) -> None:
+    e = psub.add_parser(
+        "evaluate",
+        help="Monte Carlo over scenarios x levels x seeds x w_risk; episodes.csv and the paper's table",
+        description="Every metric's planner at every --w-risk, and SUMO's own driver as the fixed baseline, on "
+        "the same seeds (seeds S .. S+N-1) in every scenario and level. Writes OUT/episodes.csv (one row per "
+        "episode, appended as each finishes: rerun the same command to resume), OUT/results.md (the paper's "
+        "layout: mixed, urban, highway; each metric at the w_risk it did best with on the first "
+        "--calibration-seeds seeds, reported on the others; then the whole sweep) and OUT/summary.csv. "
+        "With --timing lockstep an episode depends on its seed only, so --executor ray gives the same file.",
+    )
+    common(e)
+    e.add_argument(
+        "--metrics", default="pora,ttc1,ttc2,density", help="comma-separated subset of pora,ttc1,ttc2,density"
+    )
+    e.add_argument("--scenario-names", default=None, help="comma-separated folders of --scenarios (default: all)")
+    e.add_argument("--levels", default="low,free,congested", help="comma-separated demand levels")
+    e.add_argument("--episodes", type=int, default=10, help="seeds per scenario and level (default 10)")
+    e.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")
+    e.add_argument("--sweep", default=None, help="comma-separated w_risk values to sweep (default: --w-risk alone)")
+    e.add_argument(
+        "--calibration-seeds",
+        type=int,
+        default=0,
+        help="how many of the first seeds choose each metric's w_risk (the table reports the rest)",
+    )
+    e.add_argument("--stress", default=None, help="stress families (not yet available: the validity issue's)")
+    e.add_argument("--no-sumo", action="store_true", help="leave out SUMO's driver")
+    e.add_argument("--out", type=Path, required=True, help="output folder")
+    e.add_argument(
+        "--table-only", action="store_true", help="run nothing: write results.md from the episodes OUT already holds"
+    )
+    e.add_argument("--executor", choices=["local", "ray"], default="local")
+    e.add_argument("--workers", type=int, default=2, help="Ray workers (one CPU each; libsumo: one simulation each)")
+    e.add_argument("--address", default=None, help="with --executor ray: an existing cluster")
+    e.set_defaults(func=_evaluate)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from sim_client.planner.cli import _fail, check_common, planner_config
+
+    code = check_common(args)
+    if code:
+        return code
+    metrics = tuple(m.strip() for m in args.metrics.split(",") if m.strip())
+    bad = [m for m in metrics if m not in METRICS]
+    if bad or not metrics:
+        return _fail("--metrics", f"unknown {bad}; choose from {', '.join(METRICS)}")
+    if args.stress:
+        return _fail("--stress", "no stress families exist yet (the validity issue adds them)")
+    if args.episodes < 1:
+        return _fail("--episodes", "must be at least 1")
+    if not 0 <= args.calibration_seeds < args.episodes:
+        return _fail("--calibration-seeds", "must leave at least one test seed (0 <= it < --episodes)")
+    try:
+        sweep = tuple(float(w) for w in args.sweep.split(",")) if args.sweep else (args.w_risk,)
+    except ValueError:
+        return _fail("--sweep", f"{args.sweep!r} is not a comma-separated list of numbers")
+    if any(w < 0 for w in sweep):
+        return _fail("--sweep", "weights must be >= 0")
+    all_scen = sorted(p for p in args.scenarios.iterdir() if (p / "scenario.json").exists())
+    if args.scenario_names:
+        names = [n.strip() for n in args.scenario_names.split(",")]
+        missing = [n for n in names if not (args.scenarios / n / "scenario.json").exists()]
+        if missing:
+            return _fail("--scenario-names", f"not in {args.scenarios}: {', '.join(missing)}")
+        all_scen = [args.scenarios / n for n in names]
+    if not all_scen:
+        return _fail("--scenarios", f"no scenarios in {args.scenarios}")
+    levels = tuple(lv.strip() for lv in args.levels.split(","))
+    for scen in all_scen:
+        for lv in levels:
+            if not (scen / f"{lv}.rou.xml").exists():
+                return _fail("--levels", f"{scen.name} has no demand level {lv!r}")
+
+    from tqdm import tqdm
+
+    from sim_client.planner.evaluate import EvalPlan, evaluate, write_table
+
+    base = planner_config(args, all_scen[0], metrics[0], levels[0], args.seed)
+    plan = EvalPlan(
+        base=base,
+        scenarios=tuple(all_scen),
+        levels=levels,
+        seeds=tuple(range(args.seed, args.seed + args.episodes)),
+        metrics=metrics,
+        w_risks=sweep,
+        sumo_baseline=not args.no_sumo,
+    )
+    bar = tqdm(total=len(plan.tasks()), desc="episodes", unit="episode", dynamic_ncols=True)
+
+    def progress(n: int, total: int) -> None:
+        bar.n = n
+        bar.refresh()
+
+    t0 = time.time()
+    if args.table_only:
+        from sim_client.planner.evaluate import read_rows
+
+        rows = read_rows(args.out / "episodes.csv")
+        if not rows:
+            return _fail("--out", f"no episodes.csv rows in {args.out}")
+    else:
+        rows = evaluate(plan, args.out, args.executor, args.workers, args.address, progress)
+    bar.close()
+    wall = time.time() - t0
+    cal = set(range(args.seed, args.seed + args.calibration_seeds))
+    notes = [
+        f"Command: `pora plan {' '.join(sys.argv[sys.argv.index('plan') + 1 :]) if 'plan' in sys.argv else ''}`",
+        f"Scenarios {', '.join(p.name for p in all_scen)}; levels {', '.join(levels)}; seeds {args.seed}.."
+        f"{args.seed + args.episodes - 1}; {args.timing} timing at {args.decision_hz:g} Hz; "
+        f"{args.max_episode_s:g} s episodes after {args.warmup_s:g} s of warm-up.",
+    ]
+    path, chosen = write_table(rows, args.out / "results.md", cal, "Sampling planner: Monte Carlo", notes)
+    (args.out / "run.json").write_text(
+        json.dumps({"wall_s_this_run": wall, "episodes": len(rows), "chosen_w_risk": chosen}, indent=1) + "\n"
+    )
+    print(path.read_text())
+    print(f"{len(rows)} episodes; this run {wall:.0f} s wall; {path}")
+    return 0
