@@ -52,9 +52,10 @@ class EvalPlan:
 
     def tasks(self) -> list[PlannerConfig]:
         out = []
-        for scen in self.scenarios:
-            for level in self.levels:
-                for seed in self.seeds:
+        # Seeds outermost: a run stopped part-way holds whole seeds of every scenario and level.
+        for seed in self.seeds:
+            for scen in self.scenarios:
+                for level in self.levels:
                     drivers: list[tuple[str, float]] = [(m, w) for m in self.metrics for w in self.w_risks]
                     if self.sumo_baseline:
                         drivers.append(("sumo", self.base.weights.w_risk))

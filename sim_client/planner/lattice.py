@@ -14,7 +14,9 @@ decision always has somewhere to go.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -154,21 +156,23 @@ class Lattice:
         return len(self.ids)
 
 
-def quartic_coeffs(s0: float, v0: float, a0: float, v1: float, T: float) -> np.ndarray:
-    """Coefficients c0..c4 of s(t) with s(0)=s0, s'(0)=v0, s''(0)=a0, s'(T)=v1, s''(T)=0."""
-    # Solve the 2x2 system for c3, c4 in closed form.
-    c0, c1, c2 = s0, v0, a0 / 2.0
+def quartic_coeffs(s0: float, v0: float, a0: float, v1: Any, T: Any) -> np.ndarray:
+    """Coefficients c0..c4 (last axis) of s(t) with s(0)=s0, s'(0)=v0, s''(0)=a0, s'(T)=v1,
+    s''(T)=0; v1 and T may be arrays (one polynomial per element)."""
+    v1, T = np.asarray(v1, dtype=float), np.asarray(T, dtype=float)
+    # The 2x2 system [3T^2 4T^3; 6T 12T^2] [c3 c4] = [b1 b2] in closed form (determinant 12 T^4).
     b1 = v1 - v0 - a0 * T
     b2 = -a0
-    # [3T^2 4T^3; 6T 12T^2] [c3 c4] = [b1 b2]
-    det = 3 * T**2 * 12 * T**2 - 4 * T**3 * 6 * T
+    det = 12.0 * T**4
     c3 = (b1 * 12 * T**2 - 4 * T**3 * b2) / det
     c4 = (3 * T**2 * b2 - 6 * T * b1) / det
-    return np.array([c0, c1, c2, c3, c4])
+    return np.stack(np.broadcast_arrays(s0, v0, a0 / 2.0, c3, c4), axis=-1)
 
 
-def quintic_coeffs(d0: float, v0: float, a0: float, d1: float, T: float) -> np.ndarray:
-    """Coefficients c0..c5 of d(t) with d(0)=d0, d'(0)=v0, d''(0)=a0, d(T)=d1, d'(T)=0, d''(T)=0."""
+def quintic_coeffs(d0: float, v0: float, a0: float, d1: Any, T: Any) -> np.ndarray:
+    """Coefficients c0..c5 (last axis) of d(t) with d(0)=d0, d'(0)=v0, d''(0)=a0, d(T)=d1,
+    d'(T)=0, d''(T)=0; d1 and T may be arrays."""
+    d1, T = np.asarray(d1, dtype=float), np.asarray(T, dtype=float)
     c0, c1, c2 = d0, v0, a0 / 2.0
     h = d1 - (c0 + c1 * T + c2 * T**2)
     g = -(c1 + 2 * c2 * T)
@@ -176,21 +180,20 @@ def quintic_coeffs(d0: float, v0: float, a0: float, d1: float, T: float) -> np.n
     c3 = (10 * h - 4 * g * T + 0.5 * k * T**2) / T**3
     c4 = (-15 * h + 7 * g * T - k * T**2) / T**4
     c5 = (6 * h - 3 * g * T + 0.5 * k * T**2) / T**5
-    return np.array([c0, c1, c2, c3, c4, c5])
+    return np.stack(np.broadcast_arrays(c0, c1, c2, c3, c4, c5), axis=-1)
 
 
 def _poly(coeffs: np.ndarray, t: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """[C, 4] value, first, second and third derivative at t [T] of polynomials [C, n], each held
+    """[C, T, 4] value, first, second and third derivative at t [T] of polynomials [C, n], each held
     from its own end time T[c] on at constant first derivative (values extrapolated linearly)."""
     n = coeffs.shape[1]
     tc = np.minimum(t[None, :], T[:, None])  # [C, T]
-    out = np.zeros((coeffs.shape[0], t.size, 4))
+    powers = tc[..., None] ** np.arange(n)  # [C, T, n]
+    out = np.empty((coeffs.shape[0], t.size, 4))
     for order in range(4):
-        acc = np.zeros_like(tc)
-        for p in range(order, n):
-            fac = float(np.prod(np.arange(p - order + 1, p + 1))) if order else 1.0
-            acc = acc + fac * coeffs[:, p : p + 1] * tc ** (p - order)
-        out[..., order] = acc
+        p = np.arange(order, n)
+        fac = np.array([math.perm(int(q), order) for q in p], dtype=float)  # p! / (p - order)!
+        out[..., order] = (coeffs[:, None, order:] * fac * powers[..., : n - order]).sum(axis=-1)
     past = t[None, :] > T[:, None]
     out[..., 0] = np.where(past, out[..., 0] + out[..., 1] * (t[None, :] - tc), out[..., 0])
     out[..., 2] = np.where(past, 0.0, out[..., 2])
@@ -225,8 +228,8 @@ def build_lattice(
     ids = [f"v{v:.1f}_d{d:+.2f}_T{T:.1f}" for v, d, T in combos]
     t = np.arange(1, cfg.steps + 1) * cfg.dt_s
     Ts = np.array([c[2] for c in combos])
-    lon_c = np.stack([quartic_coeffs(start.s, start.s_dot, start.s_ddot, v, T) for v, _d, T in combos])
-    lat_c = np.stack([quintic_coeffs(start.d, start.d_dot, start.d_ddot, d, T) for _v, d, T in combos])
+    lon_c = quartic_coeffs(start.s, start.s_dot, start.s_ddot, np.array([c[0] for c in combos]), Ts)
+    lat_c = quintic_coeffs(start.d, start.d_dot, start.d_ddot, np.array([c[1] for c in combos]), Ts)
     lon = _poly(lon_c, t, Ts)
     lat = _poly(lat_c, t, Ts)
     # The emergency stop: maximum deceleration to rest, the lateral offset held where it is.

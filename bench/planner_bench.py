@@ -1,0 +1,156 @@
+"""Sampling planner: decision time (p50, p99) and missed 100 ms cycles per metric, server in the loop.
+
+Starts its own `pora serve` on free loopback ports (the model given by --model) and one
+scenario in a temporary folder, then drives one wall-timed planner episode per metric at 10 Hz
+(`pora plan run --timing wall`): every decision builds the lattice (61 candidates on a
+two-lane road), sends it (PORA over StreamScores with latest_only, the others over
+ScoreSurrogates) and waits at most one cycle. A decision's time runs from the lattice's first
+state to the choice (or the deadline). The reference measured in the same run is the request
+built the straightforward way (generated message objects, one per state) against the wire bytes
+the planner writes, and the 100 ms budget itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import machine, print_table, time_call, write_results
+
+BUDGET_MS = 100.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default="production", help="what the server loads (production, NAME/VERSION, kinematic)")
+    p.add_argument("--scenario", default="gen-signalised-4way")
+    p.add_argument("--level", default="congested")
+    p.add_argument("--seconds", type=float, default=20.0, help="simulated s per metric (10 decisions a second)")
+    p.add_argument("--seed", type=int, default=1)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _start_server(model: str) -> tuple[subprocess.Popen[bytes], int]:
+    import httpx
+
+    http, grpc = _free_port(), _free_port()
+    cmd = [sys.executable, "-m", "service.cli.main", "serve", "--model", model, "--http-port", str(http)]
+    cmd += ["--grpc-port", str(grpc), "--threads", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ})
+    for _ in range(600):
+        try:
+            if httpx.get(f"http://127.0.0.1:{http}/readyz", timeout=1.0).status_code == 200:
+                return proc, grpc
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("the server did not become ready")
+
+
+def _request_build(lat: Any) -> dict[str, float]:
+    """Candidates as generated message objects (the obvious way) against `wire` bytes."""
+    from service.api.grpc_stubs import pora_pb2 as pb
+    from sim_client.planner import wire
+    from sim_client.planner.transport import candidates_pb
+
+    def obvious() -> bytes:
+        return bytes(pb.PoraRequest(candidates=candidates_pb(lat.ids, lat.states)).SerializeToString())
+
+    def fast() -> bytes:
+        return wire.candidates_field(7, lat.ids, lat.states)
+
+    assert pb.PoraRequest.FromString(fast()) == pb.PoraRequest.FromString(obvious())
+    return {"obvious_ms": time_call(obvious, 20, 3)["median_ms"], "wire_ms": time_call(fast, 20, 3)["median_ms"]}
+
+
+def main(args: argparse.Namespace) -> int:
+    from sim_client.planner.lattice import FrenetState, LatticeConfig, build_lattice, reference_line
+    from sim_client.planner.loop import PlannerConfig, as_driver, run_episode
+    from sim_client.scenarios import build_catalogue
+
+    proc, grpc_port = _start_server(args.model)
+    started = machine()
+    rows: list[dict[str, Any]] = []
+    results: dict[str, Any] = {}
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            scen = build_catalogue(Path(tmp), seed=7, only=[args.scenario], duration_s=600.0)[0].path
+            for metric in ("pora", "ttc1", "ttc2", "density"):
+                cfg = PlannerConfig(
+                    scen,
+                    level=args.level,
+                    driver=as_driver(metric),
+                    grpc_target=f"127.0.0.1:{grpc_port}",
+                    seed=args.seed,
+                    warmup_s=30.0,
+                    max_episode_s=args.seconds,
+                    timing="wall",
+                    ssm=False,
+                )
+                r = run_episode(cfg).result
+                share = r.decision_misses / max(r.decisions - 1, 1)  # the first decision is untimed
+                results[metric] = {
+                    "decisions": r.decisions,
+                    "decision_ms_p50": r.decision_ms_p50,
+                    "decision_ms_p99": r.decision_ms_p99,
+                    "misses": r.decision_misses,
+                    "miss_share": share,
+                    "p99_over_budget": r.decision_ms_p99 / BUDGET_MS,
+                    "load_avg_1_at_end": os.getloadavg()[0],
+                }
+                rows.append(
+                    {
+                        "metric": metric,
+                        "decisions": r.decisions,
+                        "p50_ms": r.decision_ms_p50,
+                        "p99_ms": r.decision_ms_p99,
+                        "misses": r.decision_misses,
+                        "miss_share": share,
+                        "p99/budget": r.decision_ms_p99 / BUDGET_MS,
+                        "meets": r.decision_ms_p99 <= BUDGET_MS,
+                    }
+                )
+        road = reference_line(np.array([[0.0, 0.0], [300.0, 0.0]]), np.array([[1.6, 4.8], [1.6, 4.8]]))
+        lat = build_lattice(LatticeConfig(), road, FrenetState(10.0, 10.0, 0.0, 0.0, 0.0, 0.0), 0.0, 13.89)
+        build = _request_build(lat)
+        build["lattice_ms"] = time_call(
+            lambda: build_lattice(LatticeConfig(), road, FrenetState(10.0, 10.0, 0.0, 0.0, 0.0, 0.0), 0.0, 13.89), 20, 3
+        )["median_ms"]
+        build["candidates"] = len(lat)
+        results["request_build"] = build
+    finally:
+        proc.kill()
+    payload = {
+        "benchmark": "planner",
+        "machine": started,
+        "load_avg_1_5_15_at_end": list(os.getloadavg()),
+        "model": args.model,
+        "scenario": args.scenario,
+        "level": args.level,
+        "budget_ms": BUDGET_MS,
+        "results": results,
+    }
+    path = write_results("planner", payload)
+    print_table(rows, ["metric", "decisions", "p50_ms", "p99_ms", "misses", "miss_share", "p99/budget", "meets"])
+    b = results["request_build"]
+    print(
+        f"\n{b['candidates']} candidates: lattice {b['lattice_ms']:.2f} ms; request candidates as message objects "
+        f"{b['obvious_ms']:.2f} ms vs wire bytes {b['wire_ms']:.2f} ms ({b['obvious_ms'] / b['wire_ms']:.0f}x)"
+    )
+    print(f"load average at the start {started['load_avg_1_5_15']}, at the end {payload['load_avg_1_5_15_at_end']}")
+    print(f"wrote {path}")
+    return 0

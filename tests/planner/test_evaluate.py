@@ -1,0 +1,121 @@
+"""The Monte Carlo: statistics, the choice of w_risk, resuming, Ray, and the CLI's refusals."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from scipy import stats
+
+from service.cli.main import main as pora
+from sim_client.planner.evaluate import EvalPlan, best_w_risk, evaluate, mean_ci, read_rows, wilson, write_table
+from sim_client.planner.loop import PlannerConfig
+from tests.rl.rl_helpers import Server, build_straight_road, make_server
+
+TIMING = ("decision_ms_p50", "decision_ms_p99", "decision_overruns")
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[Server]:
+    srv = make_server().start()
+    yield srv
+    srv.kill()
+
+
+@pytest.fixture(scope="module")
+def road(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_straight_road(tmp_path_factory.mktemp("eval-road"))
+
+
+def test_intervals_match_textbook_values() -> None:
+    lo, hi = wilson(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)  # the rule-of-three's Wilson cousin
+    lo, hi = wilson(5, 10)
+    assert (lo, hi) == (pytest.approx(0.2366, abs=1e-4), pytest.approx(0.7634, abs=1e-4))
+    m, half = mean_ci([1.0, 2.0, 3.0, 4.0])
+    assert m == 2.5 and half == pytest.approx(stats.t.ppf(0.975, 3) * stats.sem([1, 2, 3, 4]))
+
+
+def _row(metric: str, w: float, seed: int, collisions: int, conflicts: int, completion: float) -> dict:
+    return {
+        "metric": metric,
+        "w_risk": w,
+        "seed": seed,
+        "collisions": collisions,
+        "conflicts": conflicts,
+        "route_completion": completion,
+    }
+
+
+def test_best_w_risk_is_the_safest_weight_that_still_drives() -> None:
+    rows = [_row("sumo", 1.0, s, 0, 0, 0.8) for s in (0, 1)]
+    rows += [_row("pora", 0.3, s, 1, 2, 0.9) for s in (0, 1)]  # fast and harmful
+    rows += [_row("pora", 1.0, s, 0, 1, 0.7) for s in (0, 1)]  # the answer
+    rows += [_row("pora", 3.0, s, 0, 0, 0.2) for s in (0, 1)]  # harmless because it barely moves
+    rows += [_row("pora", 3.0, 5, 0, 0, 0.9)]  # a test seed: not looked at
+    assert best_w_risk(rows, "pora", {0, 1}) == 1.0
+    assert best_w_risk(rows, "ttc1", {0, 1}) is None
+
+
+def _plan(road: Path, server: Server) -> EvalPlan:
+    base = PlannerConfig(
+        road,
+        level="low",
+        grpc_target=f"127.0.0.1:{server.grpc_port}",
+        warmup_s=5.0,
+        max_episode_s=3.0,
+        timing="lockstep",
+    )
+    return EvalPlan(base, (road,), ("low",), (0, 1), ("ttc2",), (0.5, 2.0))
+
+
+def _strip(rows: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+def test_evaluate_resumes_and_ray_writes_the_same_rows(road: Path, server: Server, tmp_path: Path) -> None:
+    plan = _plan(road, server)
+    assert len(plan.tasks()) == 2 * (2 + 1)  # seeds x (w_risks + SUMO's driver)
+    local = evaluate(plan, tmp_path / "local")
+    assert [(r["metric"], r["seed"], r["w_risk"]) for r in local] == [
+        (t.driver, t.seed, t.weights.w_risk) for t in plan.tasks()
+    ]
+    assert all(r["collisions"] == 0 and r["time_s"] == pytest.approx(3.0) for r in local)
+    # Resume: drop two rows, and only those two run again.
+    path = tmp_path / "local" / "episodes.csv"
+    with path.open() as f:
+        lines = f.readlines()
+    path.write_text("".join(lines[:-2]))
+    seen: list[tuple[int, int]] = []
+    again = evaluate(plan, tmp_path / "local", progress=lambda n, total: seen.append((n, total)))
+    assert seen[0] == (4, 6) and seen[-1] == (6, 6) and len(seen) == 3
+    assert _strip(again) == _strip(local)
+    assert _strip(read_rows(path)) == _strip(local)
+    # Ray: the same rows (lockstep timing: an episode depends on its seed only).
+    on_ray = evaluate(plan, tmp_path / "ray", executor="ray", workers=2)
+    assert _strip(on_ray) == _strip(local)
+    table, chosen = write_table(local, tmp_path / "results.md", {0}, "t")
+    text = table.read_text()
+    assert set(chosen) == {"ttc2"} and "## mixed (test seeds)" in text and "| sumo |" in text
+
+
+def test_bad_input_exits_2_naming_the_field(road: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cat = str(road.parent)
+    assert pora(["plan", "run", "--scenarios", cat, "--scenario", "nowhere", "--metric", "pora"]) == 2
+    assert "--scenario" in capsys.readouterr().err
+    assert (
+        pora(["plan", "run", "--scenarios", cat, "--scenario", road.name, "--metric", "pora", "--decision-hz", "3"])
+        == 2
+    )
+    assert "--decision-hz" in capsys.readouterr().err
+    args = ["plan", "evaluate", "--scenarios", cat, "--out", "/tmp/x", "--levels", "low"]
+    assert pora([*args, "--metrics", "pora,speed"]) == 2
+    assert "--metrics" in capsys.readouterr().err
+    assert pora([*args, "--episodes", "2", "--calibration-seeds", "2"]) == 2
+    assert "--calibration-seeds" in capsys.readouterr().err
+    assert pora([*args, "--levels", "free"]) == 2
+    assert "--levels" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        pora(["plan", "run", "--scenarios", cat, "--scenario", road.name, "--metric", "risk"])
+    assert exc.value.code == 2
