@@ -95,7 +95,7 @@ def plot_episode(
     cx, cy = ego["x"], ego["y"]
 
     fig = plt.figure(figsize=(16, 11.5))
-    grid = fig.add_gridspec(2, k, height_ratios=[3.0, 1.3], hspace=0.32, wspace=0.3)
+    grid = fig.add_gridspec(2, k, height_ratios=[3.0, 1.3], hspace=0.42, wspace=0.3)
     ax = fig.add_subplot(grid[0, : k // 2])
     ov = fig.add_subplot(grid[0, k // 2 :])
 

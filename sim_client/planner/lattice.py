@@ -4,8 +4,9 @@ The reference line is the AV's route centreline, resampled every `step_m` and sm
 Gaussian of `sigma_m` so that the corners SUMO's lane shapes leave at junctions (the route is
 built without internal lanes: a straight chord joins one edge's last point to the next's first)
 become curves a car can follow. On it, each candidate is (target speed) x (lateral offset) x
-(manoeuvre duration T): a quartic in s(t) reaching the target speed with zero acceleration at T,
-a quintic in d(t) reaching the target offset with zero lateral speed and acceleration at T (the
+(manoeuvre duration T), the speeds spread over what the limits let the car reach from its
+speed: a quartic in s(t) reaching the target speed with zero acceleration at T, a quintic in
+d(t) reaching the target offset with zero lateral speed and acceleration at T (the
 Werling et al. 2010 / Frenetix construction), both held constant from T to the horizon. The
 states are then mapped to the plane (t, x, y, vx, vy, heading) and checked against the stated
 kinematic limits; the last candidate is an emergency stop that is feasible by construction, so a
@@ -29,6 +30,7 @@ __all__ = [
     "quartic_coeffs",
     "quintic_coeffs",
     "reference_line",
+    "target_speeds",
     "to_frenet",
 ]
 
@@ -39,7 +41,7 @@ class LatticeConfig:
 
     horizon_s: float = 3.0  # s: every candidate spans (t0, t0 + horizon]
     dt_s: float = 0.1  # s between states (SUMO's step)
-    speed_fractions: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)  # target speeds, as shares of v_ref
+    speed_samples: int = 5  # target speeds, evenly from the slowest to the fastest reachable (see target_speeds)
     durations_s: tuple[float, ...] = (1.0, 2.0, 3.0)  # s to reach the target speed and offset
     nudge_m: float = 0.75  # m: the in-lane lateral offsets either side of lane keep
     max_speed_mps: float = 25.0  # m/s: v_ref is min(the lane's speed limit, this)
@@ -201,6 +203,20 @@ def _poly(coeffs: np.ndarray, t: np.ndarray, T: np.ndarray) -> np.ndarray:
     return out
 
 
+def target_speeds(cfg: LatticeConfig, v0: float, v_ref: float) -> np.ndarray:
+    """`speed_samples` target speeds from the slowest to the fastest the longest manoeuvre can reach
+    within the acceleration limits (a quartic's peak acceleration is 1.5 dv / T from rest in
+    acceleration, so dv <= 2/3 a T, with 5 % to spare), clipped to [0, v_ref]. Targets spread
+    over [0, v_ref] instead would leave a car between two of them unable to reach the next one
+    up (at v_ref 25 m/s they are 6.25 m/s apart, more than 3 s at 3 m/s^2 gives)."""
+    t_max = max(cfg.durations_s)
+    up = 0.95 * 2.0 / 3.0 * cfg.max_accel_mps2 * t_max
+    down = 0.95 * 2.0 / 3.0 * cfg.max_decel_mps2 * t_max
+    hi = min(v_ref, v0 + up)
+    lo = min(max(0.0, v0 - down), hi)
+    return np.linspace(lo, hi, cfg.speed_samples)
+
+
 def lateral_targets(cfg: LatticeConfig, d0: float, right_m: float, left_m: float, lane_w: float) -> list[float]:
     """Lane keep, the in-lane nudges, and the adjacent lanes' centres where the road has them
     (a lane centre at `lane_w` from the reference needs the road to extend lane_w / 2 past it)."""
@@ -224,7 +240,8 @@ def build_lattice(
     v_ref = max(min(speed_limit_mps, cfg.max_speed_mps), 1.0)
     right, left = ref.margins(np.array([start.s]))
     offs = lateral_targets(cfg, start.d, float(right[0]), float(left[0]), lane_width_m)
-    combos = [(f * v_ref, d, T) for f in cfg.speed_fractions for d in offs for T in cfg.durations_s]
+    speeds = target_speeds(cfg, start.s_dot, v_ref)
+    combos = [(float(v), d, T) for v in speeds for d in offs for T in cfg.durations_s]
     ids = [f"v{v:.1f}_d{d:+.2f}_T{T:.1f}" for v, d, T in combos]
     t = np.arange(1, cfg.steps + 1) * cfg.dt_s
     Ts = np.array([c[2] for c in combos])

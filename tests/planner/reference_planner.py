@@ -103,12 +103,17 @@ def lattice(cfg: LatticeConfig, ref: ReferenceLine, start: FrenetState, t0: floa
     v_ref = max(min(limit, cfg.max_speed_mps), 1.0)
     right = interp(ref.s, ref.right_m, start.s)
     left = interp(ref.s, ref.left_m, start.s)
+    # Speeds: evenly between the slowest and fastest reachable in the longest manoeuvre (dv = 2/3 a T, 5 % spare).
+    t_max = max(cfg.durations_s)
+    hi = min(v_ref, start.s_dot + 0.95 * 2 / 3 * cfg.max_accel_mps2 * t_max)
+    lo = min(max(0.0, start.s_dot - 0.95 * 2 / 3 * cfg.max_decel_mps2 * t_max), hi)
+    speeds = [lo + (hi - lo) * i / (cfg.speed_samples - 1) for i in range(cfg.speed_samples)]
     out = []
-    for f in cfg.speed_fractions:
+    for v in speeds:
         for d1 in lateral_targets(cfg, start.d, right, left, lane_w):
             for T in cfg.durations_s:
-                st, fr, j, a = candidate(ref, start, f * v_ref, d1, T, t0, cfg)
-                out.append((f"v{f * v_ref:.1f}_d{d1:+.2f}_T{T:.1f}", st, fr, j, a, feasible(cfg, ref, fr, st, a)))
+                st, fr, j, a = candidate(ref, start, v, d1, T, t0, cfg)
+                out.append((f"v{v:.1f}_d{d1:+.2f}_T{T:.1f}", st, fr, j, a, feasible(cfg, ref, fr, st, a)))
     return out
 
 

@@ -163,3 +163,16 @@ def test_wire_bytes_parse_as_the_messages_built_the_obvious_way() -> None:
     assert frame == pb.StreamFrame(
         frame_id=2**40 + 3, latest_only=True, request=pb.PoraRequest(scene=scene, candidates=candidates_pb(ids, states))
     )
+
+
+@pytest.mark.parametrize("v0", [0.0, 6.1, 13.0, 25.0])
+def test_a_car_can_always_speed_up_towards_the_limit(v0: float) -> None:
+    # On a straight highway at v_ref 25 m/s, from any speed, a feasible candidate goes faster
+    # (the lattice once left a car at 6.25 m/s unable to reach its next target of 12.5).
+    road = reference_line(np.array([[0.0, 0.0], [900.0, 0.0]]), np.tile([[1.6, 4.8]], (2, 1)))
+    lat = build_lattice(CFG, road, FrenetState(10.0, v0, 0.0, 0.0, 0.0, 0.0), 0.0, 33.3)
+    end_speed = lat.frenet[:, -1, 1]
+    if v0 < 25.0:
+        assert (end_speed[lat.feasible] > v0 + 1.0).any()
+    else:
+        assert (np.abs(end_speed[lat.feasible] - 25.0) < 1e-6).any()
