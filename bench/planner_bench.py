@@ -5,7 +5,9 @@ scenario in a temporary folder, then drives one wall-timed planner episode per m
 (`pora plan run --timing wall`): every decision builds the lattice (61 candidates on a
 two-lane road), sends it (PORA over StreamScores with latest_only, the others over
 ScoreSurrogates) and waits at most one cycle. A decision's time runs from the lattice's first
-state to the choice (or the deadline). The reference measured in the same run is the request
+state to the choice (or the deadline, so a wall-timed p50 at the budget means most cycles
+missed); each metric also runs the same episode in lockstep (SUMO waits for every answer), whose
+decision times are the uncensored ones. The reference measured in the same run is the request
 built the straightforward way (generated message objects, one per state) against the wire bytes
 the planner writes, and the 100 ms budget itself.
 """
@@ -13,6 +15,7 @@ the planner writes, and the 100 ms budget itself.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import socket
 import subprocess
@@ -33,7 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="production", help="what the server loads (production, NAME/VERSION, kinematic)")
     p.add_argument("--scenario", default="gen-signalised-4way")
     p.add_argument("--level", default="congested")
-    p.add_argument("--seconds", type=float, default=20.0, help="simulated s per metric (10 decisions a second)")
+    p.add_argument(
+        "--seconds", type=float, default=10.0, help="simulated s per metric and timing (10 decisions a second)"
+    )
     p.add_argument("--seed", type=int, default=1)
 
 
@@ -102,26 +107,30 @@ def main(args: argparse.Namespace) -> int:
                     ssm=False,
                 )
                 r = run_episode(cfg).result
+                lock = run_episode(dataclasses.replace(cfg, timing="lockstep")).result
                 share = r.decision_misses / max(r.decisions - 1, 1)  # the first decision is untimed
                 results[metric] = {
                     "decisions": r.decisions,
-                    "decision_ms_p50": r.decision_ms_p50,
-                    "decision_ms_p99": r.decision_ms_p99,
+                    "wall_decision_ms_p50": r.decision_ms_p50,
+                    "wall_decision_ms_p99": r.decision_ms_p99,
                     "misses": r.decision_misses,
                     "miss_share": share,
-                    "p99_over_budget": r.decision_ms_p99 / BUDGET_MS,
+                    "lockstep_decision_ms_p50": lock.decision_ms_p50,
+                    "lockstep_decision_ms_p99": lock.decision_ms_p99,
+                    "lockstep_overruns": lock.decision_overruns,
+                    "p99_over_budget": lock.decision_ms_p99 / BUDGET_MS,
                     "load_avg_1_at_end": os.getloadavg()[0],
                 }
                 rows.append(
                     {
                         "metric": metric,
                         "decisions": r.decisions,
-                        "p50_ms": r.decision_ms_p50,
-                        "p99_ms": r.decision_ms_p99,
-                        "misses": r.decision_misses,
+                        "p50_ms": lock.decision_ms_p50,
+                        "p99_ms": lock.decision_ms_p99,
+                        "wall_misses": r.decision_misses,
                         "miss_share": share,
-                        "p99/budget": r.decision_ms_p99 / BUDGET_MS,
-                        "meets": r.decision_ms_p99 <= BUDGET_MS,
+                        "p99/budget": lock.decision_ms_p99 / BUDGET_MS,
+                        "meets": lock.decision_ms_p99 <= BUDGET_MS,
                     }
                 )
         road = reference_line(np.array([[0.0, 0.0], [300.0, 0.0]]), np.array([[1.6, 4.8], [1.6, 4.8]]))
@@ -145,7 +154,9 @@ def main(args: argparse.Namespace) -> int:
         "results": results,
     }
     path = write_results("planner", payload)
-    print_table(rows, ["metric", "decisions", "p50_ms", "p99_ms", "misses", "miss_share", "p99/budget", "meets"])
+    print("decision time (lockstep, uncensored) and the misses of the same episode under wall timing:")
+    cols = ["metric", "decisions", "p50_ms", "p99_ms", "wall_misses", "miss_share", "p99/budget", "meets"]
+    print_table(rows, cols)
     b = results["request_build"]
     print(
         f"\n{b['candidates']} candidates: lattice {b['lattice_ms']:.2f} ms; request candidates as message objects "
