@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sim_client.planner.cost import CostWeights
 from sim_client.planner.loop import PlannerConfig, run_episode
 from tests.rl.rl_helpers import Server, build_straight_road, make_server
 
@@ -34,7 +35,11 @@ def _cfg(road: Path, server: Server, **kw: object) -> PlannerConfig:
 
 @pytest.mark.parametrize("driver", ["pora", "ttc1", "ttc2", "density"])
 def test_every_metric_drives_behind_a_slow_leader_without_hitting_it(road: Path, server: Server, driver: str) -> None:
-    run = run_episode(_cfg(road, server, driver=driver, timing="lockstep"))
+    # w_risk 3 for every metric: at 1, PORA's risk (which grows smoothly with speed as the
+    # stopping-sight box reaches the leader) is outweighed by the progress term until every
+    # candidate saturates, and the PORA planner rear-ends the leader (docs/results/planner.md).
+    weights = CostWeights(w_risk=3.0)
+    run = run_episode(_cfg(road, server, driver=driver, timing="lockstep", weights=weights))
     r = run.result
     assert r.collisions == 0 and not r.off_road
     assert r.decisions == round(r.time_s / 0.1) and r.decisions >= 100  # 10 Hz
