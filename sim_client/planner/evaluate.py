@@ -278,9 +278,9 @@ def write_table(
             continue
         lines += [f"## {kind} (test seeds)", "", header]
         for m, w in chosen.items():
-            lines.append(
-                line(m, f"{w:g}", [r for r in sel_kind if r["metric"] == m and float(r["w_risk"]) == w], "test", kind)
-            )
+            sel = [r for r in sel_kind if r["metric"] == m and float(r["w_risk"]) == w]
+            if sel:  # a run stopped part-way may not have reached this metric's test episodes
+                lines.append(line(m, f"{w:g}", sel, "test", kind))
         sumo = [r for r in sel_kind if r["metric"] == "sumo"]
         if sumo:
             lines.append(line("sumo", "-", sumo, "test", kind))
