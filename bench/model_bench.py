@@ -45,7 +45,7 @@ def _serve_scene() -> Any:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the tests' scene builders
 
     from bench.risk_bench import _scene
-    from service.api.schemas import Scene
+    from service.contract.schemas import Scene
 
     return Scene.model_validate(_scene(np.random.default_rng(0), m=31))
 

@@ -62,7 +62,7 @@ def _candidates(n: int, speed: float = 14.0, horizon_s: float = 6.0) -> list[dic
 
 def main(args: argparse.Namespace) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the tests' reference and scene builders
-    from service.api.schemas import Scene, SurrogatesRequest
+    from service.contract.schemas import Scene, SurrogatesRequest
     from service.engine import Engine
     from service.occupancy.grid import GridSpec
     from service.occupancy.kinematic import kinematic_heatmaps

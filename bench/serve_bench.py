@@ -214,7 +214,7 @@ def _one_client(transport: str, server: _Server, body: bytes, msg: Any, seconds:
     import grpc
     import httpx
 
-    from service.api.grpc_stubs import pora_pb2_grpc
+    from service.contract.grpc_stubs import pora_pb2_grpc
 
     http = httpx.Client(base_url=server.url, timeout=60)
     channel = grpc.insecure_channel(server.target)
@@ -267,7 +267,7 @@ async def _rest_level(url: str, body: bytes, concurrency: int, seconds: float, b
 async def _grpc_level(target: str, msg: Any, concurrency: int, seconds: float, backoff_s: float) -> dict[str, Any]:
     import grpc
 
-    from service.api.grpc_stubs import pora_pb2_grpc
+    from service.contract.grpc_stubs import pora_pb2_grpc
 
     async with grpc.aio.insecure_channel(target) as ch:
         stub = pora_pb2_grpc.PoraServiceStub(ch)
@@ -286,8 +286,8 @@ async def _stream(target: str, msg: Any, hz: float, seconds: float) -> dict[str,
     """A planner at `hz`: one frame per period with latest_only; latency from send to answer."""
     import grpc
 
-    from service.api.grpc_stubs import pora_pb2 as pb
-    from service.api.grpc_stubs import pora_pb2_grpc
+    from service.contract.grpc_stubs import pora_pb2 as pb
+    from service.contract.grpc_stubs import pora_pb2_grpc
 
     sent: dict[int, float] = {}
     latencies: list[float] = []
@@ -338,11 +338,11 @@ def _paired_c1(
     import torch
 
     from service.api.collector import CollectorGate
-    from service.api.grpc_stubs import pora_pb2 as pb
-    from service.api.grpc_stubs import pora_pb2_grpc
     from service.api.model_loader import load_model
-    from service.api.proto_convert import request_from_proto, to_proto
-    from service.api.schemas import PoraRequest
+    from service.contract.grpc_stubs import pora_pb2 as pb
+    from service.contract.grpc_stubs import pora_pb2_grpc
+    from service.contract.proto_convert import request_from_proto, to_proto
+    from service.contract.schemas import PoraRequest
 
     torch.set_num_threads(args.threads or len(os.sched_getaffinity(0)))
     engine = load_model(args.model).engine
@@ -424,9 +424,9 @@ def _c1_line(rows: list[dict[str, Any]]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from service.api.grpc_stubs import pora_pb2 as pb
-    from service.api.proto_convert import to_proto
-    from service.api.schemas import PoraRequest
+    from service.contract.grpc_stubs import pora_pb2 as pb
+    from service.contract.proto_convert import to_proto
+    from service.contract.schemas import PoraRequest
 
     body = _request(args.seed)
     req = PoraRequest.model_validate(body)

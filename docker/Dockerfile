@@ -29,7 +29,7 @@ COPY sim_client sim_client
 COPY bench bench
 COPY docs/examples docs/examples
 RUN .venv/bin/pip install --no-deps -c constraints.txt -e . \
- && .venv/bin/python -m service.api.protogen
+ && .venv/bin/python -m service.contract.protogen
 # Score the example once: numba compiles PORA's CPU kernels into service/risk/__pycache__, so a
 # container is ready in seconds instead of compiling them on its first start.
 RUN .venv/bin/pora score docs/examples/pora_request.json > /dev/null

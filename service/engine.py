@@ -18,7 +18,8 @@ import numpy as np
 import torch
 from pydantic import TypeAdapter
 
-from service.api.schemas import (
+from service.contract.errors import RequestError
+from service.contract.schemas import (
     Candidate,
     CandidateResult,
     DensityValue,
@@ -36,7 +37,6 @@ from service.api.schemas import (
     SurrogatesResponse,
     ttc_value,
 )
-from service.errors import RequestError
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicPredictor
 from service.occupancy.predictor import Predictor

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.api.schemas import Participant, Scene
+from service.contract.schemas import Participant, Scene
 from service.occupancy.grid import GridSpec
 from service.risk.motion import (
     ACCEL_LIMITS_MPS2,

@@ -1,7 +1,7 @@
 """Clients of the PORA server: REST (httpx, sync and async, mirrored) and gRPC (unary and streaming).
 
-They import only the contract (`service.api.schemas`, the generated stubs and their
-converter `service.api.proto_convert`), never server internals, so the simulation side
+They import only the contract (`service.contract.schemas`, the generated stubs and their
+converter `service.contract.proto_convert`), never server internals, so the simulation side
 talks to the server over the network only (SPEC section 2).
 
 Retries: connection failures (refused, reset, a server restarting) and 503 / UNAVAILABLE
@@ -32,10 +32,10 @@ import grpc
 import httpx
 from pydantic import BaseModel
 
-from service.api.grpc_stubs import pora_pb2 as pb
-from service.api.grpc_stubs import pora_pb2_grpc as pb_grpc
-from service.api.proto_convert import from_proto, to_proto
-from service.api.schemas import (
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.grpc_stubs import pora_pb2_grpc as pb_grpc
+from service.contract.proto_convert import from_proto, to_proto
+from service.contract.schemas import (
     EncodeRequest,
     EncodeResponse,
     HeatmapsRequest,

@@ -36,7 +36,7 @@ import libsumo
 import numpy as np
 import sumolib
 
-from service.api.schemas import (
+from service.contract.schemas import (
     EncodeRequest,
     EncodeResponse,
     Participant,

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from service.api.schemas import DEFAULT_FOOTPRINTS
+from service.contract.schemas import DEFAULT_FOOTPRINTS
 from sim_client.dataset import SampleCutter
 from sim_client.runner import VCLASS_TYPES, sumo_angle_to_heading
 from sim_client.windows import WindowBuffer

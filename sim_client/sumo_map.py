@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import sumolib
 
-from service.api.schemas import MapData
+from service.contract.schemas import MapData
 from service.occupancy.av2_format import map_to_spec
 
 __all__ = ["NetMap", "offset_polyline"]

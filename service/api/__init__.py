@@ -1,1 +1,1 @@
-"""Transport adapters over the domain core: the pydantic contract, limits, and (later) the servers."""
+"""The transports over the engine: FastAPI app, gRPC servicer, server, inference core, auth, metrics."""

@@ -24,11 +24,12 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.auth import ApiKeys
 from service.api.faults import ErrorBody, fault_for, request_validation_fault
-from service.api.grpc_stubs import pora_pb2  # noqa: F401  (generated at import: a fresh clone builds here)
 from service.api.inference import DeadlineExceeded, QueueFull, ShuttingDown
 from service.api.model_loader import ModelsResponse
 from service.api.runtime import Runtime
-from service.api.schemas import (
+from service.contract.errors import EncoderUnavailable, LimitExceeded, RequestError
+from service.contract.grpc_stubs import pora_pb2  # noqa: F401  (generated at import: a fresh clone builds here)
+from service.contract.schemas import (
     EncodeRequest,
     EncodeResponse,
     HeatmapsRequest,
@@ -38,7 +39,6 @@ from service.api.schemas import (
     SurrogatesRequest,
     SurrogatesResponse,
 )
-from service.errors import EncoderUnavailable, LimitExceeded, RequestError
 from service.occupancy.grid import GridSpec
 from service.occupancy.plot import heatmaps_png
 

@@ -11,7 +11,7 @@ from pydantic import BaseModel, ValidationError
 
 from service.api.inference import DeadlineExceeded, QueueFull, ShuttingDown
 from service.cli.io import format_validation_error
-from service.errors import EncoderUnavailable, LimitExceeded, RequestError
+from service.contract.errors import EncoderUnavailable, LimitExceeded, RequestError
 
 __all__ = ["ErrorBody", "Fault", "FieldError", "fault_for", "loc_to_field", "request_validation_fault"]
 

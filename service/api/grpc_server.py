@@ -23,12 +23,12 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from service.api.faults import fault_for
-from service.api.grpc_stubs import pora_pb2 as pb
-from service.api.grpc_stubs import pora_pb2_grpc as pb_grpc
-from service.api.proto_convert import request_from_proto, to_proto
 from service.api.runtime import Runtime
-from service.api.schemas import EncodeRequest, HeatmapsRequest, PoraRequest, SurrogatesRequest
-from service.errors import RequestError
+from service.contract.errors import RequestError
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.grpc_stubs import pora_pb2_grpc as pb_grpc
+from service.contract.proto_convert import request_from_proto, to_proto
+from service.contract.schemas import EncodeRequest, HeatmapsRequest, PoraRequest, SurrogatesRequest
 
 __all__ = ["SERVICE_NAME", "GrpcServer", "build_grpc_server"]
 

@@ -27,7 +27,7 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 import torch
 
-from service.api.schemas import GridParams, Scene
+from service.contract.schemas import GridParams, Scene
 from service.engine import Engine, Prediction
 
 __all__ = [

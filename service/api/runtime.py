@@ -20,10 +20,11 @@ from pydantic import BaseModel
 from service.api.auth import ApiKeys, load_keys
 from service.api.collector import CollectorGate, collector_paused
 from service.api.inference import Batched, InferenceCore, PredictSpec, QueueFull
-from service.api.limits import check_limits
 from service.api.metrics import ServerMetrics
 from service.api.model_loader import LoadedModel
-from service.api.schemas import (
+from service.api.settings import ServerSettings
+from service.contract.limits import check_limits
+from service.contract.schemas import (
     EncodeRequest,
     EncodeResponse,
     HeatmapsRequest,
@@ -33,7 +34,6 @@ from service.api.schemas import (
     SurrogatesRequest,
     SurrogatesResponse,
 )
-from service.api.settings import ServerSettings
 
 __all__ = ["INLINE_ALONE_BYTES", "INLINE_PARSE_BYTES", "Request", "Runtime", "warmup_request"]
 

@@ -7,7 +7,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.api.limits import Limits
+from service.contract.limits import Limits
 
 __all__ = ["ServerSettings"]
 

@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import torch
 
-from service.api.schemas import CalibrationRequest, CalibrationResponse
 from service.cli.io import load_request, run_guarded
-from service.errors import RequestError
+from service.contract.errors import RequestError
+from service.contract.schemas import CalibrationRequest, CalibrationResponse
 from service.risk.av_centred import HeatmapGeometry
 from service.risk.calibration import CalibrationResult, LabelledEpisode, calibrate_labelled
 from service.risk.pora import PoraConfig, collision_terms

@@ -7,10 +7,10 @@ import sys
 
 from pydantic import ValidationError
 
-from service.api.limits import check_limits
-from service.api.schemas import HeatmapsRequest
 from service.cli.io import BadInput, format_validation_error, read_json, run_guarded
 from service.cli.serving_engine import add_model_argument, engine_from_args
+from service.contract.limits import check_limits
+from service.contract.schemas import HeatmapsRequest
 from service.occupancy.plot import heatmaps_png
 
 __all__ = ["register"]

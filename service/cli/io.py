@@ -9,8 +9,8 @@ from typing import TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from service.api.limits import Limits, check_limits
-from service.errors import RequestError
+from service.contract.errors import RequestError
+from service.contract.limits import Limits, check_limits
 
 __all__ = ["BadInput", "format_validation_error", "load_request", "read_json", "run_guarded"]
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from service.api.schemas import PoraRequest
 from service.cli.body_command import register_body_command
+from service.contract.schemas import PoraRequest
 
 __all__ = ["register"]
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from service.api.schemas import SurrogatesRequest
 from service.cli.body_command import register_body_command
+from service.contract.schemas import SurrogatesRequest
 
 __all__ = ["register"]
 

@@ -26,7 +26,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from service.api.schemas import Crosswalk, DrivableArea, Lane, MapData, Participant, Scene, TrackState
+from service.contract.schemas import Crosswalk, DrivableArea, Lane, MapData, Participant, Scene, TrackState
 
 __all__ = [
     "ALL_COLUMNS",

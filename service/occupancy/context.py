@@ -11,7 +11,7 @@ from collections.abc import Sequence
 import numba
 import numpy as np
 
-from service.api.schemas import Scene
+from service.contract.schemas import Scene
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicConfig, kinematic_heatmaps
 from service.occupancy.map_cache import BoundedCache, drivable_key

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from service.api.schemas import Participant, Scene
+from service.contract.schemas import Participant, Scene
 from service.occupancy.grid import world_to_frame
 from service.occupancy.map_cache import CROSSWALK, DRIVABLE, BoundedCache, polyline_sources
 from service.scene_arrays import SceneTracks, ego_frame, scene_tracks

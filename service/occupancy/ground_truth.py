@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from service.api.schemas import DEFAULT_FOOTPRINTS, Scene
+from service.contract.schemas import DEFAULT_FOOTPRINTS, Scene
 from service.occupancy.av2_format import (
     AV_TRACK_ID,
     OBSERVED_STEPS,

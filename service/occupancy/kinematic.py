@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from service.api.schemas import Scene
-from service.errors import EncoderUnavailable
+from service.contract.errors import EncoderUnavailable
+from service.contract.schemas import Scene
 from service.occupancy.grid import GridSpec
 from service.risk.motion import propagate_ctra_each
 from service.scene_arrays import SceneArrays, scene_arrays

@@ -18,8 +18,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from service.api.schemas import Scene
-from service.errors import RequestError
+from service.contract.errors import RequestError
+from service.contract.schemas import Scene
 from service.occupancy.allocator import keep_freed_memory
 from service.occupancy.context import drivable_channel, kinematic_prior_logits
 from service.occupancy.features import SceneFeatures, collate, scene_features, trim_padding

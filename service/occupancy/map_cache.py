@@ -15,7 +15,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from service.api.schemas import MapData
+from service.contract.schemas import MapData
 
 __all__ = ["BoundedCache", "drivable_key", "polyline_sources"]
 

@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Polygon
 
-from service.api.schemas import Candidate, Scene
+from service.contract.schemas import Candidate, Scene
 from service.occupancy.grid import GridSpec
 from service.risk.rectangles import corners
 from service.scene_arrays import participant_state

@@ -7,7 +7,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from service.api.schemas import Scene
+from service.contract.schemas import Scene
 from service.occupancy.grid import GridSpec
 
 __all__ = ["Predictor"]

@@ -9,9 +9,9 @@ import grpc
 import httpx
 import pytest
 
-from service.api.grpc_stubs import pora_pb2_grpc
 from service.api.server import BackgroundServer
 from service.api.settings import ServerSettings
+from service.contract.grpc_stubs import pora_pb2_grpc
 
 ServerFactory = Callable[..., BackgroundServer]
 

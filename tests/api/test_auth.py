@@ -8,8 +8,8 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from service.api.grpc_stubs import pora_pb2 as pb
-from service.api.grpc_stubs import pora_pb2_grpc
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.grpc_stubs import pora_pb2_grpc
 from sim_client.clients import PoraError, PoraGrpcClient
 from tests.api.bodies import pora_body
 from tests.api.protobodies import to_message
@@ -57,6 +57,6 @@ def test_auth_on(make_server, tmp_path) -> None:
 
 
 def pora_body_model():
-    from service.api.schemas import PoraRequest
+    from service.contract.schemas import PoraRequest
 
     return PoraRequest.model_validate(pora_body(1))

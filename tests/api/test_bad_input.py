@@ -11,7 +11,7 @@ import grpc
 import httpx
 import pytest
 
-from service.api.grpc_stubs import pora_pb2 as pb
+from service.contract.grpc_stubs import pora_pb2 as pb
 from tests.api.bodies import pora_body
 from tests.api.protobodies import to_message
 from tests.cli.test_bad_input import _mutations, _scene_mutations, _valid

@@ -6,8 +6,8 @@ import socket
 import threading
 import time
 
-from service.api.schemas import PoraRequest
 from service.api.server import BackgroundServer
+from service.contract.schemas import PoraRequest
 from sim_client.clients import PoraClient, PoraGrpcClient, Retry
 from tests.api.bodies import pora_body
 from tests.api.conftest import settings

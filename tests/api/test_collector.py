@@ -11,9 +11,9 @@ import httpx
 import pytest
 
 from service.api.collector import CollectorGate, collector_paused
-from service.api.grpc_stubs import pora_pb2, pora_pb2_grpc
-from service.api.proto_convert import to_proto
 from service.api.server import BackgroundServer
+from service.contract.grpc_stubs import pora_pb2, pora_pb2_grpc
+from service.contract.proto_convert import to_proto
 from tests.api.bodies import candidates, small_scene
 
 
@@ -99,7 +99,7 @@ def test_the_server_restores_the_collector_after_every_kind_of_request(server: B
         assert http.post("/pora", json=body).status_code == 200
         assert http.post("/pora", json={"scene": small_scene()}).status_code == 422
         assert http.post("/pora", content=b"{not json").status_code == 422
-    from service.api.schemas import PoraRequest
+    from service.contract.schemas import PoraRequest
 
     msg = to_proto(PoraRequest.model_validate(body), pora_pb2.PoraRequest)
     with grpc.insecure_channel(server.ports.grpc_target) as channel:
@@ -118,7 +118,7 @@ def test_the_server_restores_the_collector_after_every_kind_of_request(server: B
 
 def test_a_grpc_call_that_runs_out_of_time_or_is_cancelled_still_lets_go(server: BackgroundServer) -> None:
     assert server.ports is not None and server.runtime is not None
-    from service.api.schemas import PoraRequest
+    from service.contract.schemas import PoraRequest
 
     big = {"scene": small_scene(12), "candidates": candidates(32)}
     msg = to_proto(PoraRequest.model_validate(big), pora_pb2.PoraRequest)

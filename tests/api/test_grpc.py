@@ -7,7 +7,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from service.api.grpc_stubs import pora_pb2 as pb
+from service.contract.grpc_stubs import pora_pb2 as pb
 from tests.api.bodies import heatmaps_body, pora_body, surrogates_body
 from tests.api.protobodies import to_message
 

@@ -7,10 +7,10 @@ import json
 
 import httpx
 
-from service.api.grpc_stubs import pora_pb2 as pb
-from service.api.proto_convert import from_proto
-from service.api.schemas import PoraRequest, PoraResponse, SurrogatesRequest, SurrogatesResponse
 from service.cli.main import main
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.proto_convert import from_proto
+from service.contract.schemas import PoraRequest, PoraResponse, SurrogatesRequest, SurrogatesResponse
 from service.engine import Engine
 from sim_client.clients import AsyncPoraClient, PoraClient, PoraGrpcClient
 from tests.api.bodies import pora_body, surrogates_body

@@ -11,8 +11,8 @@ import grpc
 import httpx
 import pytest
 
-from service.api.grpc_stubs import pora_pb2 as pb
-from service.api.grpc_stubs import pora_pb2_grpc
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.grpc_stubs import pora_pb2_grpc
 from tests.api.bodies import pora_body, slow_pora_body, small_scene
 from tests.api.protobodies import to_message
 

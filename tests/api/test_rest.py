@@ -5,7 +5,7 @@ from __future__ import annotations
 import httpx
 import numpy as np
 
-from service.api.schemas import HeatmapsResponse, PoraResponse, SurrogatesResponse
+from service.contract.schemas import HeatmapsResponse, PoraResponse, SurrogatesResponse
 from tests.api.bodies import candidates, heatmaps_body, pora_body, surrogates_body
 
 

@@ -14,8 +14,8 @@ import grpc
 import httpx
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from service.api.grpc_stubs import pora_pb2 as pb
-from service.api.grpc_stubs import pora_pb2_grpc
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.grpc_stubs import pora_pb2_grpc
 from tests.api.bodies import slow_pora_body
 from tests.api.protobodies import to_message
 

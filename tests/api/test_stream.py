@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from service.api.schemas import PoraRequest
+from service.contract.schemas import PoraRequest
 from sim_client.clients import PoraGrpcClient
 from tests.api.bodies import pora_body, slow_pora_body
 

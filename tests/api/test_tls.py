@@ -12,7 +12,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
-from service.api.schemas import PoraRequest
+from service.contract.schemas import PoraRequest
 from sim_client.clients import PoraError, PoraGrpcClient, Retry
 from tests.api.bodies import pora_body
 

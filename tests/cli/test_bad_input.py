@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from service.api.schemas import HeatmapSet
 from service.cli.main import main
+from service.contract.schemas import HeatmapSet
 from tests.scenes import constant_candidate, participant, scene
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from service.api.schemas import PoraRequest
+from service.contract.schemas import PoraRequest
 from service.engine import Engine
 from service.scene_arrays import ego_frame
 from tests.occupancy.test_scene_vectorised import _random_scene
@@ -26,7 +26,7 @@ def test_candidate_states_convert_with_headings_absent_null_and_given() -> None:
 
     import numpy as np
 
-    from service.api.schemas import Candidate
+    from service.contract.schemas import Candidate
     from service.engine import _candidate_arrays
 
     def state(k: int, **heading: float | None) -> dict[str, float | None]:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from service.api.schemas import Scene
+from service.contract.schemas import Scene
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicConfig, KinematicPredictor, kinematic_heatmaps
 from service.risk.motion import propagate_ctra_each

@@ -123,7 +123,7 @@ def test_heatmaps_equal_the_previous_form(seed: int) -> None:
 
 def test_the_predictor_equals_the_previous_form_on_the_bench_scene() -> None:
     from bench.risk_bench import _scene
-    from service.api.schemas import Scene
+    from service.contract.schemas import Scene
 
     sc = Scene.model_validate(_scene(np.random.default_rng(0), m=31))
     got = KinematicPredictor().predict([sc], GridSpec(), TIMES)[0]

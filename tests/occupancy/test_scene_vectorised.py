@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from service.api.schemas import Scene
+from service.contract.schemas import Scene
 from service.occupancy import context, features
 from service.occupancy.features import (
     F_TRACK,

@@ -56,7 +56,7 @@ def test_cli_calibrates_from_heatmaps(tmp_path) -> None:
     h[3, r - 1 : r + 2, c - 1 : c + 2] = 1.0
     r, c = cell(0.0, 2.6)  # beside the AV, inside Phi, outside phi
     h[1:, r - 1 : r + 2, c - 1 : c + 2] = 0.95
-    from service.api.schemas import HeatmapSet
+    from service.contract.schemas import HeatmapSet
 
     hm = HeatmapSet.from_array(h, times_s=[0.5, 1.0, 1.5, 2.0], resolution_m=res, x_min=x_min, y_min=y_min)
     traj = [{"t_s": 0.5 * i, "x": 0.0, "y": 0.0, "vx": 0.0, "vy": 0.0, "heading": 0.0} for i in range(1, 5)]

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from service.api.schemas import SurrogatesRequest
+from service.contract.schemas import SurrogatesRequest
 from service.engine import Engine
 from service.risk.rectangles import corners, overlap
 from tests.scenes import constant_candidate, participant, scene

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from rl_helpers import make_server
 
-from service.api.schemas import (
+from service.contract.schemas import (
     Participant,
     ParticipantType,
     PoraRequest,

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.api.schemas import DEFAULT_FOOTPRINTS, Scene
+from service.contract.schemas import DEFAULT_FOOTPRINTS, Scene
 from service.occupancy.av2_format import AV2_COLUMNS, read_map, read_scenario, spec_type, to_scene
 from service.occupancy.grid import GridSpec
 from service.occupancy.ground_truth import find_sample_files, footprints_at, ground_truth_heatmaps, load_sample

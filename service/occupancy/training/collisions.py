@@ -26,7 +26,7 @@ from typing import Any, Literal
 import numpy as np
 from tqdm import tqdm
 
-from service.api.schemas import (
+from service.contract.schemas import (
     AVDimensions,
     CalibrationEpisode,
     CalibrationRequest,

@@ -3,7 +3,7 @@
 `pora score FILE`, `POST /pora` and the gRPC adapter all go through these models, so one
 JSON file gives the same numbers everywhere. Field names follow SPEC sections 4, 5 and 8.
 Validation here is static (types, finiteness, shapes, ordering); size limits are checked
-separately (`service.api.limits`) because they are configurable per deployment.
+separately (`service.contract.limits`) because they are configurable per deployment.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""Generate the gRPC stubs from `proto/pora/v1/*.proto` into `service/api/_proto/` (gitignored).
+"""Generate the gRPC stubs from `proto/pora/v1/*.proto` into `service/contract/_proto/` (gitignored).
 
 Stubs are build output, never committed. `ensure_stubs()` runs on first import of
-`service.api.grpc_stubs` and regenerates when a stub is missing or older than its .proto,
-so a fresh clone works with no extra step; `python -m service.api.protogen` is the explicit
+`service.contract.grpc_stubs` and regenerates when a stub is missing or older than its .proto,
+so a fresh clone works with no extra step; `python -m service.contract.protogen` is the explicit
 build step (the Dockerfile and README call it).
 
 protoc writes `from pora.v1 import pora_pb2` into the grpc module (it assumes the proto root
@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[2]
 PROTO_ROOT = REPO / "proto"
 PROTO_FILES = sorted(PROTO_ROOT.glob("pora/v1/*.proto"))
 OUT_DIR = Path(__file__).resolve().parent / "_proto"
-_PACKAGE = "service.api._proto"
+_PACKAGE = "service.contract._proto"
 _lock = threading.Lock()
 
 
@@ -67,14 +67,14 @@ def generate(out_dir: Path = OUT_DIR) -> None:
         for src in sorted(tmp_root.rglob("*.py*")):
             rel = src.relative_to(tmp_root)
             text = src.read_text()
-            # `from pora.v1 import pora_pb2` -> `from service.api._proto.pora.v1 import pora_pb2`
+            # `from pora.v1 import pora_pb2` -> `from service.contract._proto.pora.v1 import pora_pb2`
             text = re.sub(r"^from (pora\.\S+) import", rf"from {_PACKAGE}.\1 import", text, flags=re.M)
             dest = out_dir / rel
             dest.parent.mkdir(parents=True, exist_ok=True)
             part = dest.with_suffix(dest.suffix + ".part")
             part.write_text(text)
             os.replace(part, dest)
-        # Package markers, so the stubs import as service.api._proto.pora.v1.*
+        # Package markers, so the stubs import as service.contract._proto.pora.v1.*
         for d in [out_dir, *[p for p in out_dir.rglob("*") if p.is_dir()]]:
             (d / "__init__.py").touch()
 

@@ -1,6 +1,6 @@
 """Conversion between the two halves of the contract: the pydantic bodies and the proto messages.
 
-Part of the contract (it imports only `service.api.schemas` and the generated stubs), so the
+Part of the contract (it imports only `service.contract.schemas` and the generated stubs), so the
 server and the clients convert the same way. Field for field the messages mirror the JSON
 bodies, so one walk per direction, planned once per message type from its descriptor, does
 what json_format would (the tests check against json_format) at a fraction of its cost on
@@ -21,8 +21,8 @@ from google.protobuf.descriptor import Descriptor
 from google.protobuf.message import Message
 from pydantic import BaseModel
 
-from service.api import schemas as s
-from service.api.grpc_stubs import pora_pb2 as pb
+from service.contract import schemas as s
+from service.contract.grpc_stubs import pora_pb2 as pb
 
 __all__ = [
     "from_proto",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from service.api import protogen
+from service.contract import protogen
 
 
 def test_generate_into_a_fresh_directory(tmp_path) -> None:
@@ -12,7 +12,7 @@ def test_generate_into_a_fresh_directory(tmp_path) -> None:
     assert protogen.stale(out)  # nothing there yet: a fresh clone
     protogen.generate(out)
     grpc_module = (out / "pora" / "v1" / "pora_pb2_grpc.py").read_text()
-    assert "from service.api._proto.pora.v1 import pora_pb2" in grpc_module  # the import protoc writes, rewritten
+    assert "from service.contract._proto.pora.v1 import pora_pb2" in grpc_module  # the import protoc writes, rewritten
     assert (out / "pora" / "v1" / "pora_pb2.py").exists() and (out / "pora" / "v1" / "__init__.py").exists()
     assert not protogen.stale(out)
     # A stub older than its .proto is stale again (the .proto was edited after the build).
@@ -23,4 +23,4 @@ def test_generate_into_a_fresh_directory(tmp_path) -> None:
 
 def test_the_generated_stubs_are_ignored_by_git() -> None:
     ignored = (protogen.REPO / ".gitignore").read_text().splitlines()
-    assert "service/api/_proto/" in ignored
+    assert "service/contract/_proto/" in ignored

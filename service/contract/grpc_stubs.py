@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from service.api.protogen import ensure_stubs
+from service.contract.protogen import ensure_stubs
 
 ensure_stubs()
 
-from service.api._proto.pora.v1 import pora_pb2, pora_pb2_grpc  # noqa: E402
+from service.contract._proto.pora.v1 import pora_pb2, pora_pb2_grpc  # noqa: E402
 
 __all__ = ["pora_pb2", "pora_pb2_grpc"]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from service.api.schemas import Candidate, HeatmapsRequest, PoraRequest, Scene, SurrogatesRequest
-from service.errors import LimitExceeded
+from service.contract.errors import LimitExceeded
+from service.contract.schemas import Candidate, HeatmapsRequest, PoraRequest, Scene, SurrogatesRequest
 
 __all__ = ["Limits", "check_limits"]
 

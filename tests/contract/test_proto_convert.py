@@ -10,10 +10,10 @@ import pytest
 from google.protobuf import json_format
 from pydantic import BaseModel
 
-from service.api.grpc_stubs import pora_pb2 as pb
 from service.api.model_loader import load_model
-from service.api.proto_convert import from_proto, request_from_proto, to_proto
-from service.api.schemas import (
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.proto_convert import from_proto, request_from_proto, to_proto
+from service.contract.schemas import (
     HeatmapSet,
     HeatmapsRequest,
     PoraRequest,
