@@ -60,7 +60,7 @@ def _stages(pred: Any, scene: Any) -> dict[str, Callable[[], object]]:
     from service.occupancy.kinematic import kinematic_heatmaps
     from service.occupancy.learned import model_grid
     from service.occupancy.networks.model import feature_tensors
-    from service.scene_arrays import scene_arrays, scene_tracks
+    from service.occupancy.scene_arrays import scene_arrays, scene_tracks
 
     cfg = pred.cfg
     grid = model_grid(cfg)

@@ -66,13 +66,13 @@ def main(args: argparse.Namespace) -> int:
     from service.engine import Engine
     from service.occupancy.grid import GridSpec
     from service.occupancy.kinematic import kinematic_heatmaps
+    from service.occupancy.scene_arrays import scene_arrays
     from service.risk.av_centred import HeatmapGeometry
     from service.risk.motion import propagate_ctra_each
     from service.risk.pora import pora
     from service.risk.safety_box import BoxGeometry
     from service.risk.trajectory import CandidateStates, av_path_at, resolve_headings
     from service.risk.ttc2 import ttc2
-    from service.scene_arrays import scene_arrays
     from tests.risk.reference_pora import reference_pora
 
     torch.set_num_threads(args.threads)

@@ -23,7 +23,6 @@ from service.contract.schemas import (
     Candidate,
     CandidateResult,
     DensityValue,
-    Frame,
     GridParams,
     HeatmapSet,
     HeatmapsRequest,
@@ -39,7 +38,9 @@ from service.contract.schemas import (
 )
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicPredictor
+from service.occupancy.prediction import DEFAULT_DT_S, DEFAULT_STEPS, Prediction, predict_scenes
 from service.occupancy.predictor import Predictor
+from service.occupancy.scene_arrays import scene_arrays
 from service.risk.av_centred import HeatmapGeometry
 from service.risk.density import density
 from service.risk.motion import propagate_ctra_each
@@ -48,39 +49,11 @@ from service.risk.safety_box import BoxGeometry
 from service.risk.trajectory import CandidateSpanError, CandidateStates, av_path_at, sample_candidates
 from service.risk.ttc1 import ttc1
 from service.risk.ttc2 import ttc2
-from service.scene_arrays import ego_frame, scene_arrays
 
-__all__ = ["DEFAULT_DT_S", "DEFAULT_STEPS", "Engine", "Prediction"]
+__all__ = ["Engine"]
 
-DEFAULT_STEPS = 6  # K
-DEFAULT_DT_S = 0.5  # s between heatmaps
 TTC2_CLOCK_S = 0.05  # coarse search clock of TTC-2 (refined to 1 ms)
 TTC1_CLOCK_S = 0.1  # evaluation clock of TTC-1 along the candidate
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """Heatmaps for one scene with their geometry (world frame) and absolute times."""
-
-    array: np.ndarray  # [K, rows, cols]
-    grid: GridSpec  # in the scene's ego frame at t0
-    times_s: list[float]  # absolute, on the scene's clock
-
-    def geometry(self) -> HeatmapGeometry:
-        g = self.grid
-        return HeatmapGeometry(g.resolution_m, g.x_min, g.y_min, g.rows, g.cols, g.origin_x, g.origin_y, g.yaw)
-
-    def to_set(self, encoding: str = "base64-f32", **extra: object) -> HeatmapsResponse:
-        return HeatmapsResponse.from_array(
-            self.array,
-            times_s=self.times_s,
-            resolution_m=self.grid.resolution_m,
-            x_min=self.grid.x_min,
-            y_min=self.grid.y_min,
-            frame=Frame(origin_x=self.grid.origin_x, origin_y=self.grid.origin_y, yaw=self.grid.yaw),
-            encoding=encoding,  # type: ignore[arg-type]
-            **extra,
-        )
 
 
 def _grid_spec(grid: GridParams | None) -> GridSpec:
@@ -148,13 +121,7 @@ class Engine:
         model = self.predictor(predictor)
         spec = _grid_spec(grid)
         rel = [(i + 1) * (dt_s or DEFAULT_DT_S) for i in range(steps or DEFAULT_STEPS)]
-        arrays = model.predict(scenes, spec, rel)
-        out = []
-        for sc, arr in zip(scenes, arrays, strict=True):
-            out.append(
-                Prediction(np.asarray(arr, dtype=np.float32), spec.with_frame(*ego_frame(sc)), [sc.t0 + r for r in rel])
-            )
-        return out
+        return predict_scenes(model, scenes, spec, rel)
 
     def heatmaps(self, req: HeatmapsRequest, prediction: Prediction | None = None) -> HeatmapsResponse:
         pred = prediction or self.predict([req.scene], req.predictor, req.steps, req.dt_s, req.grid)[0]

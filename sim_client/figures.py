@@ -17,7 +17,7 @@ from matplotlib.patches import Polygon
 
 from service.occupancy.grid import GridSpec
 from service.occupancy.ground_truth import load_sample
-from service.scene_arrays import ego_grid
+from service.occupancy.scene_arrays import ego_grid
 from sim_client.sumo_map import NetMap
 
 __all__ = ["plot_network", "plot_sample"]

@@ -24,7 +24,7 @@ import numpy as np
 from service.occupancy.grid import GridSpec
 from service.occupancy.ground_truth import load_sample
 from service.occupancy.raster import rasterize_rectangles
-from service.scene_arrays import ego_grid
+from service.occupancy.scene_arrays import ego_grid
 from sim_client.runner import SessionConfig, SumoSession
 from sim_client.scenarios import load_scenarios
 

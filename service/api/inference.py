@@ -28,7 +28,8 @@ import numpy as np
 import torch
 
 from service.contract.schemas import GridParams, Scene
-from service.engine import Engine, Prediction
+from service.engine import Engine
+from service.occupancy.prediction import Prediction
 
 __all__ = [
     "Batched",

@@ -75,7 +75,7 @@ def _overrides(args: argparse.Namespace, cls: Any, only: tuple[str, ...] | None 
 
 def _common(p: argparse.ArgumentParser) -> None:
     from service.occupancy.networks import ModelConfig
-    from service.occupancy.training.config import PhaseConfig
+    from service.training.config import PhaseConfig
 
     p.add_argument(
         "--data",
@@ -100,7 +100,7 @@ def _model_config(args: argparse.Namespace) -> Any:
 
 
 def _guard_holdout(paths: list[Path]) -> None:
-    from service.occupancy.training.cache import dataset_info
+    from service.training.cache import dataset_info
 
     for d in paths:
         if "holdout" in Path(d).resolve().parts or dataset_info(d).get("holdout"):
@@ -108,9 +108,9 @@ def _guard_holdout(paths: list[Path]) -> None:
 
 
 def _phase(args: argparse.Namespace) -> int:
-    from service.occupancy.training.config import PhaseConfig
-    from service.occupancy.training.phases import run_phase
-    from service.occupancy.training.pipeline import cache_paths, phase_config
+    from service.training.config import PhaseConfig
+    from service.training.phases import run_phase
+    from service.training.pipeline import cache_paths, phase_config
 
     _guard_holdout(args.data)
     mcfg = _model_config(args)
@@ -124,8 +124,8 @@ def _phase(args: argparse.Namespace) -> int:
 
 
 def _pipeline(args: argparse.Namespace) -> int:
-    from service.occupancy.training.config import PhaseConfig
-    from service.occupancy.training.pipeline import cache_paths, run_baseline, run_pipeline
+    from service.training.config import PhaseConfig
+    from service.training.pipeline import cache_paths, run_baseline, run_pipeline
 
     _guard_holdout(args.data)
     mcfg = _model_config(args)
@@ -140,7 +140,7 @@ def _pipeline(args: argparse.Namespace) -> int:
     )
     print(json.dumps(result, indent=1))
     if args.export:
-        from service.occupancy.training.export import export_run
+        from service.training.export import export_run
 
         name, version = args.export.split("/", 1)
         manifest = export_run(
@@ -160,7 +160,7 @@ def _pipeline(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from service.occupancy.training.evaluate import evaluate_weights
+    from service.training.evaluate import evaluate_weights
 
     res = evaluate_weights(
         args.weights,
@@ -179,7 +179,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from service.occupancy.training.export import export_run
+    from service.training.export import export_run
 
     manifest = export_run(
         args.run,
@@ -200,7 +200,7 @@ def _export(args: argparse.Namespace) -> int:
 def _calibrate(args: argparse.Namespace) -> int:
     from model_store.loader import load_predictor
     from model_store.store import ModelStore
-    from service.occupancy.training.collisions import calibrate_beta
+    from service.training.collisions import calibrate_beta
 
     _guard_holdout(args.data)
     store = ModelStore()
@@ -219,13 +219,13 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from service.occupancy.training.compare import compare
-    from service.occupancy.training.pipeline import cache_paths
+    from service.training.compare import compare
+    from service.training.pipeline import cache_paths
 
     _guard_holdout(args.data)
     mcfg = _model_config(args)
     caches = cache_paths(args.data, mcfg, args.cache_dir, progress=not args.quiet)
-    from service.occupancy.training.config import PhaseConfig
+    from service.training.config import PhaseConfig
 
     ov = {k: v for k, v in _overrides(args, PhaseConfig).items() if k != "seed"}
     res = compare(caches, args.out, mcfg, list(range(args.seeds)), args.scale, progress=not args.quiet, overrides=ov)

@@ -17,7 +17,7 @@ from service.occupancy.kinematic import KinematicConfig, kinematic_heatmaps
 from service.occupancy.map_cache import BoundedCache, drivable_key
 from service.occupancy.networks.model import PRIOR_LEVELS, quantize_prior
 from service.occupancy.raster import rasterize_polygons
-from service.scene_arrays import SceneArrays, ego_grid, scene_arrays
+from service.occupancy.scene_arrays import SceneArrays, ego_grid, scene_arrays
 
 __all__ = ["drivable_channel", "kinematic_prior", "kinematic_prior_logits", "quantised_logits"]
 

@@ -26,7 +26,7 @@ import numpy as np
 from service.contract.schemas import Participant, Scene
 from service.occupancy.grid import world_to_frame
 from service.occupancy.map_cache import CROSSWALK, DRIVABLE, BoundedCache, polyline_sources
-from service.scene_arrays import SceneTracks, ego_frame, scene_tracks
+from service.occupancy.scene_arrays import SceneTracks, ego_frame, scene_tracks
 
 __all__ = [
     "F_POLY",

@@ -26,7 +26,7 @@ from service.occupancy.av2_format import (
 )
 from service.occupancy.grid import GridSpec
 from service.occupancy.raster import rasterize_polygons, rasterize_rectangles
-from service.scene_arrays import ego_grid
+from service.occupancy.scene_arrays import ego_grid
 
 __all__ = ["drivable_mask", "find_sample_files", "footprints_at", "ground_truth_heatmaps", "load_sample"]
 

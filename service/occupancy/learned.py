@@ -26,7 +26,7 @@ from service.occupancy.features import SceneFeatures, collate, scene_features, t
 from service.occupancy.grid import GridSpec
 from service.occupancy.networks import ModelConfig, OccupancyNet
 from service.occupancy.networks.model import feature_tensors, prior_logits
-from service.scene_arrays import scene_arrays, scene_tracks
+from service.occupancy.scene_arrays import scene_arrays, scene_tracks
 
 __all__ = ["EncoderHandover", "LearnedPredictor", "model_grid"]
 

@@ -9,7 +9,7 @@ import pytest
 from model_store.loader import load_engine, load_predictor
 from model_store.store import ModelStore
 from service.occupancy.learned import LearnedPredictor, model_grid
-from service.occupancy.training.evaluate import evaluate_predictors
+from service.training.evaluate import evaluate_predictors
 
 REPO = Path(__file__).resolve().parents[2]
 STORE = ModelStore(REPO / "model_store" / "models")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from service.contract.schemas import PoraRequest
 from service.engine import Engine
-from service.scene_arrays import ego_frame
+from service.occupancy.scene_arrays import ego_frame
 from tests.occupancy.test_scene_vectorised import _random_scene
 
 

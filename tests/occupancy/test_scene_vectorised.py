@@ -31,7 +31,7 @@ from service.occupancy.ground_truth import load_sample
 from service.occupancy.map_cache import BoundedCache
 from service.occupancy.networks.model import prior_logits
 from service.occupancy.raster import rasterize_polygons
-from service.scene_arrays import ego_frame, ego_grid, participant_state, scene_arrays, scene_tracks
+from service.occupancy.scene_arrays import ego_frame, ego_grid, participant_state, scene_arrays, scene_tracks
 
 FIXTURES = Path(__file__).parent / "fixtures" / "heldout-mini"
 TYPES = ("vehicle", "bus", "truck", "motorcyclist", "cyclist", "pedestrian", "unknown")

@@ -12,7 +12,7 @@ from service.contract.schemas import DEFAULT_FOOTPRINTS, Scene
 from service.occupancy.av2_format import AV2_COLUMNS, read_map, read_scenario, spec_type, to_scene
 from service.occupancy.grid import GridSpec
 from service.occupancy.ground_truth import find_sample_files, footprints_at, ground_truth_heatmaps, load_sample
-from service.scene_arrays import ego_grid
+from service.occupancy.scene_arrays import ego_grid
 
 SCENARIO = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 

@@ -172,7 +172,7 @@ def test_a_local_ray_cluster_builds_the_same_dataset(
 
 
 def test_the_manifest_lists_sumos_collisions_as_the_jobs_recorded_them(dataset: tuple[Path, dict]) -> None:
-    from service.occupancy.training.collisions import sumo_collisions
+    from service.training.collisions import sumo_collisions
 
     out, manifest = dataset
     events = manifest["collision_events"]

@@ -21,7 +21,7 @@ from service.occupancy.ground_truth import load_sample
 from service.occupancy.kinematic import KinematicPredictor
 from service.occupancy.metrics import MetricAccumulator
 from service.occupancy.predictor import Predictor
-from service.occupancy.training.cache import dataset_info, sample_dirs
+from service.training.cache import dataset_info, sample_dirs
 
 __all__ = ["beats_baseline", "evaluate_predictors", "evaluate_weights", "reliability"]
 
@@ -159,7 +159,7 @@ def evaluate_weights(
         examples=3 if plots else 0,
     )
     if plots is not None:
-        from service.occupancy.training.plots import example_heatmaps_png, reliability_png
+        from service.training.plots import example_heatmaps_png, reliability_png
 
         plots.mkdir(parents=True, exist_ok=True)
         reliability_png(res, plots / "reliability.png")

@@ -21,11 +21,11 @@ from safetensors.torch import load_file
 from scipy import stats
 
 from service.occupancy.networks import ModelConfig, OccupancyNet
-from service.occupancy.training.cache import CachedDataset
-from service.occupancy.training.config import PhaseConfig
-from service.occupancy.training.data import Pool
-from service.occupancy.training.phases import _validate
-from service.occupancy.training.pipeline import run_baseline, run_pipeline
+from service.training.cache import CachedDataset
+from service.training.config import PhaseConfig
+from service.training.data import Pool
+from service.training.phases import _validate
+from service.training.pipeline import run_baseline, run_pipeline
 
 __all__ = ["compare"]
 

@@ -33,11 +33,13 @@ from service.contract.schemas import (
     CandidateState,
     ParticipantDimensions,
 )
-from service.engine import Engine
 from service.occupancy.av2_format import AV_TRACK_ID, OBSERVED_STEPS, STEP_S, read_scenario
+from service.occupancy.grid import GridSpec
 from service.occupancy.ground_truth import find_sample_files, footprints_at
+from service.occupancy.prediction import default_offsets, predict_scenes
 from service.occupancy.predictor import Predictor
-from service.occupancy.training.cache import sample_dirs
+from service.training.cache import sample_dirs
+from service.training.calibrate import calibrate_request
 
 __all__ = [
     "CollisionLabels",
@@ -146,11 +148,11 @@ def find_sumo_collision_episodes(
     return hits
 
 
-def _episode(sample: Path, collision_after_s: float, engine: Engine, predictor: str) -> CalibrationEpisode:
+def _episode(sample: Path, collision_after_s: float, predictor: Predictor) -> CalibrationEpisode:
     from service.occupancy.ground_truth import load_sample
 
     scene, _, _ = load_sample(sample, history_steps=20)
-    pred = engine.predict([scene], predictor)[0]
+    pred = predict_scenes(predictor, [scene], GridSpec(), default_offsets())[0]  # the served defaults
     s = read_scenario(find_sample_files(sample)[0])
     av = s.track(AV_TRACK_ID)
     fut = av.timestep > OBSERVED_STEPS - 1
@@ -195,9 +197,6 @@ def calibrate_beta(
     `min_episodes` episodes the fitted value is recorded as `beta_fit` but not served: `beta`
     stays the SPEC default 1.0 and `calibrated` is false.
     """
-    from service.cli.calibrate import calibrate_request
-
-    engine = Engine(predictors={"model": predictor}, default="model")
     if labels == "sumo":
         found_all = [
             h for d in datasets for h in find_sumo_collision_episodes(Path(d), exclude_scenarios=exclude_scenarios)
@@ -222,7 +221,7 @@ def calibrate_beta(
             "labels": labels,
             "note": f"no collision episodes ({source}) in the calibration data; SPEC default kept",
         }
-    eps = [_episode(Path(h["sample"]), h["t_after_t0_s"], engine, "model") for h in found]
+    eps = [_episode(Path(h["sample"]), h["t_after_t0_s"], predictor) for h in found]
     resp, _ = calibrate_request(CalibrationRequest(episodes=eps, beta_max=beta_max, beta_step=beta_step))
     enough = len(eps) >= min_episodes
     grid = np.asarray(resp.curve["beta"])

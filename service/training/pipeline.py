@@ -15,9 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from service.occupancy.networks import ModelConfig
-from service.occupancy.training.cache import build_cache, dataset_info
-from service.occupancy.training.config import BASELINE_DEFAULTS, PHASE_DEFAULTS, PhaseConfig
-from service.occupancy.training.phases import run_phase
+from service.training.cache import build_cache, dataset_info
+from service.training.config import BASELINE_DEFAULTS, PHASE_DEFAULTS, PhaseConfig
+from service.training.phases import run_phase
 
 __all__ = ["cache_paths", "default_cache_dir", "phase_config", "run_baseline", "run_pipeline"]
 

@@ -25,10 +25,10 @@ from safetensors.torch import load_file
 from tqdm import tqdm
 
 from service.occupancy.networks import Discriminator, ModelConfig, OccupancyNet
-from service.occupancy.training.cache import CachedDataset
-from service.occupancy.training.config import PHASES, PhaseConfig
-from service.occupancy.training.data import Batch, Pool, to_batch
-from service.occupancy.training.rundir import RunDir
+from service.training.cache import CachedDataset
+from service.training.config import PHASES, PhaseConfig
+from service.training.data import Batch, Pool, to_batch
+from service.training.rundir import RunDir
 
 __all__ = ["pick_device", "run_phase", "supervised_loss"]
 

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from service.occupancy.networks.model import prior_logits
-from service.occupancy.training.cache import CachedDataset
+from service.training.cache import CachedDataset
 
 __all__ = ["Batch", "Pool", "to_batch"]
 

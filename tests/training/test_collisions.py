@@ -9,14 +9,14 @@ from pathlib import Path
 import pytest
 
 from service.occupancy.kinematic import KinematicPredictor
-from service.occupancy.training.collisions import (
+from service.training.collisions import (
     calibrate_beta,
     find_overlap_episodes,
     find_sumo_collision_episodes,
     sumo_collisions,
 )
 
-FIX = Path(__file__).parent / "fixtures"
+FIX = Path(__file__).parents[1] / "occupancy" / "fixtures"  # shared with the occupancy tests
 
 
 def test_overlap_episodes_are_found_and_only_there() -> None:

@@ -10,14 +10,14 @@ import torch
 from safetensors.torch import load_file
 
 from service.occupancy.networks import ModelConfig, OccupancyNet
-from service.occupancy.training import phases
-from service.occupancy.training.cache import CachedDataset, build_cache
-from service.occupancy.training.config import PhaseConfig
-from service.occupancy.training.data import Pool, to_batch
-from service.occupancy.training.phases import run_phase, supervised_loss
-from service.occupancy.training.rundir import RunDir
+from service.training import phases
+from service.training.cache import CachedDataset, build_cache
+from service.training.config import PhaseConfig
+from service.training.data import Pool, to_batch
+from service.training.phases import run_phase, supervised_loss
+from service.training.rundir import RunDir
 
-TRAIN_MINI = Path(__file__).parent / "fixtures" / "train-mini"
+TRAIN_MINI = Path(__file__).parents[1] / "occupancy" / "fixtures" / "train-mini"  # shared with the occupancy tests
 
 
 @pytest.fixture(scope="module")

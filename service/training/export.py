@@ -25,8 +25,8 @@ from service.occupancy.kinematic import KinematicPredictor
 from service.occupancy.learned import LearnedPredictor, model_grid
 from service.occupancy.networks import ModelConfig, OccupancyNet
 from service.occupancy.predictor import Predictor
-from service.occupancy.training.cache import dataset_info
-from service.occupancy.training.evaluate import beats_baseline, evaluate_predictors
+from service.training.cache import dataset_info
+from service.training.evaluate import beats_baseline, evaluate_predictors
 
 __all__ = ["export_run", "load_run_predictor"]
 
@@ -75,7 +75,7 @@ def export_run(
     passes = bool(verdict) and all(v["beats"] and v["non_drivable_ok"] for v in verdict.values())
     check = ev({"learned": predictor}, [check_set]) if check_set else None
     if beta is None and calibrate_on:
-        from service.occupancy.training.collisions import calibrate_beta
+        from service.training.collisions import calibrate_beta
 
         beta = calibrate_beta(calibrate_on, predictor, progress=progress)
     phases = []
