@@ -105,7 +105,7 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     store = ModelStore()
     if store.models():
-        from model_store.loader import load_predictor
+        from service.occupancy.stored import load_predictor
 
         pred = load_predictor(args.model)
         label = f"{pred.name}/{pred.version}"

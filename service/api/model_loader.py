@@ -1,16 +1,16 @@
-"""Which predictor the server serves: one function, `load_model(spec)`.
+"""Which engine the server (and every offline command) serves: one function, `load_model(spec)`.
 
-`spec` is `production` (the store's alias), `NAME/VERSION`, or `kinematic`. The model store
-library (`model_store.loader.load_engine`, SPEC section 9) does the loading and verifying
-when it is present; until a model ships, or when the store is empty or absent, `production`
-falls back to the kinematic predictor and says so (here, in the log and in `GET /models`).
-A model that cannot be loaded (missing, or refused because its hash does not match) is an
-error that stops the server, never a silent fallback.
+`spec` is `production` (the store's alias), `NAME/VERSION`, or `kinematic`. A stored model is
+verified and built by `service.occupancy.stored.load_predictor`; it becomes the default
+predictor (as "learned" and under its own name), the kinematic baseline stays available by
+name, and the Engine's default beta is the manifest's calibrated one. When the store holds no
+model at all, `production` falls back to the kinematic predictor and says so (here, in the log
+and in `GET /models`). A model that cannot be loaded (missing: LookupError; refused because its
+hash does not match: `ModelRefused`) is an error, never a silent fallback.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,9 +18,13 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from model_store.store import ModelRefused, ModelStore
 from service.engine import Engine
+from service.occupancy.kinematic import KinematicPredictor
+from service.occupancy.predictor import Predictor
+from service.occupancy.stored import load_predictor
 
-__all__ = ["LoadedModel", "ModelsResponse", "load_model"]
+__all__ = ["LoadedModel", "ModelRefused", "ModelsResponse", "load_model"]
 
 log = logging.getLogger("pora.models")
 
@@ -70,27 +74,28 @@ def _fallback(spec: str, reason: str) -> LoadedModel:
     return LoadedModel(Engine(), spec, "fallback", f"{reason}; serving the kinematic predictor")
 
 
-def load_model(spec: str = "production", store: Path | None = None) -> LoadedModel:
-    """The engine to serve for `spec`, from the store at `store` (None: the repository's model_store/models)."""
+def load_model(spec: str = "production", store: Path | None = None, device: str = "cpu") -> LoadedModel:
+    """The engine to serve for `spec`, from the store at `store` (None: $PORA_MODEL_STORE or model_store/models)."""
     if spec == "kinematic":
         log.info("serving the kinematic predictor (asked for by name)")
         return LoadedModel(Engine(), spec, "kinematic")
-    if importlib.util.find_spec("model_store.loader") is None:
-        if "/" in spec:
-            raise LookupError(f"model {spec!r} asked for, but the model store library is not installed")
-        return _fallback(spec, "the model store library is not available yet")
-    loader = importlib.import_module("model_store.loader")
+    models = ModelStore(store)
+    if not models.models() and "/" not in spec:
+        log.warning("the model store %s holds no model", models.root)
+        return _fallback(spec, "the model store is empty")
     try:
-        engine: Engine = loader.load_engine(spec, root=store)
+        predictor = load_predictor(spec, store, device)
     except (FileNotFoundError, LookupError, KeyError) as exc:
         raise LookupError(f"model {spec!r} cannot be loaded: {exc}") from exc
-    info = engine.model_info()
-    if info.name == "kinematic":
-        # The store library serves the baseline itself when the store is empty; say so here too.
-        return _fallback(spec, "the model store is empty")
-    manifest: dict[str, Any] = {}
-    describe = getattr(loader, "manifest_for", None)
-    if callable(describe):
-        manifest = dict(describe(spec, root=store))
-    log.info("serving model %s/%s (from %r)", info.name, info.version, spec)
-    return LoadedModel(engine, spec, "model_store", manifest=manifest)
+    beta = float(predictor.manifest.get("calibrated_params", {}).get("beta", 1.0))
+    log.info(
+        "serving model %s/%s (from %r in %s, beta %.3g)", predictor.name, predictor.version, spec, models.root, beta
+    )
+    # Reachable as "learned" (SPEC section 5's name) and under its own name; the kinematic baseline by name.
+    predictors: dict[str, Predictor] = {
+        "learned": predictor,
+        predictor.name: predictor,
+        "kinematic": KinematicPredictor(),
+    }
+    engine = Engine(predictors=predictors, default="learned", default_beta=beta, device=device)
+    return LoadedModel(engine, spec, "model_store", manifest=dict(predictor.manifest))

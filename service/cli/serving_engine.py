@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from service.api.model_loader import load_model
+from service.api.model_loader import ModelRefused, load_model
 from service.cli.io import BadInput
 from service.engine import Engine
 
@@ -21,7 +21,10 @@ def add_model_argument(p: argparse.ArgumentParser) -> None:
 
 
 def engine_from_args(args: argparse.Namespace) -> Engine:
+    spec = getattr(args, "model", "production")
     try:
-        return load_model(getattr(args, "model", "production")).engine
+        return load_model(spec).engine
     except LookupError as exc:
         raise BadInput(str(exc)) from None
+    except ModelRefused as exc:  # tampered weights: the same one-line refusal as `pora serve`, no traceback
+        raise BadInput(f"cannot load model {spec!r}: {exc}") from None

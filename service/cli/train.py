@@ -198,8 +198,8 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from model_store.loader import load_predictor
     from model_store.store import ModelStore
+    from service.occupancy.stored import load_predictor
     from service.training.collisions import calibrate_beta
 
     _guard_holdout(args.data)

@@ -139,7 +139,7 @@ def evaluate_weights(
         net.load_state_dict(load_file(str(weights)))
         learned: Predictor = LearnedPredictor(net, "learned", Path(weights).parent.name)
     elif model is not None:
-        from model_store.loader import load_predictor
+        from service.occupancy.stored import load_predictor
 
         learned = load_predictor(model)
     else:

@@ -6,9 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from model_store.loader import load_engine, load_predictor
 from model_store.store import ModelStore
+from service.api.model_loader import load_model
 from service.occupancy.learned import LearnedPredictor, model_grid
+from service.occupancy.stored import load_predictor
 from service.training.evaluate import evaluate_predictors
 
 REPO = Path(__file__).resolve().parents[2]
@@ -28,7 +29,7 @@ def test_production_verifies_and_is_small() -> None:
 
 
 def test_production_is_the_served_default() -> None:
-    engine = load_engine("production", root=STORE.root)
+    engine = load_model("production", STORE.root).engine
     assert engine.default == "learned" and "kinematic" in engine.predictors
     assert engine.default_beta == STORE.manifest("production")["calibrated_params"]["beta"]
 
