@@ -10,10 +10,9 @@ import grpc
 from pydantic import BaseModel, ValidationError
 
 from service.api.inference import DeadlineExceeded, QueueFull, ShuttingDown
-from service.cli.io import format_validation_error
-from service.contract.errors import EncoderUnavailable, LimitExceeded, RequestError
+from service.contract.errors import EncoderUnavailable, LimitExceeded, RequestError, field_errors
 
-__all__ = ["ErrorBody", "Fault", "FieldError", "fault_for", "loc_to_field", "request_validation_fault"]
+__all__ = ["ErrorBody", "Fault", "FieldError", "fault_for", "request_validation_fault"]
 
 
 class FieldError(BaseModel):
@@ -37,36 +36,23 @@ class Fault:
     body: ErrorBody
 
 
-def loc_to_field(loc: Sequence[int | str]) -> str:
-    """pydantic's loc ('scene', 'participants', 1, 'track') -> 'scene.participants[1].track'."""
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        elif part.startswith(("function-", "tagged-union")) or part in {"str", "list[any]"}:
-            continue  # validator and union steps, not fields
-        else:
-            out += f".{part}" if out else str(part)
-    return out or "body"
-
-
 def request_validation_fault(errors: Sequence[Any]) -> Fault:
     """FastAPI's body errors (loc starts with 'body') named the way the CLI names them."""
-    fields = []
+    located = []
     for e in errors:
         loc = list(e.get("loc", ()))
         if loc and loc[0] == "body":
             loc = loc[1:]
         if e.get("type") == "json_invalid":
             loc = []  # a JSON syntax error has a character offset, not a field
-        msg = str(e.get("msg", "invalid value")).removeprefix("Value error, ")
-        fields.append(FieldError(field=loc_to_field(loc), message=msg))
+        located.append({**e, "loc": loc})
+    fields = _field_errors(located)
     return _fault(422, grpc.StatusCode.INVALID_ARGUMENT, "; ".join(f"{f.field}: {f.message}" for f in fields), fields)
 
 
-def _validation_errors(exc: ValidationError) -> list[FieldError]:
+def _field_errors(errors: Sequence[Any]) -> list[FieldError]:
     # The same field naming as the offline CLI (`pora score` prints these very strings).
-    return [FieldError(field=e["field"], message=e["message"]) for e in format_validation_error(exc)]
+    return [FieldError(field=e["field"], message=e["message"]) for e in field_errors(errors)]
 
 
 def _fault(
@@ -78,7 +64,7 @@ def _fault(
 def fault_for(exc: BaseException) -> Fault:
     """The status, code and body that answer `exc` (anything unknown is a 500 / INTERNAL)."""
     if isinstance(exc, ValidationError):
-        errs = _validation_errors(exc)
+        errs = _field_errors(exc.errors())
         return _fault(422, grpc.StatusCode.INVALID_ARGUMENT, "; ".join(f"{e.field}: {e.message}" for e in errs), errs)
     if isinstance(exc, LimitExceeded):
         status = 413 if exc.limit == "max_body_bytes" else 422

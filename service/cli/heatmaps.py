@@ -7,7 +7,7 @@ import sys
 
 from pydantic import ValidationError
 
-from service.cli.io import BadInput, format_validation_error, read_json, run_guarded
+from service.cli.io import invalid_request, read_json, run_guarded
 from service.cli.serving_engine import add_model_argument, engine_from_args
 from service.contract.limits import check_limits
 from service.contract.schemas import HeatmapsRequest
@@ -46,8 +46,7 @@ def _request(path: str, args: argparse.Namespace) -> HeatmapsRequest:
     try:
         req = HeatmapsRequest.model_validate(body)
     except ValidationError as exc:
-        lines = [f"{e['field']}: {e['message']}" for e in format_validation_error(exc)]
-        raise BadInput("invalid request:\n  " + "\n  ".join(lines)) from None
+        raise invalid_request(exc) from None
     check_limits(req)
     return req
 

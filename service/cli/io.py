@@ -9,10 +9,10 @@ from typing import TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from service.contract.errors import RequestError
+from service.contract.errors import RequestError, field_errors
 from service.contract.limits import Limits, check_limits
 
-__all__ = ["BadInput", "format_validation_error", "load_request", "read_json", "run_guarded"]
+__all__ = ["BadInput", "invalid_request", "load_request", "read_json", "run_guarded"]
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -21,33 +21,10 @@ class BadInput(Exception):
     """Input the user must fix: printed on stderr, exit code 2."""
 
 
-def _loc(loc: tuple[int | str, ...]) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        elif part.startswith(("function-", "tagged-union")):
-            continue
-        else:
-            out += ("." if out else "") + part
-    return out or "body"
-
-
-def format_validation_error(exc: ValidationError) -> list[dict[str, str]]:
-    """Pydantic errors as [{'field': 'scene.participants[1].track', 'message': ...}]."""
-    out = []
-    for err in exc.errors():
-        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p in {"str", "list[any]"}))
-        msg = err["msg"]
-        if msg.startswith("Value error, "):
-            msg = msg[len("Value error, ") :]
-        field = _loc(loc)
-        # Model-level checks name their sub-field as a "name: reason" prefix; fold it into the path.
-        head, sep, rest = msg.partition(": ")
-        if sep and head.isidentifier():
-            field, msg = f"{field}.{head}" if field != "body" else head, rest
-        out.append({"field": field, "message": msg})
-    return out
+def invalid_request(exc: ValidationError) -> BadInput:
+    """A body that failed validation, one line per field (the fields REST and gRPC name too)."""
+    lines = [f"{e['field']}: {e['message']}" for e in field_errors(exc.errors())]
+    return BadInput("invalid request:\n  " + "\n  ".join(lines))
 
 
 def read_json(path: str, limits: Limits | None = None) -> object:
@@ -73,8 +50,7 @@ def load_request(path: str, model: type[M], limits: Limits | None = None) -> M:
     try:
         obj = model.model_validate(raw)
     except ValidationError as exc:
-        lines = [f"{e['field']}: {e['message']}" for e in format_validation_error(exc)]
-        raise BadInput("invalid request:\n  " + "\n  ".join(lines)) from None
+        raise invalid_request(exc) from None
     try:
         check_limits(obj, lim)
     except RequestError as exc:

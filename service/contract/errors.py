@@ -1,8 +1,15 @@
-"""Errors the transports map to their codes (HTTP 422/413, gRPC INVALID_ARGUMENT, CLI exit 2)."""
+"""Errors the transports map to their codes (HTTP 422/413, gRPC INVALID_ARGUMENT, CLI exit 2),
+and the one naming of a validation error's field that REST, gRPC and the CLI all print."""
 
 from __future__ import annotations
 
-__all__ = ["EncoderUnavailable", "LimitExceeded", "RequestError"]
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+__all__ = ["EncoderUnavailable", "LimitExceeded", "RequestError", "field_errors", "field_path"]
+
+# Steps of pydantic's error location that are validators and union branches, not fields.
+_NOT_FIELDS = {"str", "list[any]"}
 
 
 class RequestError(ValueError):
@@ -30,3 +37,30 @@ class EncoderUnavailable(RuntimeError):
     def __init__(self, predictor: str):
         super().__init__(f"predictor {predictor!r} has no encoder; load a learned model to use /encode")
         self.predictor = predictor
+
+
+def field_path(loc: Sequence[int | str]) -> str:
+    """pydantic's loc ('scene', 'participants', 1, 'track') -> 'scene.participants[1].track' ('body' if empty)."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part.startswith(("function-", "tagged-union")) or part in _NOT_FIELDS:
+            continue
+        else:
+            out += f".{part}" if out else part
+    return out or "body"
+
+
+def field_errors(errors: Iterable[Mapping[str, Any]]) -> list[dict[str, str]]:
+    """pydantic's error details as [{'field': 'scene.participants[1].track', 'message': ...}]."""
+    out = []
+    for err in errors:
+        msg = str(err.get("msg", "invalid value")).removeprefix("Value error, ")
+        field = field_path(err.get("loc", ()))
+        # Model-level checks name their sub-field as a "name: reason" prefix; fold it into the path.
+        head, sep, rest = msg.partition(": ")
+        if sep and head.isidentifier():
+            field, msg = f"{field}.{head}" if field != "body" else head, rest
+        out.append({"field": field, "message": msg})
+    return out
