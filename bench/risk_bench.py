@@ -66,9 +66,8 @@ def main(args: argparse.Namespace) -> int:
     from service.engine import Engine
     from service.occupancy.grid import GridSpec
     from service.occupancy.kinematic import kinematic_heatmaps
+    from service.occupancy.motion import propagate_ctra_each
     from service.occupancy.scene_arrays import scene_arrays
-    from service.risk.av_centred import HeatmapGeometry
-    from service.risk.motion import propagate_ctra_each
     from service.risk.pora import pora
     from service.risk.safety_box import BoxGeometry
     from service.risk.trajectory import CandidateStates, av_path_at, resolve_headings
@@ -83,7 +82,6 @@ def main(args: argparse.Namespace) -> int:
     times = [0.5 * (k + 1) for k in range(6)]
     heat = kinematic_heatmaps(arr, grid, times)
     h_t = torch.as_tensor(heat)
-    geo = HeatmapGeometry(0.5, grid.x_min, grid.y_min, grid.rows, grid.cols)
     box = BoxGeometry(4.8, 1.9, 4.6, 1.9)
     rows = []
 
@@ -99,13 +97,13 @@ def main(args: argparse.Namespace) -> int:
         pos, vel, hd = pora_inputs(n)
 
         def run_pora(pos: np.ndarray = pos, vel: np.ndarray = vel, hd: np.ndarray = hd) -> object:
-            return pora(h_t, geo, pos, vel, hd, box)
+            return pora(h_t, grid, pos, vel, hd, box)
 
         results[f"pora_{n}"] = time_call(run_pora, args.repeats, 10)
         if n == 64:  # the device-generic batched torch form (what runs on CUDA), on this CPU for scale
 
             def run_torch(pos: np.ndarray = pos, vel: np.ndarray = vel, hd: np.ndarray = hd) -> object:
-                return pora(h_t, geo, pos, vel, hd, box, backend="torch")
+                return pora(h_t, grid, pos, vel, hd, box, backend="torch")
 
             results["pora_64_torch"] = time_call(run_torch, args.repeats, 10)
     pos, vel, _ = pora_inputs(1)

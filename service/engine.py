@@ -38,12 +38,11 @@ from service.contract.schemas import (
 )
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicPredictor
+from service.occupancy.motion import propagate_ctra_each
 from service.occupancy.prediction import DEFAULT_DT_S, DEFAULT_STEPS, Prediction, predict_scenes
 from service.occupancy.predictor import Predictor
 from service.occupancy.scene_arrays import scene_arrays
-from service.risk.av_centred import HeatmapGeometry
 from service.risk.density import density
-from service.risk.motion import propagate_ctra_each
 from service.risk.pora import PoraConfig, decide, pora
 from service.risk.safety_box import BoxGeometry
 from service.risk.trajectory import CandidateSpanError, CandidateStates, av_path_at, sample_candidates
@@ -135,16 +134,7 @@ class Engine:
         if req.heatmaps is not None:
             hm: HeatmapSet = req.heatmaps
             array = hm.array()
-            geometry = HeatmapGeometry(
-                hm.resolution_m,
-                hm.x_min,
-                hm.y_min,
-                hm.rows,
-                hm.cols,
-                hm.frame.origin_x,
-                hm.frame.origin_y,
-                hm.frame.yaw,
-            )
+            geometry = GridSpec.of_set(hm)
             times = list(hm.times_s)
             model = ModelInfo(name="precomputed", version="-")
             initial_heading = None
@@ -153,7 +143,7 @@ class Engine:
             t_pred = time.perf_counter()
             pred = prediction or self.predict([req.scene], req.predictor, req.steps, req.dt_s, req.grid)[0]
             timing["predict"] = (time.perf_counter() - t_pred) * 1e3
-            array, geometry, times = pred.array, pred.geometry(), pred.times_s
+            array, geometry, times = pred.array, pred.grid, pred.times_s
             model = self.model_info(req.predictor)
             initial_heading = pred.grid.yaw  # the ego's heading at t0: the prediction's frame
 
@@ -281,7 +271,7 @@ class Engine:
             # Density is scored at the heatmap times; beyond the candidate the AV holds its last velocity.
             path = av_path_at(arr.t0, start, cands, np.asarray(pred.times_s), float(ego.heading[0]))
             vals = density(
-                torch.as_tensor(pred.array, device=self.device), pred.geometry(), path.position, path.heading, av_size
+                torch.as_tensor(pred.array, device=self.device), pred.grid, path.position, path.heading, av_size
             )
             for r, v in zip(results, vals, strict=True):
                 r.density = DensityValue(value=float(v))

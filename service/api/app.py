@@ -390,9 +390,7 @@ def create_app(rt: Runtime) -> FastAPI:
             return Response(await rt.execute(body, _json, timeout), media_type="application/json")
 
         def picture(resp: HeatmapsResponse) -> bytes:
-            grid = GridSpec(resp.resolution_m, resp.rows, resp.cols, resp.x_min, resp.y_min).with_frame(
-                resp.frame.origin_x, resp.frame.origin_y, resp.frame.yaw
-            )
+            grid = GridSpec.of_set(resp)
             title = f"{resp.model.name if resp.model else ''}: {body.scene.scene_id or ''}"
             return heatmaps_png(resp.array(), grid, resp.times_s, body.scene, body.candidates, title=title)
 

@@ -26,6 +26,7 @@ from typing_extensions import TypedDict  # pydantic refuses typing.TypedDict bef
 
 __all__ = [
     "DEFAULT_FOOTPRINTS",
+    "WEIGHTING_NAMES",
     "AVDimensions",
     "CalibrationEpisode",
     "CalibrationRequest",
@@ -364,6 +365,11 @@ class Candidate(_Model):
         return v
 
 
+# The names a request may give for the weighting f: the contract's vocabulary. Each has its
+# function in service.risk.collision_probability.WEIGHTINGS (a test keeps the two in step).
+WEIGHTING_NAMES = ("cosine", "linear", "quadratic", "uniform")
+
+
 class PoraParams(_Model):
     # Cox coefficient in [0, 50]: >= 0 keeps the normalised risk in [0, 1]; None: the served model's calibrated one.
     beta: Annotated[float, Field(ge=0, le=50, allow_inf_nan=False)] | None = None
@@ -380,10 +386,8 @@ class PoraParams(_Model):
             raise ValueError(
                 f"brake_threshold ({self.brake_threshold}) must not be below abort_threshold ({self.abort_threshold})"
             )
-        from service.risk.collision_probability import WEIGHTINGS
-
-        if self.weighting not in WEIGHTINGS:
-            raise ValueError(f"weighting {self.weighting!r} is unknown; known: {sorted(WEIGHTINGS)}")
+        if self.weighting not in WEIGHTING_NAMES:
+            raise ValueError(f"weighting {self.weighting!r} is unknown; known: {sorted(WEIGHTING_NAMES)}")
         return self
 
 

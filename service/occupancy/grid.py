@@ -8,8 +8,12 @@ translation `origin`. Cell (row r, col c) has its centre at frame coordinates
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from service.contract.schemas import HeatmapSet
 
 __all__ = ["GridSpec", "frame_to_world", "world_to_frame"]
 
@@ -30,7 +34,9 @@ def frame_to_world(xy: np.ndarray, origin: tuple[float, float], yaw: float) -> n
 
 @dataclass(frozen=True)
 class GridSpec:
-    """A regular grid in a frame. Defaults: SPEC section 5 (192 x 192 at 0.5 m, 72 m ahead)."""
+    """A regular grid in a frame: the one geometry type of heatmaps, predictors and the risk core.
+
+    Defaults: SPEC section 5 (192 x 192 at 0.5 m, 72 m ahead)."""
 
     resolution_m: float = 0.5
     rows: int = 192
@@ -40,6 +46,12 @@ class GridSpec:
     origin_x: float = 0.0
     origin_y: float = 0.0
     yaw: float = 0.0
+
+    @classmethod
+    def of_set(cls, hm: HeatmapSet) -> GridSpec:
+        """Where a heatmap set (SPEC section 5: its frame and extent) lies."""
+        f = hm.frame
+        return cls(hm.resolution_m, hm.rows, hm.cols, hm.x_min, hm.y_min, f.origin_x, f.origin_y, f.yaw)
 
     @property
     def x_max(self) -> float:

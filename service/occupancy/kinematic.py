@@ -27,8 +27,8 @@ import numpy as np
 from service.contract.errors import EncoderUnavailable
 from service.contract.schemas import Scene
 from service.occupancy.grid import GridSpec
+from service.occupancy.motion import propagate_ctra_each
 from service.occupancy.scene_arrays import SceneArrays, scene_arrays
-from service.risk.motion import propagate_ctra_each
 
 __all__ = ["KinematicConfig", "KinematicPredictor", "kinematic_heatmaps"]
 

@@ -14,8 +14,8 @@ from matplotlib.patches import Polygon
 
 from service.contract.schemas import Candidate, Scene
 from service.occupancy.grid import GridSpec
+from service.occupancy.rectangles import corners
 from service.occupancy.scene_arrays import participant_state
-from service.risk.rectangles import corners
 
 __all__ = ["heatmaps_png"]
 

@@ -15,7 +15,6 @@ from service.contract.schemas import Frame, HeatmapsResponse, Scene
 from service.occupancy.grid import GridSpec
 from service.occupancy.predictor import Predictor
 from service.occupancy.scene_arrays import ego_frame
-from service.risk.av_centred import HeatmapGeometry
 
 __all__ = ["DEFAULT_DT_S", "DEFAULT_STEPS", "Prediction", "default_offsets", "predict_scenes"]
 
@@ -30,10 +29,6 @@ class Prediction:
     array: np.ndarray  # [K, rows, cols]
     grid: GridSpec  # in the scene's ego frame at t0
     times_s: list[float]  # absolute, on the scene's clock
-
-    def geometry(self) -> HeatmapGeometry:
-        g = self.grid
-        return HeatmapGeometry(g.resolution_m, g.x_min, g.y_min, g.rows, g.cols, g.origin_x, g.origin_y, g.yaw)
 
     def to_set(self, encoding: str = "base64-f32", **extra: object) -> HeatmapsResponse:
         return HeatmapsResponse.from_array(

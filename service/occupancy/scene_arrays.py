@@ -14,7 +14,7 @@ import numpy as np
 
 from service.contract.schemas import Participant, Scene
 from service.occupancy.grid import GridSpec
-from service.risk.motion import (
+from service.occupancy.motion import (
     ACCEL_LIMITS_MPS2,
     ESTIMATION_WINDOW_S,
     YAW_RATE_LIMIT,

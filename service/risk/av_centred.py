@@ -10,32 +10,19 @@ grid is extended by zero cells, so a point further than half a cell beyond the e
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["HeatmapGeometry", "extent_counts", "extent_reach", "sample_av_frame"]
+from service.occupancy.grid import GridSpec
 
-
-@dataclass(frozen=True)
-class HeatmapGeometry:
-    """Where a heatmap grid lies: its frame (origin, yaw) and its extent in that frame."""
-
-    resolution_m: float
-    x_min: float
-    y_min: float
-    rows: int
-    cols: int
-    origin_x: float = 0.0
-    origin_y: float = 0.0
-    yaw: float = 0.0
+__all__ = ["extent_counts", "extent_reach", "sample_av_frame"]
 
 
 def _affine(
-    geometry: HeatmapGeometry, position: np.ndarray, heading: np.ndarray
+    geometry: GridSpec, position: np.ndarray, heading: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Frame point of offset (u, s) = base + u * (ca, sa) + s * (-sa, ca); each [N, K] (pairs as [..., 2])."""
     cy, sy = math.cos(geometry.yaw), math.sin(geometry.yaw)
@@ -48,7 +35,7 @@ def _affine(
 
 def sample_av_frame(
     heatmaps: torch.Tensor,
-    geometry: HeatmapGeometry,
+    geometry: GridSpec,
     position: np.ndarray,
     heading: np.ndarray,
     u: torch.Tensor,
@@ -86,7 +73,7 @@ def sample_av_frame(
 
 
 def extent_counts(
-    geometry: HeatmapGeometry,
+    geometry: GridSpec,
     position: np.ndarray,
     heading: np.ndarray,
     u: np.ndarray,
@@ -134,7 +121,7 @@ def _reach(cx: np.ndarray, cy: np.ndarray, position: np.ndarray, heading: np.nda
     return u_lo, u_hi, s_abs
 
 
-def extent_reach(geometry: HeatmapGeometry, position: np.ndarray, heading: np.ndarray) -> tuple[float, float, float]:
+def extent_reach(geometry: GridSpec, position: np.ndarray, heading: np.ndarray) -> tuple[float, float, float]:
     """The extent's corners projected on every candidate state's axes: (min u, max u, max |s|), padded a cell."""
     c, s_ = math.cos(geometry.yaw), math.sin(geometry.yaw)
     w, h = geometry.cols * geometry.resolution_m, geometry.rows * geometry.resolution_m

@@ -12,14 +12,15 @@ import math
 import numpy as np
 import torch
 
-from service.risk.av_centred import HeatmapGeometry, extent_reach, sample_av_frame
+from service.occupancy.grid import GridSpec
+from service.risk.av_centred import extent_reach, sample_av_frame
 
 __all__ = ["density"]
 
 
 def density(
     heatmaps: torch.Tensor,
-    geometry: HeatmapGeometry,
+    geometry: GridSpec,
     position: np.ndarray,
     heading: np.ndarray,
     av_size: tuple[float, float],

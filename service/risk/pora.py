@@ -22,7 +22,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from service.risk.av_centred import HeatmapGeometry, extent_counts, extent_reach, sample_av_frame
+from service.occupancy.grid import GridSpec
+from service.risk.av_centred import extent_counts, extent_reach, sample_av_frame
 from service.risk.collision_probability import axis_weights
 from service.risk.pora_fused import lattice_max, lattice_points, summarise
 from service.risk.safety_box import BoxGeometry
@@ -30,7 +31,6 @@ from service.risk.stopping_sight_distance import stopping_sight_distance
 
 __all__ = [
     "CollisionTerms",
-    "HeatmapGeometry",
     "PoraConfig",
     "PoraOutput",
     "collision_terms",
@@ -120,7 +120,7 @@ class CollisionTerms:
 
 def collision_terms(
     heatmaps: torch.Tensor,
-    geometry: HeatmapGeometry,
+    geometry: GridSpec,
     position: np.ndarray,
     velocity: np.ndarray,
     heading: np.ndarray,
@@ -147,7 +147,7 @@ def collision_terms(
 
 def pora(
     heatmaps: torch.Tensor,
-    geometry: HeatmapGeometry,
+    geometry: GridSpec,
     position: np.ndarray,
     velocity: np.ndarray,
     heading: np.ndarray,
@@ -198,7 +198,7 @@ _CHUNK_POINTS = 1 << 15  # lattice points per pass of the CPU path (256 KiB of g
 
 def _pora_fused(
     heatmaps: torch.Tensor,
-    geometry: HeatmapGeometry,
+    geometry: GridSpec,
     position: np.ndarray,
     velocity: np.ndarray,
     heading: np.ndarray,
@@ -253,7 +253,7 @@ def _pora_fused(
 
 def _pora_torch(
     heatmaps: torch.Tensor,
-    geometry: HeatmapGeometry,
+    geometry: GridSpec,
     position: np.ndarray,
     velocity: np.ndarray,
     heading: np.ndarray,

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.risk.rectangles import corners, overlap
+from service.occupancy.rectangles import corners, overlap
 
 __all__ = ["ttc1"]
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.risk.rectangles import overlap
+from service.occupancy.rectangles import overlap
 
 __all__ = ["REFINE_S", "ttc2"]
 

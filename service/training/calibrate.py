@@ -8,7 +8,7 @@ import torch
 
 from service.contract.errors import RequestError
 from service.contract.schemas import CalibrationRequest, CalibrationResponse
-from service.risk.av_centred import HeatmapGeometry
+from service.occupancy.grid import GridSpec
 from service.risk.calibration import CalibrationResult, LabelledEpisode, calibrate_labelled
 from service.risk.pora import PoraConfig, collision_terms
 from service.risk.safety_box import BoxGeometry
@@ -37,9 +37,7 @@ def _episode_terms(req: CalibrationRequest) -> list[LabelledEpisode]:
             sampled = sample_candidates(CandidateStates.from_rows([t], [st]), times, [ep.id or f"episode {i}"])
         except CandidateSpanError as exc:
             raise RequestError(f"episodes[{i}].trajectory", str(exc)) from None
-        geo = HeatmapGeometry(
-            hm.resolution_m, hm.x_min, hm.y_min, hm.rows, hm.cols, hm.frame.origin_x, hm.frame.origin_y, hm.frame.yaw
-        )
+        geo = GridSpec.of_set(hm)
         box = BoxGeometry(ep.av.length_m, ep.av.width_m, ep.participants.max_length_m, ep.participants.min_width_m)
         terms = collision_terms(
             torch.as_tensor(hm.array()), geo, sampled.position, sampled.velocity, sampled.heading, box, cfg

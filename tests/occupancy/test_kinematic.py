@@ -9,8 +9,8 @@ from scipy.special import ndtr
 from service.contract.schemas import Scene
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicConfig, KinematicPredictor, kinematic_heatmaps
+from service.occupancy.motion import propagate_ctra_each
 from service.occupancy.scene_arrays import ego_grid, scene_arrays
-from service.risk.motion import propagate_ctra_each
 from tests.scenes import participant, scene
 
 TIMES = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]

@@ -18,8 +18,8 @@ import torch
 
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicConfig, KinematicPredictor, kinematic_heatmaps
+from service.occupancy.motion import propagate_ctra_each
 from service.occupancy.scene_arrays import SceneArrays, ego_grid, scene_arrays
-from service.risk.motion import propagate_ctra_each
 from tests.occupancy.test_scene_vectorised import _random_scene
 
 TIMES = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]

@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.risk.av_centred import HeatmapGeometry
+from service.occupancy.grid import GridSpec
 from service.risk.pora import PoraConfig, decide, pora
 from service.risk.safety_box import BoxGeometry
 from service.risk.trajectory import resolve_headings
@@ -38,7 +38,7 @@ def fast(
     lattice_res=None,
 ):
     _, rows, cols = h.shape
-    geo = HeatmapGeometry(res, x_min, y_min, rows, cols, *frame)
+    geo = GridSpec(res, rows, cols, x_min, y_min, *frame)
     heading = resolve_headings(vel, np.full(pos.shape[0], init_heading))
     return pora(
         torch.as_tensor(h, dtype=torch.float32),
@@ -231,6 +231,13 @@ def test_decision_thresholds() -> None:
     assert decide(0.5, abort_threshold=0.4, brake_threshold=0.45) == "brake"
 
 
+def test_every_weighting_the_contract_names_has_its_function() -> None:
+    from service.contract.schemas import WEIGHTING_NAMES
+    from service.risk.collision_probability import WEIGHTINGS
+
+    assert set(WEIGHTINGS) == set(WEIGHTING_NAMES)
+
+
 @pytest.mark.parametrize("weighting", ["linear", "quadratic", "cosine", "uniform"])
 def test_separable_weights_equal_the_general_form(weighting: str) -> None:
     from service.risk.collision_probability import axis_weights, collision_probability
@@ -251,7 +258,7 @@ def test_a_huge_safety_box_costs_no_more_than_the_heatmap_it_can_see() -> None:
     from service.risk.pora import collision_terms
 
     h = np.random.default_rng(0).random((6, 192, 192)).astype(np.float32)
-    geo = HeatmapGeometry(RES, -24.0, -48.0, 192, 192)
+    geo = GridSpec(RES, 192, 192, -24.0, -48.0)
     box = BoxGeometry(*AV, *PARTS)
     for speed in (30.0, 200.0):
         pos, vel = straight(4, speed, dt=0.05)

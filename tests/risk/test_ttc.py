@@ -9,7 +9,7 @@ import pytest
 
 from service.contract.schemas import SurrogatesRequest
 from service.engine import Engine
-from service.risk.rectangles import corners, overlap
+from service.occupancy.rectangles import corners, overlap
 from tests.scenes import constant_candidate, participant, scene
 
 ENGINE = Engine()
