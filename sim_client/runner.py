@@ -19,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
-import math
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ import numpy as np
 with contextlib.redirect_stdout(io.StringIO()):
     import libsumo
 
+from service.occupancy.rectangles import overlap
 from sim_client.netgen import sumo_binary
 
 __all__ = [
@@ -332,24 +332,6 @@ class SumoSession:
 # ----------------------------------------------------------------------------- overlap cross-check
 
 
-def _corners(xy: np.ndarray, heading: float, length: float, width: float) -> np.ndarray:
-    c, s = math.cos(heading), math.sin(heading)
-    u = np.array([c, s]) * 0.5 * length
-    v = np.array([-s, c]) * 0.5 * width
-    return np.array([xy + u + v, xy - u + v, xy - u - v, xy + u - v])
-
-
-def _rects_overlap(a: np.ndarray, b: np.ndarray) -> bool:
-    for poly in (a, b):
-        for i in range(4):
-            edge = poly[(i + 1) % 4] - poly[i]
-            axis = np.array([-edge[1], edge[0]])
-            pa, pb = a @ axis, b @ axis
-            if pa.max() < pb.min() or pb.max() < pa.min():
-                return False
-    return True
-
-
 def footprint_overlaps(states: StepStates, shrink: float = 0.0, of: str | None = None) -> list[tuple[str, str]]:
     """Pairs of vehicles whose oriented footprints (each shrunk by `shrink` m per side) overlap;
     with `of`, only the pairs that vehicle is in (what a caller watching one vehicle needs, at
@@ -368,10 +350,10 @@ def footprint_overlaps(states: StepStates, shrink: float = 0.0, of: str | None =
         # The same distances and sums as the all-pairs form (|a - b| = |b - a|, a + b = b + a).
         d_k = np.linalg.norm(states.xy - states.xy[k], axis=-1)
         near = [[min(k, j), max(k, j)] for j in np.flatnonzero(d_k < reach + reach[k]).tolist() if j != k]
-    out: list[tuple[str, str]] = []
-    for i, j in near:
-        ci = _corners(states.xy[i], states.heading[i], states.length[i] - 2 * shrink, states.width[i] - 2 * shrink)
-        cj = _corners(states.xy[j], states.heading[j], states.length[j] - 2 * shrink, states.width[j] - 2 * shrink)
-        if _rects_overlap(ci, cj):
-            out.append((states.ids[i], states.ids[j]))
-    return out
+    if not near:
+        return []
+    i, j = np.asarray(near).T
+    length, width = states.length - 2 * shrink, states.width - 2 * shrink
+    xy, hd = states.xy, states.heading
+    hit = overlap(xy[i, 0], xy[i, 1], hd[i], length[i], width[i], xy[j, 0], xy[j, 1], hd[j], length[j], width[j])
+    return [(states.ids[a], states.ids[b]) for (a, b), h in zip(near, hit.tolist(), strict=True) if h]

@@ -9,8 +9,9 @@ side, 0 on phi's boundary and 1 on Phi's. `f` is a named, replaceable weighting;
 `linear` is f = 1 - max(d_u, d_s). The paper calibrates f from data; register a new one in
 WEIGHTINGS, and its name in the contract's WEIGHTING_NAMES, to use it by name. A weighting must
 be non-increasing on [0, 1] with f(0) = 1, so that f(max(d_u, d_s)) = min(f(d_u), f(d_s)): the
-fast path applies f per axis and takes the minimum, which is what makes P(C|O) separable. The weights are small arrays (per lattice row
-and column), so they are computed in numpy and handed to torch once.
+fast path applies f per axis and takes the minimum, which is what makes P(C|O) separable. The
+weights are small arrays (per lattice row and column), so they are computed in numpy and handed
+to torch once.
 """
 
 from __future__ import annotations

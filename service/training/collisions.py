@@ -38,6 +38,7 @@ from service.occupancy.grid import GridSpec
 from service.occupancy.ground_truth import find_sample_files, footprints_at
 from service.occupancy.prediction import default_offsets, predict_scenes
 from service.occupancy.predictor import Predictor
+from service.occupancy.rectangles import overlap
 from service.training.cache import sample_dirs
 from service.training.calibrate import calibrate_request
 
@@ -52,25 +53,6 @@ __all__ = [
 CollisionLabels = Literal["sumo", "overlap"]
 
 
-def _corners(c: np.ndarray, h: float, length: float, width: float) -> np.ndarray:
-    d = np.array(
-        [[length / 2, width / 2], [length / 2, -width / 2], [-length / 2, -width / 2], [-length / 2, width / 2]]
-    )
-    rot = np.array([[np.cos(h), -np.sin(h)], [np.sin(h), np.cos(h)]])
-    return c + d @ rot.T
-
-
-def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
-    for poly in (a, b):
-        for i in range(4):
-            e = poly[(i + 1) % 4] - poly[i]
-            n = np.array([-e[1], e[0]])
-            pa, pb = a @ n, b @ n
-            if pa.max() < pb.min() or pb.max() < pa.min():
-                return False
-    return True
-
-
 def find_overlap_episodes(root: Path, horizon_s: float = 3.0, progress: bool = True) -> list[dict[str, Any]]:
     """[{"sample", "t_after_t0_s"}]: samples whose AV first overlaps someone within `horizon_s` after t0."""
     hits = []
@@ -82,10 +64,10 @@ def find_overlap_episodes(root: Path, horizon_s: float = 3.0, progress: bool = T
             i = av.at(t0 + k)
             if i is None:
                 break
-            a = _corners(np.array([av.x[i], av.y[i]]), av.heading[i], av.length_m or 4.6, av.width_m or 1.9)
             xy, hd, ln, wd = footprints_at(s, t0 + k)
             near = np.flatnonzero(np.hypot(xy[:, 0] - av.x[i], xy[:, 1] - av.y[i]) < 15.0)
-            if any(_overlap(a, _corners(xy[j], hd[j], ln[j], wd[j])) for j in near):
+            av_box = (av.x[i], av.y[i], av.heading[i], av.length_m or 4.6, av.width_m or 1.9)
+            if overlap(*av_box, xy[near, 0], xy[near, 1], hd[near], ln[near], wd[near]).any():
                 hits.append({"sample": str(d), "t_after_t0_s": round(k * STEP_S, 3)})
                 break
     return hits
