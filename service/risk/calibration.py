@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from service.risk.cox import cox_gain, cox_scale
+
 __all__ = ["CalibrationResult", "LabelledEpisode", "calibrate_labelled", "golden_section", "pora_series"]
 
 
@@ -54,8 +56,9 @@ def pora_series(p_collision: np.ndarray, h: np.ndarray, betas: np.ndarray) -> np
     first = p[0].max().expand(b.numel())[:, None]
     if p.shape[0] == 1:
         return first.numpy()
-    dp = hh[1:] - hh[:-1]  # [K-1, P]
-    rest = (p[1:][None] * torch.exp(b[:, None, None] * (dp[None] - 1.0))).amax(dim=2)  # [B, K-1]
+    gain = cox_gain(hh[1:][None], hh[:-1][None], b[:, None, None])  # [B, K-1, P]
+    scale = torch.tensor([cox_scale(float(x)) for x in b], dtype=torch.float64)
+    rest = (p[1:][None] * gain).amax(dim=2) * scale[:, None]  # [B, K-1]
     return torch.cat([first, rest], dim=1).numpy()
 
 

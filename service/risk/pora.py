@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from service.occupancy.grid import GridSpec
 from service.risk.av_centred import extent_counts, extent_reach, sample_av_frame
 from service.risk.collision_probability import axis_weights
+from service.risk.cox import cox_gain, cox_scale
 from service.risk.pora_fused import lattice_max, lattice_points, summarise
 from service.risk.safety_box import BoxGeometry
 from service.risk.stopping_sight_distance import stopping_sight_distance
@@ -266,14 +267,12 @@ def _pora_torch(
     dev = p.device
     cox = cfg.beta != 0.0 and k_len > 1
     if cox:
-        # exp(beta * (h_k - h_{k-1})) as a ratio of one exp pass over every step; the constant
-        # 1 / exp(beta) factors out of the max and is applied to PORA_k afterwards.
-        e = torch.exp(h * cfg.beta if cfg.beta != 1.0 else h)
-        p[:, 1:].mul_(e[:, 1:]).div_(e[:, :-1])
+        # The gain per cell now; the constant scale factors out of the max and is applied to PORA_k.
+        p[:, 1:].mul_(cox_gain(h[:, 1:], h[:, :-1], cfg.beta))
     flat = p.reshape(n, k_len, nu * ns)
     per_step = flat.amax(dim=2)  # [N, K]; the argmax is needed only at each candidate's peak step
     if cox:
-        per_step[:, 1:] *= math.exp(-cfg.beta)
+        per_step[:, 1:] *= cox_scale(cfg.beta)
     score, peak_k = per_step.max(dim=1)
     cell = flat[torch.arange(n, device=dev), peak_k].argmax(dim=1).cpu().numpy()
     peak_k_np = peak_k.cpu().numpy()

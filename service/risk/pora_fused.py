@@ -27,6 +27,8 @@ import math
 import numba
 import numpy as np
 
+from service.risk.cox import cox_gain_at, cox_scale
+
 __all__ = ["lattice_max", "lattice_points", "summarise"]
 
 
@@ -187,7 +189,7 @@ def _search(
             hi = h[k, n, j, i]
             w = w_u[nw, k, i]
             t = float(w if w < ws else ws) * hi
-            v = t * math.exp(beta * (hi - h[kp, n, j, i])) if cox else t
+            v = t * cox_gain_at(hi - h[kp, n, j, i], beta) if cox else t
             if v > top or (v == top and v > 0.0 and i * ns + j < top_i * ns + top_j):
                 top, top_i, top_j = v, i, j
 
@@ -240,7 +242,7 @@ def summarise(
 ) -> None:
     """PORA_k (the 1 / exp(beta) applied), the score, its step and world position, the coverage."""
     n_cand, k_len = best.shape
-    scale = math.exp(-beta)
+    scale = cox_scale(beta)
     for n in range(n_cand):
         top_k = 0
         cov = np.inf

@@ -21,7 +21,7 @@ def _episode() -> LabelledEpisode:
     return LabelledEpisode(p_collision=h * w, h=h, collision_step=3)
 
 
-def test_series_matches_the_cox_formula() -> None:
+def test_series_is_the_peak_of_the_cox_adjusted_probability_per_step() -> None:
     ep = _episode()
     s = pora_series(ep.p_collision, ep.h, np.array([0.0, 1.0]))
     np.testing.assert_allclose(s[0], [0.0, 0.9, 0.5, 0.85])
