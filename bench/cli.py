@@ -1,8 +1,9 @@
 """`pora bench NAME`: runs `bench/<NAME>_bench.py` (discovered, not listed here).
 
 Each benchmark module exposes `add_arguments(parser)` and `main(args) -> int`, writes JSON
-under `bench/results/` and prints a table. Only the chosen module is imported; the others
-are listed with the first line of their docstring.
+under `bench/results/` and prints a table. Only the chosen module is imported (its options
+are parsed once it is chosen, from the words after its name); the others are listed with the
+first line of their docstring.
 """
 
 from __future__ import annotations
@@ -10,7 +11,6 @@ from __future__ import annotations
 import argparse
 import ast
 import importlib
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -37,19 +37,28 @@ def register(subparsers: Any) -> None:
         "bench",
         help="run benchmarks (JSON under bench/results/ and a printed table)",
         description="Benchmarks, not tests: each reports medians and p95 after a warm-up, the machine, "
-        "and a ratio against a reference measured in the same run.",
+        "and a ratio against a reference measured in the same run. `pora bench NAME --help` for one's options.",
+        epilog="benchmarks:\n" + "\n".join(f"  {name:8} {_summary(path)}" for name, path in discover().items()),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sub = bench.add_subparsers(dest="bench_command", metavar="BENCHMARK")
-    bench.set_defaults(func=lambda _a: (bench.print_help(), 2)[1])
-    argv = sys.argv[1:]
-    wanted = argv[argv.index("bench") + 1] if "bench" in argv and argv.index("bench") + 1 < len(argv) else None
-    for name, path in discover().items():
-        if name == wanted:
-            mod = importlib.import_module(f"bench.{path.stem}")
-            p = sub.add_parser(
-                name, help=_summary(path), description=mod.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-            )
-            mod.add_arguments(p)
-            p.set_defaults(func=mod.main)
-        else:
-            sub.add_parser(name, help=_summary(path), add_help=False)
+    bench.add_argument("benchmark", nargs="?", choices=sorted(discover()), metavar="BENCHMARK")
+    # The chosen benchmark's own options are parsed by its parser, built only once it is chosen,
+    # so `pora bench risk` never imports the other benchmarks.
+    bench.add_argument("options", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+    def run(args: argparse.Namespace) -> int:
+        if args.benchmark is None:
+            bench.print_help()
+            return 2
+        path = discover()[args.benchmark]
+        mod = importlib.import_module(f"bench.{path.stem}")
+        p = argparse.ArgumentParser(
+            prog=f"pora bench {args.benchmark}",
+            description=mod.__doc__,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        mod.add_arguments(p)
+        code: int = mod.main(p.parse_args(args.options))
+        return code
+
+    bench.set_defaults(func=run)

@@ -5,29 +5,30 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from service.contract.errors import BadInput
 
 __all__ = ["register"]
 
 LEVELS = ("low", "free", "congested")
 
 
-def _fail(cmd: str, msg: str) -> int:
-    print(f"pora sim {cmd}: error: {msg}", file=sys.stderr)
-    return 2
+def _guard(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """The platform's refusals of its input (a bad file, a SUMO tool failing on it) as `BadInput`,
+    which `pora` reports the one way (exit 2)."""
 
-
-def _guard(cmd: str, fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
     def run(args: argparse.Namespace) -> int:
         try:
             return fn(args)
+        except BadInput:
+            raise
         except (ValueError, FileNotFoundError, KeyError) as exc:
-            return _fail(cmd, str(exc).strip("'\""))
+            raise BadInput(str(exc).strip("'\"")) from None
         except RuntimeError as exc:  # a SUMO tool failed on the input
-            return _fail(cmd, str(exc))
+            raise BadInput(str(exc)) from None
 
     return run
 
@@ -70,7 +71,7 @@ def _scenarios(args: argparse.Namespace) -> int:
 
     for f in args.osm or []:
         if not Path(f).is_file():
-            return _fail("scenarios", f"--osm {f}: no such file")
+            raise BadInput(f"--osm {f}: no such file")
     data = Path(args.data) if args.data else None
     bar = tqdm(desc="scenarios", unit="scenario", dynamic_ncols=True)
 
@@ -80,7 +81,7 @@ def _scenarios(args: argparse.Namespace) -> int:
 
     if args.holdout:
         if args.osm:
-            return _fail("scenarios", "--holdout builds from data/holdout/ only; do not combine it with --osm")
+            raise BadInput("--holdout builds from data/holdout/ only; do not combine it with --osm")
         built = build_holdout_catalogue(Path(args.out), args.seed, data, args.duration, progress=tick)
     else:
         built = build_catalogue(
@@ -114,10 +115,10 @@ def _dataset(args: argparse.Namespace) -> int:
 
     root = Path(args.scenarios)
     if not root.is_dir():
-        return _fail("dataset", f"--scenarios {root}: no such folder (build one with `pora sim scenarios`)")
+        raise BadInput(f"--scenarios {root}: no such folder (build one with `pora sim scenarios`)")
     scenarios = load_scenarios(root, args.only)
     if not scenarios:
-        return _fail("dataset", f"--scenarios {root}: no scenario folders (scenario.json) in it")
+        raise BadInput(f"--scenarios {root}: no scenario folders (scenario.json) in it")
     workers = args.workers or 1
     cfg = DatasetConfig(
         samples=args.samples,
@@ -149,7 +150,7 @@ def _sumo2argo(args: argparse.Namespace) -> int:
 
     for opt, p in (("--net", args.net), ("--fcd", args.fcd)):
         if not Path(p).is_file():
-            return _fail("sumo2argo", f"{opt} {p}: no such file")
+            raise BadInput(f"{opt} {p}: no such file")
     samples = convert(
         Path(args.net),
         Path(args.fcd),
@@ -177,7 +178,7 @@ def _montecarlo(args: argparse.Namespace) -> int:
 
     ds = Path(args.dataset)
     if not (ds / "manifest.json").is_file():
-        return _fail("montecarlo", f"--dataset {ds}: no manifest.json (build one with `pora sim dataset`)")
+        raise BadInput(f"--dataset {ds}: no manifest.json (build one with `pora sim dataset`)")
     ids: list[str] = list(args.sample or [])
     if not ids:
         manifest: dict[str, Any] = json.loads((ds / "manifest.json").read_text())
@@ -192,6 +193,17 @@ def _montecarlo(args: argparse.Namespace) -> int:
     bar.close()
     print(f"mc_heatmaps.npz written beside {len(ids)} samples in {ds}")
     return 0
+
+
+# ----------------------------------------------------------------------------- evaluate
+
+
+def _evaluate_fixed_policy(args: argparse.Namespace) -> int:
+    from sim_client.rl_cli import evaluate  # the fixed-policy evaluation writes the RL tables
+
+    args.controllers = [f"{args.policy}={args.policy}"]
+    args.observation = "state"  # a fixed policy ignores its observation; no encoder needed
+    return evaluate(args)
 
 
 # ----------------------------------------------------------------------------- parser
@@ -225,7 +237,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--holdout", action="store_true", help="build the separate evaluation-only catalogue from data/holdout/"
     )
-    p.set_defaults(func=_guard("scenarios", _scenarios))
+    p.set_defaults(func=_guard(_scenarios))
 
     p = sub.add_parser(
         "dataset",
@@ -262,7 +274,7 @@ def register(subparsers: Any) -> None:
         help="local processes (default) or Ray tasks; the same seed gives the same samples",
     )
     p.add_argument("--address", help="with --executor ray: an existing cluster's address (default: start one)")
-    p.set_defaults(func=_guard("dataset", _dataset))
+    p.set_defaults(func=_guard(_dataset))
 
     p = sub.add_parser(
         "sumo2argo",
@@ -278,7 +290,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--routes", nargs="+", metavar="FILE", help="route files with the vTypes (footprints, classes)")
     p.add_argument("--focal-per-window", type=_positive_int, default=1, help="focal vehicles per window")
     p.add_argument("--name", help="scenario name in the sample ids (default: the FCD file's name)")
-    p.set_defaults(func=_guard("sumo2argo", _sumo2argo))
+    p.set_defaults(func=_guard(_sumo2argo))
 
     p = sub.add_parser(
         "montecarlo",
@@ -291,8 +303,27 @@ def register(subparsers: Any) -> None:
     p.add_argument("--first", type=_positive_int, default=1, help="without --sample: this many samples")
     p.add_argument("--rollouts", type=_positive_int, default=16, help="rollouts per sample (default 16)")
     p.add_argument("--seed", type=int, default=0, help="seed of the rollouts' seeds")
-    p.set_defaults(func=_guard("montecarlo", _montecarlo))
+    p.set_defaults(func=_guard(_montecarlo))
 
-    from sim_client.rl_cli import add_sim_evaluate  # the fixed-policy evaluation shares the RL tables
-
-    add_sim_evaluate(sub)
+    # `pora sim evaluate`: score a scenario set with a fixed driving policy, no training needed.
+    e = sub.add_parser(
+        "evaluate",
+        help="Monte Carlo evaluation of a fixed driving policy (SUMO's own driver as the AV)",
+        description="Runs --episodes seeded episodes per scenario and level with SUMO's driver model (or the "
+        "route-following cruise policy) driving the AV and writes the same tables as `pora rl evaluate`: "
+        "conflicts per episode (TTC-2 < 2 s from the server), returns and collisions with 95 %% intervals.",
+    )
+    e.add_argument("--policy", choices=["sumo", "cruise"], default="sumo")
+    e.add_argument("--scenarios", type=Path, required=True, nargs="+")
+    e.add_argument("--levels", default="low,free,congested")
+    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("--seed", type=int, default=1000)
+    e.add_argument("--server", default="http://127.0.0.1:8000")
+    e.add_argument("--api-key", default=None)
+    e.add_argument("--out", type=Path, default=Path("runs/sim-eval"))
+    e.add_argument("--executor", choices=["local", "ray"], default="local")
+    e.add_argument("--address", default=None)
+    e.add_argument("--workers", type=int, default=1)
+    e.add_argument("--warmup-s", type=float, default=60.0)
+    e.add_argument("--max-episode-s", type=float, default=40.0)
+    e.set_defaults(func=_evaluate_fixed_policy)

@@ -1,4 +1,6 @@
-"""`pora rl train | evaluate | curves`: PPO controllers against the server, Monte Carlo evaluation."""
+"""`pora rl train | evaluate | curves`: PPO controllers against the server, Monte Carlo evaluation.
+
+`evaluate` also runs `pora sim evaluate` (a fixed driving policy through the same tables)."""
 
 from __future__ import annotations
 
@@ -8,7 +10,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["register"]
+from service.contract.errors import BadInput
+
+__all__ = ["evaluate", "register"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -83,7 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--warmup-s", type=float, default=60.0)
     e.add_argument("--max-episode-s", type=float, default=40.0)
-    e.set_defaults(func=_evaluate)
+    e.set_defaults(func=evaluate)
 
     c = rsub.add_parser(
         "curves",
@@ -104,7 +108,7 @@ def scenario_dirs(paths: list[Path]) -> list[Path]:
         else:
             found = sorted(q.parent for q in p.glob("*/scenario.json"))
             if not found:
-                raise SystemExit(f"pora rl: error: {p} holds no scenario (no scenario.json)")
+                raise BadInput(f"--scenarios {p} holds no scenario (no scenario.json)")
             out += found
     for p in out:
         if json.loads((p / "scenario.json").read_text()).get("holdout"):
@@ -117,8 +121,7 @@ def _train(args: argparse.Namespace) -> int:
 
     scen = scenario_dirs(args.scenarios)
     if any(json.loads((p / "scenario.json").read_text()).get("holdout") for p in scen):
-        print("pora rl: error: refusing to train on holdout scenarios", file=sys.stderr)
-        return 2
+        raise BadInput("--scenarios: refusing to train on holdout scenarios")
     out = args.out or Path("runs/rl") / f"{args.metric}-seed{args.seed}"
     cfg = TrainConfig(
         metric=args.metric,
@@ -149,16 +152,14 @@ def _parse_controllers(specs: list[str]) -> list[tuple[str, str]]:
     for spec in specs:
         name, sep, policy = spec.partition("=")
         if not sep or not name:
-            raise SystemExit(
-                f"pora rl: error: --controllers {spec!r}: expected NAME=MODEL.zip, NAME=sumo or NAME=cruise"
-            )
+            raise BadInput(f"--controllers {spec!r}: expected NAME=MODEL.zip, NAME=sumo or NAME=cruise")
         if policy not in ("sumo", "cruise") and not Path(policy).exists():
-            raise SystemExit(f"pora rl: error: --controllers {spec!r}: no such model file")
+            raise BadInput(f"--controllers {spec!r}: no such model file")
         out.append((name, policy))
     return out
 
 
-def _evaluate(args: argparse.Namespace) -> int:
+def evaluate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from sim_client.evaluation import write_tables
@@ -204,38 +205,6 @@ def _curves(args: argparse.Namespace) -> int:
     runs: dict[str, Any] = {p.name: p / "curves.csv" for p in args.runs}
     missing = [str(p) for p in runs.values() if not p.exists()]
     if missing:
-        print(f"pora rl: error: no curves.csv in {', '.join(missing)}", file=sys.stderr)
-        return 2
+        raise BadInput(f"no curves.csv in {', '.join(missing)}")
     print(learning_curves_png(runs, args.out))
     return 0
-
-
-def add_sim_evaluate(sub: argparse._SubParsersAction) -> None:
-    """`pora sim evaluate`: score a scenario set with a fixed driving policy, no training needed."""
-    e = sub.add_parser(
-        "evaluate",
-        help="Monte Carlo evaluation of a fixed driving policy (SUMO's own driver as the AV)",
-        description="Runs --episodes seeded episodes per scenario and level with SUMO's driver model (or the "
-        "route-following cruise policy) driving the AV and writes the same tables as `pora rl evaluate`: "
-        "conflicts per episode (TTC-2 < 2 s from the server), returns and collisions with 95 %% intervals.",
-    )
-    e.add_argument("--policy", choices=["sumo", "cruise"], default="sumo")
-    e.add_argument("--scenarios", type=Path, required=True, nargs="+")
-    e.add_argument("--levels", default="low,free,congested")
-    e.add_argument("--episodes", type=int, default=10)
-    e.add_argument("--seed", type=int, default=1000)
-    e.add_argument("--server", default="http://127.0.0.1:8000")
-    e.add_argument("--api-key", default=None)
-    e.add_argument("--out", type=Path, default=Path("runs/sim-eval"))
-    e.add_argument("--executor", choices=["local", "ray"], default="local")
-    e.add_argument("--address", default=None)
-    e.add_argument("--workers", type=int, default=1)
-    e.add_argument("--warmup-s", type=float, default=60.0)
-    e.add_argument("--max-episode-s", type=float, default=40.0)
-
-    def run(args: argparse.Namespace) -> int:
-        args.controllers = [f"{args.policy}={args.policy}"]
-        args.observation = "state"  # a fixed policy ignores its observation; no encoder needed
-        return _evaluate(args)
-
-    e.set_defaults(func=run)

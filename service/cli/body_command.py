@@ -9,7 +9,7 @@ from typing import TypeVar
 
 from pydantic import BaseModel
 
-from service.cli.io import load_request, run_guarded
+from service.cli.io import load_request
 from service.cli.serving_engine import add_model_argument, engine_from_args
 from service.engine import Engine
 
@@ -34,11 +34,9 @@ def register_body_command(
     add_model_argument(p)
 
     def run(args: argparse.Namespace) -> int:
-        def go() -> None:
-            req = load_request(args.request, request_model)
-            resp = handle(engine_from_args(args), req)
-            sys.stdout.write(resp.model_dump_json(indent=args.indent or None) + "\n")
-
-        return run_guarded(go)
+        req = load_request(args.request, request_model)
+        resp = handle(engine_from_args(args), req)
+        sys.stdout.write(resp.model_dump_json(indent=args.indent or None) + "\n")
+        return 0
 
     p.set_defaults(func=run)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from service.cli.io import load_request, run_guarded
+from service.cli.io import load_request
 from service.contract.schemas import CalibrationRequest
 from service.risk.calibration import CalibrationResult
 from service.training.calibrate import calibrate_request
@@ -47,11 +47,9 @@ def _plot(result: CalibrationResult, path: str) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    def go() -> None:
-        req = load_request(args.episodes, CalibrationRequest)
-        resp, result = calibrate_request(req)
-        if args.plot:
-            _plot(result, args.plot)
-        sys.stdout.write(resp.model_dump_json(indent=2) + "\n")
-
-    return run_guarded(go)
+    req = load_request(args.episodes, CalibrationRequest)
+    resp, result = calibrate_request(req)
+    if args.plot:
+        _plot(result, args.plot)
+    sys.stdout.write(resp.model_dump_json(indent=2) + "\n")
+    return 0

@@ -7,7 +7,7 @@ import sys
 
 from pydantic import ValidationError
 
-from service.cli.io import invalid_request, read_json, run_guarded
+from service.cli.io import invalid_request, read_json
 from service.cli.serving_engine import add_model_argument, engine_from_args
 from service.contract.limits import check_limits
 from service.contract.schemas import HeatmapsRequest
@@ -52,24 +52,22 @@ def _request(path: str, args: argparse.Namespace) -> HeatmapsRequest:
 
 
 def _run(args: argparse.Namespace) -> int:
-    def go() -> None:
-        req = _request(args.scene, args)
-        engine = engine_from_args(args)
-        pred = engine.predict([req.scene], req.predictor, req.steps, req.dt_s, req.grid)[0]
-        if args.png:
-            png = heatmaps_png(
-                pred.array,
-                pred.grid,
-                pred.times_s,
-                req.scene,
-                candidates=req.candidates,
-                title=f"{engine.model_info(req.predictor).name}: {req.scene.scene_id or ''}",
-            )
-            with open(args.png, "wb") as f:
-                f.write(png)
-            print(f"wrote {args.png}", file=sys.stderr)
-            return
-        resp = engine.heatmaps(req, prediction=pred)
-        sys.stdout.write(resp.model_dump_json() + "\n")
-
-    return run_guarded(go)
+    req = _request(args.scene, args)
+    engine = engine_from_args(args)
+    pred = engine.predict([req.scene], req.predictor, req.steps, req.dt_s, req.grid)[0]
+    if args.png:
+        png = heatmaps_png(
+            pred.array,
+            pred.grid,
+            pred.times_s,
+            req.scene,
+            candidates=req.candidates,
+            title=f"{engine.model_info(req.predictor).name}: {req.scene.scene_id or ''}",
+        )
+        with open(args.png, "wb") as f:
+            f.write(png)
+        print(f"wrote {args.png}", file=sys.stderr)
+        return 0
+    resp = engine.heatmaps(req, prediction=pred)
+    sys.stdout.write(resp.model_dump_json() + "\n")
+    return 0

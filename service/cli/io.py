@@ -1,4 +1,4 @@
-"""Shared plumbing of the offline subcommands: read a body, validate it, report errors cleanly."""
+"""Shared plumbing of the offline subcommands: read a body and validate it; bad input is `BadInput`."""
 
 from __future__ import annotations
 
@@ -9,16 +9,12 @@ from typing import TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from service.contract.errors import RequestError, field_errors
+from service.contract.errors import BadInput, RequestError, field_errors
 from service.contract.limits import Limits, check_limits
 
-__all__ = ["BadInput", "invalid_request", "load_request", "read_json", "run_guarded"]
+__all__ = ["invalid_request", "load_request", "read_json"]
 
 M = TypeVar("M", bound=BaseModel)
-
-
-class BadInput(Exception):
-    """Input the user must fix: printed on stderr, exit code 2."""
 
 
 def invalid_request(exc: ValidationError) -> BadInput:
@@ -56,17 +52,3 @@ def load_request(path: str, model: type[M], limits: Limits | None = None) -> M:
     except RequestError as exc:
         raise BadInput(str(exc)) from None
     return obj
-
-
-def run_guarded(fn: object) -> int:
-    """Run `fn()`; bad input becomes a message on stderr and exit 2, never a traceback."""
-    assert callable(fn)
-    try:
-        fn()
-    except BadInput as exc:
-        print(f"pora: error: {exc}", file=sys.stderr)
-        return 2
-    except RequestError as exc:
-        print(f"pora: error: {exc}", file=sys.stderr)
-        return 2
-    return 0

@@ -2,7 +2,9 @@
 
 Each subcommand module exposes `register(subparsers)`, which adds its parser and sets
 `func` (args -> exit code). Modules are imported only when their subcommand runs, so
-`pora score` never pays for the server's or the simulator's imports.
+`pora score` never pays for the server's or the simulator's imports. Bad input is one
+convention for every subcommand: it raises `BadInput` or `RequestError` (the contract's), and
+`main` prints `pora COMMAND: error: ...` on stderr and exits 2.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ import importlib
 import importlib.util
 import sys
 from collections.abc import Sequence
+
+from service.contract.errors import BadInput, RequestError
 
 __all__ = ["SUBCOMMANDS", "main"]
 
@@ -58,7 +62,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0 if args.command is None else 2
-    code: int = args.func(args)
+    try:
+        code: int = args.func(args)
+    except (BadInput, RequestError) as exc:
+        print(f"pora {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     return code
 
 

@@ -51,19 +51,18 @@ def _run(args: argparse.Namespace) -> int:
     from service.api.model_loader import load_model
     from service.api.server import serve
     from service.api.settings import ServerSettings
+    from service.contract.errors import BadInput
 
     overrides: dict[str, Any] = {k: v for k, v in vars(args).items() if k not in ("func", "command") and v is not None}
     try:
         settings = ServerSettings(**overrides)
     except ValidationError as exc:
-        print(f"pora serve: error: {exc}", file=sys.stderr)
-        return 2
+        raise BadInput(str(exc)) from None
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         loaded = load_model(settings.model, settings.model_store)
     except Exception as exc:  # missing or refused (hash mismatch): refuse to start, with the reason
-        print(f"pora serve: error: cannot load model {settings.model!r}: {exc}", file=sys.stderr)
-        return 2
+        raise BadInput(f"cannot load model {settings.model!r}: {exc}") from None
     try:
         return asyncio.run(serve(settings, loaded=loaded, handle_signals=True))
     except (OSError, RuntimeError) as exc:  # a port in use (grpc raises RuntimeError), a bad address

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from service.api.model_loader import ModelRefused, load_model
-from service.cli.io import BadInput
+from service.contract.errors import BadInput
 from service.engine import Engine
 
 __all__ = ["add_model_argument", "engine_from_args"]

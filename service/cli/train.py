@@ -100,11 +100,12 @@ def _model_config(args: argparse.Namespace) -> Any:
 
 
 def _guard_holdout(paths: list[Path]) -> None:
+    from service.contract.errors import BadInput
     from service.training.cache import dataset_info
 
     for d in paths:
         if "holdout" in Path(d).resolve().parts or dataset_info(d).get("holdout"):
-            raise SystemExit(f"{d} is holdout data: evaluation only, never training (SPEC section 10)")
+            raise BadInput(f"--data {d} is holdout data: evaluation only, never training (SPEC section 10)")
 
 
 def _phase(args: argparse.Namespace) -> int:

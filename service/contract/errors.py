@@ -6,10 +6,18 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
-__all__ = ["EncoderUnavailable", "LimitExceeded", "RequestError", "field_errors", "field_path"]
+__all__ = ["BadInput", "EncoderUnavailable", "LimitExceeded", "RequestError", "field_errors", "field_path"]
 
 # Steps of pydantic's error location that are validators and union branches, not fields.
 _NOT_FIELDS = {"str", "list[any]"}
+
+
+class BadInput(ValueError):
+    """Input the user of a `pora` command must fix (a file, an option, a body), named in the message.
+
+    The CLI's one error convention: a subcommand raises this (or a `RequestError`), and `pora`
+    prints it on stderr as `pora COMMAND: error: ...` and exits 2, never with a traceback.
+    """
 
 
 class RequestError(ValueError):

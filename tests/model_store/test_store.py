@@ -86,7 +86,7 @@ def test_offline_commands_refuse_a_tampered_model_in_one_line(
     capsys.readouterr()
     assert main(["heatmaps", str(REPO / "docs" / "examples" / "scene.json"), "--model", "tiny/1"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("pora: error: cannot load model 'tiny/1'") and "does not match" in err
+    assert err.startswith("pora heatmaps: error: cannot load model 'tiny/1'") and "does not match" in err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
