@@ -49,7 +49,6 @@ __all__ = [
     "scenario_table",
     "spec_type",
     "to_scene",
-    "write_map",
     "write_scenario",
 ]
 
@@ -294,11 +293,6 @@ def read_scenario(path: Path) -> ScenarioTracks:
 
 
 # ----------------------------------------------------------------------------- log map archive
-
-
-def write_map(path: Path, archive: Mapping[str, Any] | str) -> None:
-    """Write a log map archive (a dict shaped as Argoverse 2's, or its JSON text)."""
-    path.write_text(archive if isinstance(archive, str) else json.dumps(archive))
 
 
 def read_map(path: Path) -> dict[str, Any]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
-__all__ = ["PHASES", "PhaseConfig", "PipelineConfig"]
+__all__ = ["PHASES", "PhaseConfig"]
 
 PHASES = ("decoder-gan", "encoder", "finetune-decoder", "end-to-end")
 
@@ -54,11 +54,3 @@ PHASE_DEFAULTS: dict[str, dict[str, Any]] = {
 # The end-to-end baseline (paper: same architecture, no pretraining, no fine-tuning): BCE only, from scratch,
 # for as many supervised steps as the pipeline's supervised phases together.
 BASELINE_DEFAULTS: dict[str, Any] = {"steps": 1100, "batch_size": 4, "lr": 1e-3}
-
-
-@dataclass
-class PipelineConfig:
-    """`pora train pipeline`: the four phases in order, each from the previous one's weights."""
-
-    scale: float = 1.0  # multiplies every phase's step count (e.g. 0.1 for a smoke run)
-    skip_end_to_end: bool = False  # stop after decoder fine-tuning (the paper's phase iv is optional)
