@@ -170,8 +170,9 @@ class RequestMetrics:
                     try:
                         await self.app(scope, receive, send_status)
                     finally:
-                        # The parsed body dies here, after its answer went out (about 1 ms to free ~10,000
-                        # objects), and inside the gate, so no collection scans it on the way.
+                        # The parsed body dies here, after its answer went out (freeing it takes a
+                        # while: docs/server.md, Measurements), and inside the gate, so no collection
+                        # scans it on the way.
                         keep.clear()
             else:
                 await self.app(scope, receive, send_status)
@@ -184,7 +185,8 @@ class RequestMetrics:
 
 
 # Every dependency is `async def`: FastAPI runs a plain `def` one on a worker thread, a thread hop per
-# dependency per request (measured at about 0.3 ms each with a busy inference worker holding the GIL).
+# dependency per request, which a busy inference worker holding the GIL makes costly (docs/server.md,
+# Measurements).
 async def _runtime(request: Request) -> Runtime:
     rt: Runtime = request.app.state.runtime
     return rt
@@ -234,9 +236,9 @@ def _client_timeout_s(value: str | None) -> float | None:
 async def _guard(request: Request) -> AsyncIterator[float | None]:
     """What every scoring route checks before its body: the API key, the client's deadline, admission.
 
-    One dependency where three were (plus the two security schemes): each FastAPI dependency costs
-    about 0.1 ms per request on this VM, a fifth of the budget the server issue gives the whole
-    transport. The OpenAPI document still declares the schemes and the header (`_openapi`).
+    One dependency where three were (plus the two security schemes): each FastAPI dependency has a
+    per-request cost that is a sizeable share of the transport's budget (docs/server.md,
+    Measurements). The OpenAPI document still declares the schemes and the header (`_openapi`).
     Admission is declared before the body, so an overloaded server refuses before it parses.
     """
     rt: Runtime = request.app.state.runtime

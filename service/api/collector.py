@@ -2,9 +2,8 @@
 
 A planner request parses into ~10,000 pydantic objects that live until its answer is sent. Any
 collection that runs meanwhile scans (and promotes) all of them for nothing: they are not
-garbage, and reference counting frees them the moment the request ends. Measured on the
-`/pora` benchmark scene, the young collection that followed each parse cost 1.5-1.8 ms of a
-request's ~32 ms.
+garbage, and reference counting frees them the moment the request ends (what those collections
+cost a `/pora` request: docs/server.md, Measurements).
 
 `CollectorGate` turns the (process-wide) collector off while at least one request is in
 flight and back on when none is, so at low concurrency collections run between requests, on
@@ -31,7 +30,7 @@ def collector_paused(fn: Callable[..., T], *args: Any) -> T:
     """`fn(*args)` with the cyclic collector off: for parsing a body into its pydantic objects.
 
     Every young collection during a parse (CPython starts one each 700 allocations) would scan
-    and promote the objects parsed so far: ~15 of them, 1.7 ms of a 6 ms parse, measured here.
+    and promote the objects parsed so far, a good share of the parse (docs/server.md, Measurements).
     A no-op while a `CollectorGate` already holds the collector off.
     """
     if not gc.isenabled():

@@ -121,8 +121,8 @@ class PoraServicer(pb_grpc.PoraServiceServicer):
     ) -> P:
         t0 = time.perf_counter()
         code = grpc.StatusCode.OK
-        # The parsed body is freed once the RPC is over (its reply sent), inside the collector gate: about
-        # 1 ms for a planner request, which would otherwise delay the reply (see RequestMetrics for REST).
+        # The parsed body is freed once the RPC is over (its reply sent), inside the collector gate: freeing
+        # a planner request would otherwise delay the reply (see RequestMetrics for REST).
         keep = _Kept(self.rt)
         context.add_done_callback(keep.release)
         try:

@@ -254,7 +254,7 @@ class InferenceCore:
                         job.future.set_exception(RuntimeError("internal error in the inference core"))
             finally:
                 # Let go of the jobs now: held until the next batch, the last reference to a request made
-                # the worker free its ~10,000 objects (about 1 ms) at the start of the next one.
+                # the worker free its ~10,000 objects at the start of the next one.
                 del batch
                 with self._cond:
                     self._busy -= 1

@@ -121,7 +121,7 @@ class Runtime:
         """`fn(*args)`: a body's parse or conversion, on the loop when small or alone, else on the parsing thread.
 
         Alone (the only admitted request, which both transports count before converting), the hop to the
-        parsing thread and back would only add its cost (about 0.4 ms on a 330 KiB planner request here).
+        parsing thread and back would only add its cost (docs/server.md, Measurements).
         """
         if size <= INLINE_PARSE_BYTES or (self.in_flight <= 1 and size <= INLINE_ALONE_BYTES):
             return collector_paused(fn, *args)

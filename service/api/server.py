@@ -58,7 +58,7 @@ class _Uvicorn(uvicorn.Server):
 def _bind(host: str, port: int) -> socket.socket:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     # proto=IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY on accepted sockets only when the proto says TCP,
-    # and without it Nagle plus delayed ACKs add ~40 ms to every small response. Set on the listener too
+    # and without it Nagle plus delayed ACKs delay every small response by tens of ms. Set on the listener too
     # (Linux passes it on to accepted sockets).
     sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -116,7 +116,7 @@ async def serve(
         if http_task.done():
             raise RuntimeError(f"the HTTP server did not start on {settings.host}:{settings.http_port}")
         # Everything loaded so far (torch, the model, the app) lives as long as the process: move it out of
-        # the collector's reach, or each full collection scans it all (spikes of ~100 ms measured here).
+        # the collector's reach, or each full collection scans it all (latency spikes: docs/server.md, Measurements).
         gc.collect()
         gc.freeze()
         await grpc_srv.set_serving(True)
