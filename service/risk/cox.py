@@ -36,7 +36,10 @@ def cox_gain_at(dp: float, beta: float) -> float:
 
 def cox_gain(h_now: torch.Tensor, h_prev: torch.Tensor, beta: float | torch.Tensor) -> torch.Tensor:
     """exp(beta * (h_k - h_{k-1})) over whole lattices; `beta` may be a tensor broadcasting over them."""
-    return torch.exp(beta * (h_now - h_prev))
+    # One new tensor, then in place: the lattices of 64 candidates hold half a million floats.
+    gain = h_now - h_prev
+    gain = gain * beta if isinstance(beta, torch.Tensor) else gain.mul_(beta)
+    return gain.exp_()
 
 
 @numba.njit(cache=True, nogil=True)
