@@ -139,9 +139,9 @@ def test_concurrent_encodes_are_batched_and_give_each_scene_its_own_latent(make_
 def _latent_tolerance(scene: dict) -> np.ndarray:  # type: ignore[type-arg]
     """The served encoder's float32 rounding on this scene's latent, as modelled in tests/float_bounds.py
     (the server's batch changes only the order of the encoder's sums)."""
-    from model_store.loader import load_predictor
-    from service.api.schemas import Scene
+    from service.contract.schemas import Scene
     from service.occupancy.features import scene_features
+    from service.occupancy.stored import load_predictor
 
     pred = load_predictor("production")
     inputs = as_float64(pred._tensors([scene_features(Scene.model_validate(scene), pred.cfg.features)]))
