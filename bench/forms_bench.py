@@ -27,9 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from bench.serve_bench import _columnar, _request
-    from service.api.grpc_stubs import pora_pb2 as pb
-    from service.api.proto_convert import request_from_proto, to_proto
-    from service.api.schemas import PoraRequest
+    from service.contract.grpc_stubs import pora_pb2 as pb
+    from service.contract.proto_convert import request_from_proto, to_proto
+    from service.contract.schemas import PoraRequest
 
     body = _request(args.seed)
     objects = PoraRequest.model_validate(body)
@@ -49,7 +49,7 @@ def main(args: argparse.Namespace) -> int:
 
     # Each form must parse to the same request: compare what the engine reads (the states as arrays).
     from service.engine import _candidate_arrays
-    from service.scene_arrays import scene_tracks
+    from service.occupancy.scene_arrays import scene_tracks
 
     ref = parse("json objects")
     for form in wire:

@@ -53,7 +53,7 @@ def _serve_scene() -> Any:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the tests' scene builders
 
     from bench.risk_bench import _scene
-    from service.api.schemas import Scene
+    from service.contract.schemas import Scene
 
     return Scene.model_validate(_scene(np.random.default_rng(0), m=31))
 
@@ -68,7 +68,7 @@ def _stages(pred: Any, scene: Any) -> dict[str, Callable[[], object]]:
     from service.occupancy.kinematic import kinematic_heatmaps
     from service.occupancy.learned import model_grid
     from service.occupancy.networks.model import feature_tensors
-    from service.scene_arrays import scene_arrays, scene_tracks
+    from service.occupancy.scene_arrays import scene_arrays, scene_tracks
 
     cfg = pred.cfg
     grid = model_grid(cfg)
@@ -144,7 +144,7 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     store = ModelStore()
     if store.models():
-        from model_store.loader import load_predictor
+        from service.occupancy.stored import load_predictor
 
         pred = load_predictor(args.model)
         label = f"{pred.name}/{pred.version}"

@@ -68,7 +68,7 @@ def _start_server(model: str) -> tuple[subprocess.Popen[bytes], int]:
 
 def _request_build(lat: Any) -> dict[str, float]:
     """Candidates as generated message objects (the obvious way) against `wire` bytes."""
-    from service.api.grpc_stubs import pora_pb2 as pb
+    from service.contract.grpc_stubs import pora_pb2 as pb
     from sim_client.planner import wire
     from sim_client.planner.transport import candidates_pb
 

@@ -67,17 +67,16 @@ def _candidates(n: int, speed: float = 14.0, horizon_s: float = 6.0) -> list[dic
 
 def main(args: argparse.Namespace) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the tests' reference and scene builders
-    from service.api.schemas import Scene, SurrogatesRequest
+    from service.contract.schemas import Scene, SurrogatesRequest
     from service.engine import Engine
     from service.occupancy.grid import GridSpec
     from service.occupancy.kinematic import kinematic_heatmaps
-    from service.risk.av_centred import HeatmapGeometry
-    from service.risk.motion import propagate_ctra_each
+    from service.occupancy.motion import propagate_ctra_each
+    from service.occupancy.scene_arrays import scene_arrays
     from service.risk.pora import pora
     from service.risk.safety_box import BoxGeometry
     from service.risk.trajectory import CandidateStates, av_path_at, resolve_headings
     from service.risk.ttc2 import ttc2
-    from service.scene_arrays import scene_arrays
     from tests.risk.reference_pora import reference_pora
 
     torch.set_num_threads(args.threads)
@@ -88,7 +87,6 @@ def main(args: argparse.Namespace) -> int:
     times = [0.5 * (k + 1) for k in range(6)]
     heat = kinematic_heatmaps(arr, grid, times)
     h_t = torch.as_tensor(heat)
-    geo = HeatmapGeometry(0.5, grid.x_min, grid.y_min, grid.rows, grid.cols)
     box = BoxGeometry(4.8, 1.9, 4.6, 1.9)
     rows = []
 
@@ -104,13 +102,13 @@ def main(args: argparse.Namespace) -> int:
         pos, vel, hd = pora_inputs(n)
 
         def run_pora(pos: np.ndarray = pos, vel: np.ndarray = vel, hd: np.ndarray = hd) -> object:
-            return pora(h_t, geo, pos, vel, hd, box)
+            return pora(h_t, grid, pos, vel, hd, box)
 
         results[f"pora_{n}"] = time_call(run_pora, args.repeats, 10)
         if n == 64:  # the device-generic batched torch form (what runs on CUDA), on this CPU for scale
 
             def run_torch(pos: np.ndarray = pos, vel: np.ndarray = vel, hd: np.ndarray = hd) -> object:
-                return pora(h_t, geo, pos, vel, hd, box, backend="torch")
+                return pora(h_t, grid, pos, vel, hd, box, backend="torch")
 
             results["pora_64_torch"] = time_call(run_torch, args.repeats, 10)
     pos, vel, _ = pora_inputs(1)

@@ -25,11 +25,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.auth import ApiKeys
 from service.api.faults import ErrorBody, fault_for, request_validation_fault
-from service.api.grpc_stubs import pora_pb2  # noqa: F401  (generated at import: a fresh clone builds here)
 from service.api.inference import DeadlineExceeded, QueueFull, ShuttingDown
 from service.api.model_loader import ModelsResponse
 from service.api.runtime import Runtime
-from service.api.schemas import (
+from service.api.wait_bound import WaitBound
+from service.contract.errors import EncoderUnavailable, LimitExceeded, RequestError
+from service.contract.grpc_stubs import pora_pb2  # noqa: F401  (generated at import: a fresh clone builds here)
+from service.contract.schemas import (
     EncodeRequest,
     EncodeResponse,
     HeatmapsRequest,
@@ -39,8 +41,6 @@ from service.api.schemas import (
     SurrogatesRequest,
     SurrogatesResponse,
 )
-from service.api.wait_bound import WaitBound
-from service.errors import EncoderUnavailable, LimitExceeded, RequestError
 from service.occupancy.grid import GridSpec
 from service.occupancy.plot import heatmaps_png
 
@@ -179,8 +179,9 @@ class RequestMetrics:
                     try:
                         await self.app(scope, receive, send_status)
                     finally:
-                        # The parsed body dies here, after its answer went out (about 1 ms to free ~10,000
-                        # objects), and inside the gate, so no collection scans it on the way.
+                        # The parsed body dies here, after its answer went out (freeing it takes a
+                        # while: docs/server.md, Measurements), and inside the gate, so no collection
+                        # scans it on the way.
                         keep.clear()
             else:
                 await self.app(scope, receive, send_status)
@@ -193,7 +194,8 @@ class RequestMetrics:
 
 
 # Every dependency is `async def`: FastAPI runs a plain `def` one on a worker thread, a thread hop per
-# dependency per request (measured at about 0.3 ms each with a busy inference worker holding the GIL).
+# dependency per request, which a busy inference worker holding the GIL makes costly (docs/server.md,
+# Measurements).
 async def _runtime(request: Request) -> Runtime:
     rt: Runtime = request.app.state.runtime
     return rt
@@ -248,9 +250,9 @@ def _client_timeout_s(value: str | None) -> float | None:
 async def _guard(request: Request) -> AsyncIterator[float | None]:
     """What every scoring route checks before its body: the API key, the client's deadline, admission.
 
-    One dependency where three were (plus the two security schemes): each FastAPI dependency costs
-    about 0.1 ms per request on this VM, a fifth of the budget the server issue gives the whole
-    transport. The OpenAPI document still declares the schemes and the header (`_openapi`).
+    One dependency where three were (plus the two security schemes): each FastAPI dependency has a
+    per-request cost that is a sizeable share of the transport's budget (docs/server.md,
+    Measurements). The OpenAPI document still declares the schemes and the header (`_openapi`).
     Admission is declared before the body, so an overloaded server refuses before it parses.
     """
     rt: Runtime = request.app.state.runtime
@@ -416,9 +418,7 @@ def create_app(rt: Runtime) -> FastAPI:
             return Response(await rt.execute(body, _json, timeout), media_type="application/json")
 
         def picture(resp: HeatmapsResponse) -> bytes:
-            grid = GridSpec(resp.resolution_m, resp.rows, resp.cols, resp.x_min, resp.y_min).with_frame(
-                resp.frame.origin_x, resp.frame.origin_y, resp.frame.yaw
-            )
+            grid = GridSpec.of_set(resp)
             title = f"{resp.model.name if resp.model else ''}: {body.scene.scene_id or ''}"
             return heatmaps_png(resp.array(), grid, resp.times_s, body.scene, body.candidates, title=title)
 

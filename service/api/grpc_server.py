@@ -23,13 +23,13 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from service.api.faults import fault_for
-from service.api.grpc_stubs import pora_pb2 as pb
-from service.api.grpc_stubs import pora_pb2_grpc as pb_grpc
-from service.api.proto_convert import request_from_proto, to_proto
 from service.api.runtime import Runtime
-from service.api.schemas import EncodeRequest, HeatmapsRequest, PoraRequest, SurrogatesRequest
 from service.api.wait_bound import Overloaded, WaitBound
-from service.errors import RequestError
+from service.contract.errors import RequestError
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.grpc_stubs import pora_pb2_grpc as pb_grpc
+from service.contract.proto_convert import request_from_proto, to_proto
+from service.contract.schemas import EncodeRequest, HeatmapsRequest, PoraRequest, SurrogatesRequest
 
 __all__ = ["SERVICE_NAME", "GrpcServer", "build_grpc_server"]
 
@@ -122,8 +122,8 @@ class PoraServicer(pb_grpc.PoraServiceServicer):
     ) -> P:
         t0 = time.perf_counter()
         code = grpc.StatusCode.OK
-        # The parsed body is freed once the RPC is over (its reply sent), inside the collector gate: about
-        # 1 ms for a planner request, which would otherwise delay the reply (see RequestMetrics for REST).
+        # The parsed body is freed once the RPC is over (its reply sent), inside the collector gate: freeing
+        # a planner request would otherwise delay the reply (see RequestMetrics for REST).
         keep = _Kept(self.rt)
         context.add_done_callback(keep.release)
         try:

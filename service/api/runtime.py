@@ -21,10 +21,12 @@ from pydantic import BaseModel
 from service.api.auth import ApiKeys, load_keys
 from service.api.collector import CollectorGate, collector_paused
 from service.api.inference import Batched, InferenceCore, PredictSpec, QueueFull
-from service.api.limits import admit_map, check_limits
 from service.api.metrics import ServerMetrics
 from service.api.model_loader import LoadedModel
-from service.api.schemas import (
+from service.api.settings import ServerSettings
+from service.api.wait_bound import WaitBound
+from service.contract.limits import check_limits
+from service.contract.schemas import (
     EncodeRequest,
     EncodeResponse,
     HeatmapsRequest,
@@ -34,8 +36,7 @@ from service.api.schemas import (
     SurrogatesRequest,
     SurrogatesResponse,
 )
-from service.api.settings import ServerSettings
-from service.api.wait_bound import WaitBound
+from service.occupancy.polylines import admit_map
 
 __all__ = ["INLINE_ALONE_BYTES", "INLINE_PARSE_BYTES", "Request", "Runtime", "warmup_request"]
 
@@ -131,7 +132,7 @@ class Runtime:
         """`fn(*args)`: a body's parse or conversion, on the loop when small or alone, else on the parsing thread.
 
         Alone (the only admitted request, which both transports count before converting), the hop to the
-        parsing thread and back would only add its cost (about 0.4 ms on a 330 KiB planner request here).
+        parsing thread and back would only add its cost (docs/server.md, Measurements).
         """
         if size <= INLINE_PARSE_BYTES or (self.in_flight <= 1 and size <= INLINE_ALONE_BYTES):
             return collector_paused(fn, *args)

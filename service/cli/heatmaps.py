@@ -7,11 +7,12 @@ import sys
 
 from pydantic import ValidationError
 
-from service.api.limits import admit_map, check_limits
-from service.api.schemas import HeatmapsRequest
-from service.cli.io import BadInput, format_validation_error, read_json, run_guarded
+from service.cli.io import invalid_request, read_json
 from service.cli.serving_engine import add_model_argument, engine_from_args
+from service.contract.limits import check_limits
+from service.contract.schemas import HeatmapsRequest
 from service.occupancy.plot import heatmaps_png
+from service.occupancy.polylines import admit_map
 
 __all__ = ["register"]
 
@@ -46,31 +47,28 @@ def _request(path: str, args: argparse.Namespace) -> HeatmapsRequest:
     try:
         req = HeatmapsRequest.model_validate(body)
     except ValidationError as exc:
-        lines = [f"{e['field']}: {e['message']}" for e in format_validation_error(exc)]
-        raise BadInput("invalid request:\n  " + "\n  ".join(lines)) from None
+        raise invalid_request(exc) from None
     check_limits(req)
     return admit_map(req)
 
 
 def _run(args: argparse.Namespace) -> int:
-    def go() -> None:
-        req = _request(args.scene, args)
-        engine = engine_from_args(args)
-        pred = engine.predict([req.scene], req.predictor, req.steps, req.dt_s, req.grid)[0]
-        if args.png:
-            png = heatmaps_png(
-                pred.array,
-                pred.grid,
-                pred.times_s,
-                req.scene,
-                candidates=req.candidates,
-                title=f"{engine.model_info(req.predictor).name}: {req.scene.scene_id or ''}",
-            )
-            with open(args.png, "wb") as f:
-                f.write(png)
-            print(f"wrote {args.png}", file=sys.stderr)
-            return
-        resp = engine.heatmaps(req, prediction=pred)
-        sys.stdout.write(resp.model_dump_json() + "\n")
-
-    return run_guarded(go)
+    req = _request(args.scene, args)
+    engine = engine_from_args(args)
+    pred = engine.predict([req.scene], req.predictor, req.steps, req.dt_s, req.grid)[0]
+    if args.png:
+        png = heatmaps_png(
+            pred.array,
+            pred.grid,
+            pred.times_s,
+            req.scene,
+            candidates=req.candidates,
+            title=f"{engine.model_info(req.predictor).name}: {req.scene.scene_id or ''}",
+        )
+        with open(args.png, "wb") as f:
+            f.write(png)
+        print(f"wrote {args.png}", file=sys.stderr)
+        return 0
+    resp = engine.heatmaps(req, prediction=pred)
+    sys.stdout.write(resp.model_dump_json() + "\n")
+    return 0

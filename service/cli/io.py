@@ -1,4 +1,4 @@
-"""Shared plumbing of the offline subcommands: read a body, validate it, report errors cleanly."""
+"""Shared plumbing of the offline subcommands: read a body and validate it; bad input is `BadInput`."""
 
 from __future__ import annotations
 
@@ -9,49 +9,18 @@ from typing import TypeVar
 
 from pydantic import BaseModel, ValidationError
 
-from service.api.limits import Limits, check_limits
-from service.errors import RequestError
+from service.contract.errors import BadInput, RequestError, field_errors
+from service.contract.limits import Limits, check_limits
 
-__all__ = ["BadInput", "format_validation_error", "load_request", "read_json", "run_guarded"]
+__all__ = ["invalid_request", "load_request", "read_json"]
 
 M = TypeVar("M", bound=BaseModel)
 
 
-class BadInput(Exception):
-    """Input the user must fix: printed on stderr, exit code 2."""
-
-
-_UNION_STEPS = frozenset({"str", "list[any]", "records", "columns"})
-
-
-def _loc(loc: tuple[int | str, ...]) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        elif part.startswith(("function-", "tagged-union")):
-            continue
-        else:
-            out += ("." if out else "") + part
-    return out or "body"
-
-
-def format_validation_error(exc: ValidationError) -> list[dict[str, str]]:
-    """Pydantic errors as [{'field': 'scene.participants[1].track', 'message': ...}]."""
-    out = []
-    for err in exc.errors():
-        # Union steps, not fields: "records"/"columns" are the two forms of states (schemas.TrackStates).
-        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p in _UNION_STEPS))
-        msg = err["msg"]
-        if msg.startswith("Value error, "):
-            msg = msg[len("Value error, ") :]
-        field = _loc(loc)
-        # Model-level checks name their sub-field as a "name: reason" prefix; fold it into the path.
-        head, sep, rest = msg.partition(": ")
-        if sep and head.isidentifier():
-            field, msg = f"{field}.{head}" if field != "body" else head, rest
-        out.append({"field": field, "message": msg})
-    return out
+def invalid_request(exc: ValidationError) -> BadInput:
+    """A body that failed validation, one line per field (the fields REST and gRPC name too)."""
+    lines = [f"{e['field']}: {e['message']}" for e in field_errors(exc.errors())]
+    return BadInput("invalid request:\n  " + "\n  ".join(lines))
 
 
 def read_json(path: str, limits: Limits | None = None) -> object:
@@ -77,24 +46,9 @@ def load_request(path: str, model: type[M], limits: Limits | None = None) -> M:
     try:
         obj = model.model_validate(raw)
     except ValidationError as exc:
-        lines = [f"{e['field']}: {e['message']}" for e in format_validation_error(exc)]
-        raise BadInput("invalid request:\n  " + "\n  ".join(lines)) from None
+        raise invalid_request(exc) from None
     try:
         check_limits(obj, lim)
     except RequestError as exc:
         raise BadInput(str(exc)) from None
     return obj
-
-
-def run_guarded(fn: object) -> int:
-    """Run `fn()`; bad input becomes a message on stderr and exit 2, never a traceback."""
-    assert callable(fn)
-    try:
-        fn()
-    except BadInput as exc:
-        print(f"pora: error: {exc}", file=sys.stderr)
-        return 2
-    except RequestError as exc:
-        print(f"pora: error: {exc}", file=sys.stderr)
-        return 2
-    return 0

@@ -22,6 +22,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from service.contract.errors import BadInput
+
 __all__ = ["register"]
 
 PHASE_NAMES = ("decoder-gan", "encoder", "finetune-decoder", "end-to-end")
@@ -76,7 +78,7 @@ def _overrides(args: argparse.Namespace, cls: Any, only: tuple[str, ...] | None 
 
 def _common(p: argparse.ArgumentParser) -> None:
     from service.occupancy.networks import ModelConfig
-    from service.occupancy.training.config import PhaseConfig
+    from service.training.config import PhaseConfig
 
     p.add_argument(
         "--data",
@@ -101,17 +103,17 @@ def _model_config(args: argparse.Namespace) -> Any:
 
 
 def _guard_holdout(paths: list[Path]) -> None:
-    from service.occupancy.training.cache import dataset_info
+    from service.training.cache import dataset_info
 
     for d in paths:
         if "holdout" in Path(d).resolve().parts or dataset_info(d).get("holdout"):
-            raise SystemExit(f"{d} is holdout data: evaluation only, never training (SPEC section 10)")
+            raise BadInput(f"--data {d} is holdout data: evaluation only, never training (SPEC section 10)")
 
 
 def _phase(args: argparse.Namespace) -> int:
-    from service.occupancy.training.config import PhaseConfig
-    from service.occupancy.training.phases import run_phase
-    from service.occupancy.training.pipeline import cache_paths, phase_config
+    from service.training.config import PhaseConfig
+    from service.training.phases import run_phase
+    from service.training.pipeline import cache_paths, phase_config
 
     _guard_holdout(args.data)
     mcfg = _model_config(args)
@@ -125,8 +127,8 @@ def _phase(args: argparse.Namespace) -> int:
 
 
 def _pipeline(args: argparse.Namespace) -> int:
-    from service.occupancy.training.config import PhaseConfig
-    from service.occupancy.training.pipeline import cache_paths, run_baseline, run_pipeline
+    from service.training.config import PhaseConfig
+    from service.training.pipeline import cache_paths, run_baseline, run_pipeline
 
     _guard_holdout(args.data)
     mcfg = _model_config(args)
@@ -141,7 +143,7 @@ def _pipeline(args: argparse.Namespace) -> int:
     )
     print(json.dumps(result, indent=1))
     if args.export:
-        from service.occupancy.training.export import export_run
+        from service.training.export import export_run
 
         name, version = args.export.split("/", 1)
         manifest = export_run(
@@ -161,14 +163,13 @@ def _pipeline(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from service.occupancy.evaluation_report import evaluate_sets, format_tables
     from service.occupancy.kinematic import KinematicPredictor
     from service.occupancy.predictor import Predictor
     from service.occupancy.prior_eval import ConstantVelocityFootprint
+    from service.training.evaluation_report import evaluate_sets, format_tables
 
     if not args.data and not args.recordings:
-        print("error: --data: give at least one --data or --recordings set", file=sys.stderr)
-        return 2
+        raise BadInput("--data: give at least one --data or --recordings set")
     predictors: dict[str, Predictor] = {}
     if args.weights is not None or args.model is not None:
         predictors["learned"] = _learned(args.weights, args.model)
@@ -176,8 +177,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         try:
             predictors["fitted-prior"] = _fitted_prior(args.prior)
         except (LookupError, OSError, ValueError) as exc:
-            print(f"error: --prior: {exc}", file=sys.stderr)
-            return 2
+            raise BadInput(f"--prior: {exc}") from None
     predictors["kinematic"] = KinematicPredictor()
     predictors["cv-footprint"] = ConstantVelocityFootprint()
     res = evaluate_sets(predictors, args.data, args.recordings, args.limit, not args.quiet, plots=args.plots)
@@ -190,7 +190,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _learned(weights: Path | None, model: str | None) -> Any:
     """A run's weights (its config.json beside them) or a stored model, as a LearnedPredictor."""
     if model is not None:
-        from model_store.loader import load_predictor
+        from service.occupancy.stored import load_predictor
 
         return load_predictor(model)
     from safetensors.torch import load_file
@@ -217,7 +217,7 @@ def _fitted_prior(spec: str) -> Any:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from service.occupancy.training.export import export_run
+    from service.training.export import export_run
 
     manifest = export_run(
         args.run,
@@ -236,9 +236,9 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from model_store.loader import load_predictor
     from model_store.store import ModelStore
-    from service.occupancy.training.collisions import calibrate_beta
+    from service.occupancy.stored import load_predictor
+    from service.training.collisions import calibrate_beta
 
     _guard_holdout(args.data)
     store = ModelStore()
@@ -257,13 +257,13 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from service.occupancy.training.compare import compare
-    from service.occupancy.training.pipeline import cache_paths
+    from service.training.compare import compare
+    from service.training.pipeline import cache_paths
 
     _guard_holdout(args.data)
     mcfg = _model_config(args)
     caches = cache_paths(args.data, mcfg, args.cache_dir, progress=not args.quiet)
-    from service.occupancy.training.config import PhaseConfig
+    from service.training.config import PhaseConfig
 
     ov = {k: v for k, v in _overrides(args, PhaseConfig).items() if k != "seed"}
     res = compare(caches, args.out, mcfg, list(range(args.seeds)), args.scale, progress=not args.quiet, overrides=ov)

@@ -31,11 +31,11 @@ from typing import Any
 
 import numpy as np
 
-from service.api.schemas import Scene
-from service.errors import EncoderUnavailable
+from service.contract.errors import EncoderUnavailable
+from service.contract.schemas import Scene
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicConfig, kinematic_heatmaps
-from service.scene_arrays import SceneArrays, scene_arrays
+from service.occupancy.scene_arrays import SceneArrays, scene_arrays
 
 __all__ = [
     "ACCEL_EDGES",

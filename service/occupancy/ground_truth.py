@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from service.api.schemas import DEFAULT_FOOTPRINTS, Scene
+from service.contract.schemas import DEFAULT_FOOTPRINTS, Scene
 from service.occupancy.av2_format import (
     AV_TRACK_ID,
     OBSERVED_STEPS,
@@ -26,7 +26,7 @@ from service.occupancy.av2_format import (
 )
 from service.occupancy.grid import GridSpec
 from service.occupancy.raster import rasterize_polygons, rasterize_rectangles
-from service.scene_arrays import ego_grid
+from service.occupancy.scene_arrays import ego_grid
 
 __all__ = ["drivable_mask", "find_sample_files", "footprints_at", "ground_truth_heatmaps", "load_sample"]
 

@@ -24,11 +24,11 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from service.api.schemas import Scene
-from service.errors import EncoderUnavailable
+from service.contract.errors import EncoderUnavailable
+from service.contract.schemas import Scene
 from service.occupancy.grid import GridSpec
-from service.risk.motion import propagate_ctra_each
-from service.scene_arrays import SceneArrays, scene_arrays
+from service.occupancy.motion import propagate_ctra_each
+from service.occupancy.scene_arrays import SceneArrays, scene_arrays
 
 __all__ = ["KinematicConfig", "KinematicPredictor", "Spread", "kinematic_heatmaps"]
 

@@ -19,15 +19,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from service.api.schemas import Scene
-from service.errors import RequestError
+from service.contract.errors import RequestError
+from service.contract.schemas import Scene
 from service.occupancy.allocator import keep_freed_memory
 from service.occupancy.context import drivable_channel, kinematic_prior_logits
 from service.occupancy.features import SceneFeatures, collate, scene_features, trim_padding
 from service.occupancy.grid import GridSpec
 from service.occupancy.networks import ModelConfig, OccupancyNet
 from service.occupancy.networks.model import feature_tensors, prior_logits
-from service.scene_arrays import scene_arrays, scene_tracks
+from service.occupancy.scene_arrays import scene_arrays, scene_tracks
 
 __all__ = ["EncoderHandover", "LearnedPredictor", "model_grid"]
 

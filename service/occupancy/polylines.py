@@ -14,13 +14,17 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
+from typing import TypeVar
 
 import numpy as np
 
-from service.api.schemas import Crosswalk, DrivableArea, Lane, MapData
+from service.contract.limits import Limits
+from service.contract.schemas import Crosswalk, DrivableArea, Lane, MapData, Scene
 from service.occupancy.features import FeatureConfig
 
-__all__ = ["CORNER_DEG", "MODEL_SPACING_M", "map_points", "resample_map", "resample_polyline"]
+__all__ = ["CORNER_DEG", "MODEL_SPACING_M", "admit_map", "resample_map", "resample_polyline"]
+
+T = TypeVar("T")
 
 _FC = FeatureConfig()
 MODEL_SPACING_M: float = _FC.polyline_max_len_m / (_FC.polyline_points - 1)  # 30 m / 9 = 3.33 m
@@ -66,14 +70,6 @@ def resample_polyline(
     return res[:-1] if closed else res
 
 
-def map_points(m: MapData) -> int:
-    """Every point of every polyline and polygon of the map (what `max_map_points` bounds)."""
-    n = sum(len(a.polygon) for a in m.drivable_areas) + sum(len(c.polygon) for c in m.crosswalks)
-    for ln in m.lanes:
-        n += len(ln.centerline) + len(ln.left_boundary or ()) + len(ln.right_boundary or ())
-    return n
-
-
 def resample_map(m: MapData, above_points: int, spacing_m: float = MODEL_SPACING_M) -> MapData:
     """The map with every polyline of more than `above_points` points resampled; `m` itself when none is."""
 
@@ -106,3 +102,16 @@ def resample_map(m: MapData, above_points: int, spacing_m: float = MODEL_SPACING
     areas = [DrivableArea.model_construct(polygon=fit(a.polygon, True, 3)) for a in m.drivable_areas]
     cws = [Crosswalk.model_construct(id=c.id, polygon=fit(c.polygon, True, 3)) for c in m.crosswalks]
     return MapData.model_construct(lanes=lanes, drivable_areas=areas, crosswalks=cws)
+
+
+def admit_map(request: T, limits: Limits | None = None) -> T:
+    """The request with its scene's polylines of more than `max_polyline_points` points resampled
+    (`resample_map`); the request itself when there are none. After `check_limits`."""
+    lim = limits or Limits()
+    scene = getattr(request, "scene", None)
+    if not isinstance(scene, Scene) or scene.map is None:
+        return request
+    fitted = resample_map(scene.map, lim.max_polyline_points)
+    if fitted is scene.map:
+        return request
+    return request.model_copy(update={"scene": scene.model_copy(update={"map": fitted})})  # type: ignore[attr-defined]

@@ -16,14 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from service.api.schemas import Scene
-from service.errors import EncoderUnavailable
+from service.contract.errors import EncoderUnavailable
+from service.contract.schemas import Scene
 from service.occupancy.grid import GridSpec
 from service.occupancy.metrics import ECE_BINS, MetricAccumulator
 from service.occupancy.predictor import Predictor
 from service.occupancy.raster import rasterize_polygons, rasterize_rectangles
 from service.occupancy.readers.recording import Recording, future_positions, to_scene
-from service.scene_arrays import ego_grid, scene_arrays
+from service.occupancy.scene_arrays import ego_grid, scene_arrays
 
 __all__ = ["ConstantVelocityFootprint", "EvalCase", "reliability_png", "score", "truth_heatmaps"]
 
@@ -43,7 +43,7 @@ def truth_heatmaps(rec: Recording, t0: float, scene: Scene, grid: GridSpec, time
     out = np.zeros((len(times_s), grid.rows, grid.cols), dtype=np.float32)
     if not others:
         return out
-    from service.api.schemas import DEFAULT_FOOTPRINTS
+    from service.contract.schemas import DEFAULT_FOOTPRINTS
 
     ids = [t.track_id for t in others]
     fut = future_positions(rec, t0, times_s, ids)  # [M, K, 3]

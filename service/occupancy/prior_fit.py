@@ -44,9 +44,9 @@ from service.occupancy.fitted_prior import (
     accel_bin,
     speed_bin,
 )
+from service.occupancy.motion import propagate_ctra_each
 from service.occupancy.readers.recording import Recording, future_positions, present_ids, to_scene
-from service.risk.motion import propagate_ctra_each
-from service.scene_arrays import scene_arrays
+from service.occupancy.scene_arrays import scene_arrays
 
 __all__ = [
     "SIGMA_GRID",
@@ -112,7 +112,7 @@ def motion_samples(
     present = np.concatenate([[True], arr.other_last_seen <= 1e-6])
     # the state of every participant, the ego first: MotionState fields stacked
     fields = ("x", "y", "heading", "speed", "accel", "yaw_rate")
-    from service.risk.motion import MotionState
+    from service.occupancy.motion import MotionState
 
     both = MotionState(*(np.concatenate([getattr(arr.ego, f), getattr(arr.others, f)])[present] for f in fields))
     ids = [p.id for p, keep in zip(parts, present, strict=True) if keep]

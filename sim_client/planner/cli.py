@@ -5,18 +5,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 from pathlib import Path
 from typing import Any
+
+from service.contract.errors import BadInput
 
 __all__ = ["register"]
 
 DRIVER_CHOICES = ["pora", "ttc1", "ttc2", "density", "sumo"]
 
 
-def _fail(field: str, message: str) -> int:
-    print(f"pora plan: {field}: {message}", file=sys.stderr)
-    return 2
+def _fail(field: str, message: str) -> BadInput:
+    """Refused input naming its option; `pora` prints it and exits 2 (the one CLI convention)."""
+    return BadInput(f"{field}: {message}")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -98,16 +99,16 @@ def planner_config(args: argparse.Namespace, scenario_dir: Path, driver: str, le
 def check_common(args: argparse.Namespace) -> int:
     """0, or 2 after naming the field that is wrong."""
     if not args.scenarios.is_dir():
-        return _fail("--scenarios", f"{args.scenarios} is not a folder")
+        raise _fail("--scenarios", f"{args.scenarios} is not a folder")
     hz = args.decision_hz
     if not (0 < hz <= 10) or abs(round(10.0 / hz) * hz - 10.0) > 1e-6:
-        return _fail("--decision-hz", "must divide SUMO's 10 steps per second (10, 5, 2.5, 2, 1, ...)")
+        raise _fail("--decision-hz", "must divide SUMO's 10 steps per second (10, 5, 2.5, 2, 1, ...)")
     if args.max_episode_s <= 0 or args.warmup_s < 0:
-        return _fail("--max-episode-s/--warmup-s", "must be positive")
+        raise _fail("--max-episode-s/--warmup-s", "must be positive")
     if args.w_risk < 0 or args.w_progress < 0 or args.w_comfort < 0:
-        return _fail("--w-risk/--w-progress/--w-comfort", "weights must be >= 0")
+        raise _fail("--w-risk/--w-progress/--w-comfort", "weights must be >= 0")
     if ":" not in args.server:
-        return _fail("--server", f"{args.server!r} is not HOST:PORT (the gRPC address)")
+        raise _fail("--server", f"{args.server!r} is not HOST:PORT (the gRPC address)")
     return 0
 
 
@@ -118,9 +119,9 @@ def _run(args: argparse.Namespace) -> int:
     scen = args.scenarios / args.scenario
     if not (scen / "scenario.json").exists():
         names = sorted(p.name for p in args.scenarios.iterdir() if (p / "scenario.json").exists())
-        return _fail("--scenario", f"no scenario {args.scenario!r} in {args.scenarios} (have: {', '.join(names)})")
+        raise _fail("--scenario", f"no scenario {args.scenario!r} in {args.scenarios} (have: {', '.join(names)})")
     if not (scen / f"{args.level}.rou.xml").exists():
-        return _fail("--level", f"{scen.name} has no demand level {args.level!r}")
+        raise _fail("--level", f"{scen.name} has no demand level {args.level!r}")
     from sim_client.planner.loop import run_episode
 
     cfg = planner_config(args, scen, args.metric, args.level, args.seed)
@@ -134,7 +135,7 @@ def _run(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(row, indent=1, default=float) + "\n")
     if args.png is not None:
         if args.metric == "sumo" or not run.decisions:
-            return _fail("--png", "SUMO's driver makes no decisions to draw")
+            raise _fail("--png", "SUMO's driver makes no decisions to draw")
         _draw(args, run, cfg)
         print(f"picture: {args.png}")
     return 0
@@ -143,7 +144,7 @@ def _run(args: argparse.Namespace) -> int:
 def _draw(args: argparse.Namespace, run: Any, cfg: Any) -> None:
     import numpy as np
 
-    from service.api.grpc_stubs import pora_pb2 as pb
+    from service.contract.grpc_stubs import pora_pb2 as pb
     from sim_client.planner.figure import pick_decision, plot_episode
     from sim_client.planner.transport import PlannerTransport, scene_bytes
 

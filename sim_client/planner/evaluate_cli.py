@@ -61,33 +61,37 @@ def _evaluate(args: argparse.Namespace) -> int:
     metrics = tuple(m.strip() for m in args.metrics.split(",") if m.strip())
     bad = [m for m in metrics if m not in METRICS]
     if bad or not metrics:
-        return _fail("--metrics", f"unknown {bad}; choose from {', '.join(METRICS)}")
+        raise _fail("--metrics", f"unknown {bad}; choose from {', '.join(METRICS)}")
     if args.stress:
-        return _fail("--stress", "no stress families exist yet (the validity issue adds them)")
+        raise _fail(
+            "--stress",
+            "not run by the planner yet: build a stressed catalogue with `pora sim scenarios --stress ...` "
+            "and give it as --scenarios",
+        )
     if args.episodes < 1:
-        return _fail("--episodes", "must be at least 1")
+        raise _fail("--episodes", "must be at least 1")
     if not 0 <= args.calibration_seeds < args.episodes:
-        return _fail("--calibration-seeds", "must leave at least one test seed (0 <= it < --episodes)")
+        raise _fail("--calibration-seeds", "must leave at least one test seed (0 <= it < --episodes)")
     try:
         sweep = tuple(float(w) for w in args.sweep.split(",")) if args.sweep else (args.w_risk,)
     except ValueError:
-        return _fail("--sweep", f"{args.sweep!r} is not a comma-separated list of numbers")
+        raise _fail("--sweep", f"{args.sweep!r} is not a comma-separated list of numbers") from None
     if any(w < 0 for w in sweep):
-        return _fail("--sweep", "weights must be >= 0")
+        raise _fail("--sweep", "weights must be >= 0")
     all_scen = sorted(p for p in args.scenarios.iterdir() if (p / "scenario.json").exists())
     if args.scenario_names:
         names = [n.strip() for n in args.scenario_names.split(",")]
         missing = [n for n in names if not (args.scenarios / n / "scenario.json").exists()]
         if missing:
-            return _fail("--scenario-names", f"not in {args.scenarios}: {', '.join(missing)}")
+            raise _fail("--scenario-names", f"not in {args.scenarios}: {', '.join(missing)}")
         all_scen = [args.scenarios / n for n in names]
     if not all_scen:
-        return _fail("--scenarios", f"no scenarios in {args.scenarios}")
+        raise _fail("--scenarios", f"no scenarios in {args.scenarios}")
     levels = tuple(lv.strip() for lv in args.levels.split(","))
     for scen in all_scen:
         for lv in levels:
             if not (scen / f"{lv}.rou.xml").exists():
-                return _fail("--levels", f"{scen.name} has no demand level {lv!r}")
+                raise _fail("--levels", f"{scen.name} has no demand level {lv!r}")
 
     from tqdm import tqdm
 
@@ -115,7 +119,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         rows = read_rows(args.out / "episodes.csv")
         if not rows:
-            return _fail("--out", f"no episodes.csv rows in {args.out}")
+            raise _fail("--out", f"no episodes.csv rows in {args.out}")
     else:
         rows = evaluate(plan, args.out, args.executor, args.workers, args.address, progress)
     bar.close()

@@ -21,9 +21,9 @@ from typing import Any
 import grpc
 import numpy as np
 
-from service.api.grpc_stubs import pora_pb2 as pb
-from service.api.proto_convert import to_proto
-from service.api.schemas import Scene
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.proto_convert import to_proto
+from service.contract.schemas import Scene
 from sim_client.planner import wire
 
 __all__ = ["PlannerTransport", "candidates_pb", "scene_bytes"]

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from service.api.schemas import HeatmapsResponse, PoraResponse
+from service.contract.schemas import HeatmapsResponse, PoraResponse
 from sim_client.clients import PoraClient
 from sim_client.study.scoring import frame_scenes
 from sim_client.study.stats import bootstrap, roc_auc
@@ -25,7 +25,7 @@ __all__ = ["beta_sweep", "choose_beta"]
 
 
 def _dims(scene_json: str) -> tuple[dict[str, float], dict[str, float]]:
-    from service.api.schemas import Scene
+    from service.contract.schemas import Scene
 
     scene = Scene.model_validate_json(scene_json)
     la, wa = scene.ego.footprint

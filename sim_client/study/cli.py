@@ -4,30 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from service.contract.errors import BadInput
+from sim_client.cli_guard import guard
+
 __all__ = ["add_stress_args", "register"]
 
 LEVELS = ("low", "free", "congested")
-
-
-def _fail(cmd: str, msg: str) -> int:
-    print(f"pora study {cmd}: error: {msg}", file=sys.stderr)
-    return 2
-
-
-def _guard(cmd: str, fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
-    def run(args: argparse.Namespace) -> int:
-        try:
-            return fn(args)
-        except (ValueError, FileNotFoundError, KeyError) as exc:
-            return _fail(cmd, str(exc).strip("'\""))
-
-    return run
 
 
 def _unit(name: str) -> Callable[[str], float]:
@@ -139,14 +126,14 @@ def _separation(args: argparse.Namespace) -> int:
     else:
         corpus = Path(args.corpus)
         if not (corpus / "labels.jsonl").is_file():
-            return _fail("separation", f"--corpus {corpus}: no labels.jsonl (build one with `pora study corpus`)")
+            raise BadInput(f"--corpus {corpus}: no labels.jsonl (build one with `pora study corpus`)")
         if not args.server:
-            return _fail("separation", "--server: required unless --frames gives scored frames")
+            raise BadInput("--server: required unless --frames gives scored frames")
         from sim_client.clients import PoraClient
 
         labels = read_labels(corpus, args.frame_stride)
         if not labels:
-            return _fail("separation", f"--corpus {corpus}: no frames")
+            raise BadInput(f"--corpus {corpus}: no frames")
         with PoraClient(args.server, api_key=args.api_key, timeout_s=120.0) as client:
             client.wait_ready(60.0)
             rows = score_frames(corpus, labels, client, progress=not args.quiet)
@@ -167,7 +154,7 @@ def _separation(args: argparse.Namespace) -> int:
         (out / name).write_text(json.dumps(rep, indent=1) + "\n")
         results[split] = rep
     if "test" not in results:
-        return _fail("separation", "no frame falls in the test split (name test networks with --test-networks)")
+        raise BadInput("no frame falls in the test split (name test networks with --test-networks)")
     kl = {m: v["overall"]["kl"]["value"] for m, v in results["test"]["metrics"].items()}
     write_histograms(out, f, "test", kl)
     _print_table(results["test"])
@@ -205,9 +192,9 @@ def _beta(args: argparse.Namespace) -> int:
 
     corpus = Path(args.corpus)
     if not (corpus / "labels.jsonl").is_file():
-        return _fail("beta", f"--corpus {corpus}: no labels.jsonl (build one with `pora study corpus`)")
+        raise BadInput(f"--corpus {corpus}: no labels.jsonl (build one with `pora study corpus`)")
     if any(b < 0 or b > 50 for b in args.betas):
-        return _fail("beta", f"--betas: each in [0, 50]; got {args.betas}")
+        raise BadInput(f"--betas: each in [0, 50]; got {args.betas}")
     combos = _combos(sorted(set(args.betas) | {0.0}), args.weightings)
     labels = read_labels(corpus, args.frame_stride)
     splits = assign_splits([r["network"] for r in labels], args.test_networks)
@@ -241,7 +228,7 @@ def _correlation(args: argparse.Namespace) -> int:
 
     corpus = Path(args.corpus)
     if not (corpus / "labels.jsonl").is_file():
-        return _fail("correlation", f"--corpus {corpus}: no labels.jsonl (build one with `pora study corpus`)")
+        raise BadInput(f"--corpus {corpus}: no labels.jsonl (build one with `pora study corpus`)")
     labels = read_labels(corpus, args.frame_stride)
     t0 = time.perf_counter()
     with PoraClient(args.server, api_key=args.api_key, timeout_s=120.0) as client:
@@ -365,7 +352,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--only", nargs="+", metavar="NAME", help="use only these scenarios")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_stress_args(p)
-    p.set_defaults(func=_guard("corpus", _corpus))
+    p.set_defaults(func=guard(_corpus))
 
     p = sub.add_parser(
         "separation",
@@ -385,7 +372,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--test-networks", nargs="+", metavar="NAME", help="the networks of the test split")
     p.add_argument("--frames", help="recompute the figures from an existing frames.csv (no server)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_guard("separation", _separation))
+    p.set_defaults(func=guard(_separation))
 
     p = sub.add_parser(
         "beta",
@@ -407,7 +394,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--test-networks", nargs="+", metavar="NAME", help="the networks of the test split")
     p.add_argument("--api-key", help="API key, when the server asks for one")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_guard("beta", _beta))
+    p.set_defaults(func=guard(_beta))
 
     p = sub.add_parser(
         "correlation",
@@ -422,7 +409,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--frame-stride", type=_positive_int, default=1, help="use every n-th frame (default 1)")
     p.add_argument("--api-key", help="API key, when the server asks for one")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_guard("correlation", _correlation))
+    p.set_defaults(func=guard(_correlation))
 
     p = sub.add_parser(
         "rates",
@@ -438,4 +425,4 @@ def register(subparsers: Any) -> None:
     p.add_argument("--work", default="/tmp/pora-study-rates", help="folder for the stressed route files")
     p.add_argument("--json", help="also write the rows as JSON here")
     add_stress_args(p, many=True)
-    p.set_defaults(func=_guard("rates", _rates))
+    p.set_defaults(func=guard(_rates))

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from service.api.schemas import HeatmapsResponse, PoraResponse
+from service.contract.schemas import HeatmapsResponse, PoraResponse
 from service.occupancy.av2_format import read_scenario
 from service.occupancy.ground_truth import find_sample_files
 from sim_client.clients import PoraClient

@@ -14,7 +14,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from service.api.schemas import PoraResponse, SurrogatesResponse
+from service.contract.schemas import PoraResponse, SurrogatesResponse
 from service.occupancy.av2_format import read_map, read_scenario, to_scene
 from service.occupancy.ground_truth import find_sample_files
 from sim_client.clients import PendingCall, PoraClient

@@ -27,7 +27,7 @@ INEXPRESSIBLE = [
     re.compile(p)
     for p in (
         r"must be strictly increasing",  # track, candidate and trajectory t_s; heatmap times_s
-        r"columns must have equal lengths",  # states as columns (service/api/state_columns.py)
+        r"columns must have equal lengths",  # states as columns (service/contract/state_columns.py)
         r"ego_id .* is not among the participants' ids",
         r"(participant|candidate) ids must be unique",
         r"^heatmaps\.data: ",  # base64 that decodes to K x rows x cols values in [0, 1]

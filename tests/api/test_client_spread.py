@@ -10,8 +10,8 @@ import re
 
 import httpx
 
-from service.api.schemas import PoraRequest, PoraResponse
 from service.api.server import BackgroundServer
+from service.contract.schemas import PoraRequest, PoraResponse
 from sim_client.clients import AsyncPoraClient, PoraClient, PoraGrpcClient, Retry, addresses
 from tests.api.bodies import pora_body
 

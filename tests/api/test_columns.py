@@ -13,11 +13,17 @@ import httpx
 import numpy as np
 import pytest
 
-from service.api.grpc_stubs import pora_pb2 as pb
 from service.api.model_loader import load_model
-from service.api.proto_convert import columns_from_proto, columns_to_proto, from_proto, request_from_proto, to_proto
-from service.api.schemas import HeatmapsRequest, PoraRequest, PoraResponse, SurrogatesRequest
 from service.cli.main import main
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.proto_convert import (
+    columns_from_proto,
+    columns_to_proto,
+    from_proto,
+    request_from_proto,
+    to_proto,
+)
+from service.contract.schemas import HeatmapsRequest, PoraRequest, PoraResponse, SurrogatesRequest
 from service.engine import Engine
 from tests.api.bodies import heatmaps_body, pora_body, surrogates_body
 

@@ -10,10 +10,10 @@ import httpx
 import numpy as np
 import pytest
 
-from service.api.limits import Limits, admit_map, check_limits
-from service.api.schemas import HeatmapsRequest, HeatmapsResponse
-from service.errors import LimitExceeded
-from service.occupancy.polylines import map_points
+from service.contract.errors import LimitExceeded
+from service.contract.limits import Limits, check_limits, map_points
+from service.contract.schemas import HeatmapsRequest, HeatmapsResponse
+from service.occupancy.polylines import admit_map
 from service.occupancy.readers.recording import to_scene
 from service.occupancy.readers.scenarionet import read_scenarionet
 from sim_client.scenarios import default_data_dir
@@ -93,9 +93,9 @@ def test_every_kind_of_recording_loads_through_heatmaps(http: httpx.Client, kind
 
 def test_the_learned_model_reads_the_resampled_waymo_map(waymo_body: dict) -> None:
     """The encoder's polyline features on the admitted (resampled) map: finite heatmaps."""
-    from model_store.loader import load_engine
+    from service.api.model_loader import load_model
 
     req = admit_map(HeatmapsRequest.model_validate(waymo_body))
-    engine = load_engine("production")
+    engine = load_model("production").engine
     pred = engine.predict([req.scene], "learned")[0]
     assert np.isfinite(pred.array).all() and pred.array.shape == (6, 192, 192)

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from service.api.schemas import Scene
 from service.cli.main import main
+from service.contract.schemas import Scene
 from service.occupancy.fitted_prior import (
     ACCEL_EDGES,
     CLASSES,
@@ -24,7 +24,7 @@ from service.occupancy.fitted_prior import (
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicConfig, KinematicPredictor, kinematic_heatmaps
 from service.occupancy.prior_fit import SIGMA_GRID, MotionSamples, brier_terms, fit_prior
-from service.scene_arrays import scene_arrays
+from service.occupancy.scene_arrays import scene_arrays
 
 FIXTURES = Path(__file__).parent / "fixtures"
 TIMES = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)

@@ -27,8 +27,8 @@ import torch
 
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicConfig, KinematicPredictor, kinematic_heatmaps
-from service.risk.motion import propagate_ctra_each
-from service.scene_arrays import SceneArrays, ego_grid, scene_arrays
+from service.occupancy.motion import propagate_ctra_each
+from service.occupancy.scene_arrays import SceneArrays, ego_grid, scene_arrays
 from tests.occupancy.test_scene_vectorised import _random_scene
 
 TIMES = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
@@ -141,7 +141,7 @@ def test_the_tolerance_rejects_a_grid_off_by_a_tenth_of_a_millimetre() -> None:
 
 def test_the_predictor_equals_the_previous_form_on_the_bench_scene() -> None:
     from bench.risk_bench import _scene
-    from service.api.schemas import Scene
+    from service.contract.schemas import Scene
 
     sc = Scene.model_validate(_scene(np.random.default_rng(0), m=31))
     got = KinematicPredictor().predict([sc], GridSpec(), TIMES)[0]

@@ -8,7 +8,7 @@ import itertools
 import numpy as np
 import pytest
 
-from service.api.schemas import DrivableArea, Lane, MapData
+from service.contract.schemas import DrivableArea, Lane, MapData
 from service.occupancy.features import FeatureConfig
 from service.occupancy.polylines import MODEL_SPACING_M, map_points, resample_map, resample_polyline
 

@@ -52,7 +52,7 @@ def test_the_served_fitted_prior_keeps_a_stopped_car(tmp_path: Path) -> None:
     import subprocess
     import sys
 
-    from service.api.schemas import HeatmapsResponse
+    from service.contract.schemas import HeatmapsResponse
 
     scene = tmp_path / "stopped.json"
     scene.write_text(_stopped_scene().model_dump_json())

@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from service.api.schemas import Scene
+from service.contract.schemas import Scene
 from service.occupancy.readers.argoverse1 import iter_argoverse1, t0_of
 from service.occupancy.readers.commonroad import read_commonroad
 from service.occupancy.readers.ethucy import read_ethucy

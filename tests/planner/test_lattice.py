@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from service.api.grpc_stubs import pora_pb2 as pb
+from service.contract.grpc_stubs import pora_pb2 as pb
 from sim_client.planner import wire
 from sim_client.planner.cost import CostWeights, off_road, total_cost
 from sim_client.planner.lattice import (

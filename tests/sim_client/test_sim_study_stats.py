@@ -104,7 +104,7 @@ def test_fisher_pooling_by_hand() -> None:
 def test_bilinear_sampling_of_a_heatmap_in_world_coordinates() -> None:
     import base64
 
-    from service.api.schemas import HeatmapsResponse
+    from service.contract.schemas import HeatmapsResponse
     from sim_client.study.correlation import sample_world
 
     grid = np.zeros((1, 4, 4), dtype=np.float32)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from service.api.schemas import SurrogatesRequest
+from service.contract.schemas import SurrogatesRequest
 from service.engine import Engine
 from sim_client.runner import SessionConfig, SumoSession
 from tests.rl.rl_helpers import build_straight_road

@@ -19,7 +19,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from service.api.schemas import ParticipantType
+from service.contract.schemas import ParticipantType
 from service.occupancy.readers.recording import RecordedTrack, Recording
 
 __all__ = ["OBSERVED_STEPS", "iter_argoverse1", "t0_of"]

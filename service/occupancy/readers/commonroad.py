@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.api.schemas import DrivableArea, Lane, MapData, ParticipantType
+from service.contract.schemas import DrivableArea, Lane, MapData, ParticipantType
 from service.occupancy.readers.recording import RecordedTrack, Recording
 
 __all__ = ["read_commonroad"]

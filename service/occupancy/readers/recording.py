@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.api.schemas import MapData, Participant, ParticipantType, Scene
+from service.contract.schemas import MapData, Participant, ParticipantType, Scene
 
 __all__ = ["RecordedTrack", "Recording", "future_positions", "present_ids", "to_scene"]
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from service.api.schemas import Crosswalk, DrivableArea, Lane, MapData, ParticipantType
+from service.contract.schemas import Crosswalk, DrivableArea, Lane, MapData, ParticipantType
 from service.occupancy.readers.recording import RecordedTrack, Recording
 
 __all__ = ["load_pickle", "read_scenarionet"]

@@ -5,13 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TypeVar
 
-from service.api.schemas import Candidate, HeatmapsRequest, PoraRequest, Scene, SurrogatesRequest
-from service.errors import LimitExceeded
-from service.occupancy.polylines import map_points, resample_map
+from service.contract.errors import LimitExceeded
+from service.contract.schemas import Candidate, HeatmapsRequest, MapData, PoraRequest, Scene, SurrogatesRequest
 
 T = TypeVar("T")
 
-__all__ = ["Limits", "admit_map", "check_limits"]
+__all__ = ["Limits", "check_limits", "map_points"]
 
 
 @dataclass(frozen=True)
@@ -20,7 +19,9 @@ class Limits:
     max_participants: int = 256
     max_track_states: int = 200  # per participant, and per candidate
     max_map_polylines: int = 2048
-    max_polyline_points: int = 500  # a longer polyline is resampled to the model's spacing (admit_map), not refused
+    max_polyline_points: int = (
+        500  # a longer polyline is resampled to the model's spacing (occupancy.polylines.admit_map), not refused
+    )
     max_map_points: int = 200_000  # every point of every map polyline together
     max_candidates: int = 1024
 
@@ -53,17 +54,12 @@ def _check_candidates(cands: list[Candidate], limits: Limits) -> None:
             raise LimitExceeded(f"candidates[{i}].states", "max_track_states", len(c.states), limits.max_track_states)
 
 
-def admit_map(request: T, limits: Limits | None = None) -> T:
-    """The request with its scene's polylines of more than `max_polyline_points` points resampled
-    (`service.occupancy.polylines`); the request itself when there are none. After `check_limits`."""
-    lim = limits or Limits()
-    scene = getattr(request, "scene", None)
-    if not isinstance(scene, Scene) or scene.map is None:
-        return request
-    fitted = resample_map(scene.map, lim.max_polyline_points)
-    if fitted is scene.map:
-        return request
-    return request.model_copy(update={"scene": scene.model_copy(update={"map": fitted})})  # type: ignore[attr-defined]
+def map_points(m: MapData) -> int:
+    """Every point of every polyline and polygon of the map (what `max_map_points` bounds)."""
+    n = sum(len(a.polygon) for a in m.drivable_areas) + sum(len(c.polygon) for c in m.crosswalks)
+    for ln in m.lanes:
+        n += len(ln.centerline) + len(ln.left_boundary or ()) + len(ln.right_boundary or ())
+    return n
 
 
 def check_limits(request: object, limits: Limits | None = None) -> None:

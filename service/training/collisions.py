@@ -26,18 +26,21 @@ from typing import Any, Literal
 import numpy as np
 from tqdm import tqdm
 
-from service.api.schemas import (
+from service.contract.schemas import (
     AVDimensions,
     CalibrationEpisode,
     CalibrationRequest,
     CandidateState,
     ParticipantDimensions,
 )
-from service.engine import Engine
 from service.occupancy.av2_format import AV_TRACK_ID, OBSERVED_STEPS, STEP_S, read_scenario
+from service.occupancy.grid import GridSpec
 from service.occupancy.ground_truth import find_sample_files, footprints_at
+from service.occupancy.prediction import default_offsets, predict_scenes
 from service.occupancy.predictor import Predictor
-from service.occupancy.training.cache import sample_dirs
+from service.occupancy.rectangles import overlap
+from service.training.cache import sample_dirs
+from service.training.calibrate import calibrate_request
 
 __all__ = [
     "CollisionLabels",
@@ -48,25 +51,6 @@ __all__ = [
 ]
 
 CollisionLabels = Literal["sumo", "overlap"]
-
-
-def _corners(c: np.ndarray, h: float, length: float, width: float) -> np.ndarray:
-    d = np.array(
-        [[length / 2, width / 2], [length / 2, -width / 2], [-length / 2, -width / 2], [-length / 2, width / 2]]
-    )
-    rot = np.array([[np.cos(h), -np.sin(h)], [np.sin(h), np.cos(h)]])
-    return c + d @ rot.T
-
-
-def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
-    for poly in (a, b):
-        for i in range(4):
-            e = poly[(i + 1) % 4] - poly[i]
-            n = np.array([-e[1], e[0]])
-            pa, pb = a @ n, b @ n
-            if pa.max() < pb.min() or pb.max() < pa.min():
-                return False
-    return True
 
 
 def find_overlap_episodes(root: Path, horizon_s: float = 3.0, progress: bool = True) -> list[dict[str, Any]]:
@@ -80,10 +64,10 @@ def find_overlap_episodes(root: Path, horizon_s: float = 3.0, progress: bool = T
             i = av.at(t0 + k)
             if i is None:
                 break
-            a = _corners(np.array([av.x[i], av.y[i]]), av.heading[i], av.length_m or 4.6, av.width_m or 1.9)
             xy, hd, ln, wd = footprints_at(s, t0 + k)
             near = np.flatnonzero(np.hypot(xy[:, 0] - av.x[i], xy[:, 1] - av.y[i]) < 15.0)
-            if any(_overlap(a, _corners(xy[j], hd[j], ln[j], wd[j])) for j in near):
+            av_box = (av.x[i], av.y[i], av.heading[i], av.length_m or 4.6, av.width_m or 1.9)
+            if overlap(*av_box, xy[near, 0], xy[near, 1], hd[near], ln[near], wd[near]).any():
                 hits.append({"sample": str(d), "t_after_t0_s": round(k * STEP_S, 3)})
                 break
     return hits
@@ -146,11 +130,11 @@ def find_sumo_collision_episodes(
     return hits
 
 
-def _episode(sample: Path, collision_after_s: float, engine: Engine, predictor: str) -> CalibrationEpisode:
+def _episode(sample: Path, collision_after_s: float, predictor: Predictor) -> CalibrationEpisode:
     from service.occupancy.ground_truth import load_sample
 
     scene, _, _ = load_sample(sample, history_steps=20)
-    pred = engine.predict([scene], predictor)[0]
+    pred = predict_scenes(predictor, [scene], GridSpec(), default_offsets())[0]  # the served defaults
     s = read_scenario(find_sample_files(sample)[0])
     av = s.track(AV_TRACK_ID)
     fut = av.timestep > OBSERVED_STEPS - 1
@@ -195,9 +179,6 @@ def calibrate_beta(
     `min_episodes` episodes the fitted value is recorded as `beta_fit` but not served: `beta`
     stays the SPEC default 1.0 and `calibrated` is false.
     """
-    from service.cli.calibrate import calibrate_request
-
-    engine = Engine(predictors={"model": predictor}, default="model")
     if labels == "sumo":
         found_all = [
             h for d in datasets for h in find_sumo_collision_episodes(Path(d), exclude_scenarios=exclude_scenarios)
@@ -222,7 +203,7 @@ def calibrate_beta(
             "labels": labels,
             "note": f"no collision episodes ({source}) in the calibration data; SPEC default kept",
         }
-    eps = [_episode(Path(h["sample"]), h["t_after_t0_s"], engine, "model") for h in found]
+    eps = [_episode(Path(h["sample"]), h["t_after_t0_s"], predictor) for h in found]
     resp, _ = calibrate_request(CalibrationRequest(episodes=eps, beta_max=beta_max, beta_step=beta_step))
     enough = len(eps) >= min_episodes
     grid = np.asarray(resp.curve["beta"])

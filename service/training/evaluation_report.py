@@ -40,7 +40,7 @@ def evaluate_sets(
 
     from service.occupancy.prior_eval import TIMES_S, recording_case, score
     from service.occupancy.prior_fit import recording_views
-    from service.occupancy.training.evaluate import evaluate_predictors
+    from service.training.evaluate import evaluate_predictors
 
     g = grid or GridSpec()
     out: dict[str, Any] = {"times_s": list(TIMES_S), "sets": {}}
@@ -51,8 +51,8 @@ def evaluate_sets(
             predictors, datasets, grid=g, limit=limit, progress=progress, examples=3 if plots else 0
         )
         if plots is not None:
-            from service.occupancy.training.plots import example_heatmaps_png
-            from service.occupancy.training.plots import reliability_png as pooled_png
+            from service.training.plots import example_heatmaps_png
+            from service.training.plots import reliability_png as pooled_png
 
             pooled_png(res, plots / "reliability.png")
             example_heatmaps_png(res.pop("_examples"), plots / "example_heatmaps.png")

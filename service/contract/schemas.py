@@ -3,7 +3,7 @@
 `pora score FILE`, `POST /pora` and the gRPC adapter all go through these models, so one
 JSON file gives the same numbers everywhere. Field names follow SPEC sections 4, 5 and 8.
 Validation here is static (types, finiteness, shapes, ordering); size limits are checked
-separately (`service.api.limits`) because they are configurable per deployment.
+separately (`service.contract.limits`) because they are configurable per deployment.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
-    JsonValue,
     PrivateAttr,
     Tag,
     field_validator,
@@ -28,10 +27,11 @@ from pydantic import (
 )
 from typing_extensions import TypedDict  # pydantic refuses typing.TypedDict before Python 3.12
 
-from service.api.state_columns import CandidateColumns, TrackColumns, is_columns, states_form
+from service.contract.state_columns import CandidateColumns, TrackColumns, is_columns, states_form
 
 __all__ = [
     "DEFAULT_FOOTPRINTS",
+    "WEIGHTING_NAMES",
     "AVDimensions",
     "CalibrationEpisode",
     "CalibrationRequest",
@@ -147,7 +147,7 @@ class TrackState(TypedDict):
     vy: NotRequired[Finite | None]  # m/s
 
 
-# States as a list of objects ("records") or as columns (service/api/state_columns.py). The tag picks
+# States as a list of objects ("records") or as columns (service/contract/state_columns.py). The tag picks
 # the form from the JSON type, so an error names the field in the form given ("records"/"columns"
 # are dropped from the error paths), never both forms' complaints at once.
 TrackStates = Annotated[
@@ -406,10 +406,9 @@ class Candidate(_Model):
         return v
 
 
-def _weighting_names() -> list[JsonValue]:
-    from service.risk.collision_probability import WEIGHTINGS  # lazily, as in the validator below
-
-    return list(sorted(WEIGHTINGS))
+# The names a request may give for the weighting f: the contract's vocabulary. Each has its
+# function in service.risk.collision_probability.WEIGHTINGS (a test keeps the two in step).
+WEIGHTING_NAMES = ("cosine", "linear", "quadratic", "uniform")
 
 
 class PoraParams(_Model):
@@ -418,7 +417,7 @@ class PoraParams(_Model):
     reaction_time_s: NonNegative = 1.0  # r in the AASHTO stopping sight distance
     decel_mps2: Positive = 3.4  # a in the AASHTO stopping sight distance
     # Name of f, the P(C|O) fall-off between phi and Phi; the schema lists the registered names.
-    weighting: str = Field(default="linear", json_schema_extra=lambda s: s.update(enum=_weighting_names()))
+    weighting: str = Field(default="linear", json_schema_extra={"enum": list(WEIGHTING_NAMES)})
     abort_threshold: Probability = 0.65
     brake_threshold: Probability = 0.9
     resolution_m: Positive | None = None  # AV-centred sampling; None: the heatmap resolution
@@ -429,10 +428,8 @@ class PoraParams(_Model):
             raise ValueError(
                 f"brake_threshold ({self.brake_threshold}) must not be below abort_threshold ({self.abort_threshold})"
             )
-        from service.risk.collision_probability import WEIGHTINGS
-
-        if self.weighting not in WEIGHTINGS:
-            raise ValueError(f"weighting {self.weighting!r} is unknown; known: {sorted(WEIGHTINGS)}")
+        if self.weighting not in WEIGHTING_NAMES:
+            raise ValueError(f"weighting {self.weighting!r} is unknown; known: {sorted(WEIGHTING_NAMES)}")
         return self
 
 

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.api.schemas import Participant, Scene
-from service.api.state_columns import TrackColumns, stack
+from service.contract.schemas import Participant, Scene
+from service.contract.state_columns import TrackColumns, stack
 from service.occupancy.grid import GridSpec
-from service.risk.motion import (
+from service.occupancy.motion import (
     ACCEL_LIMITS_MPS2,
     ESTIMATION_WINDOW_S,
     YAW_RATE_LIMIT,

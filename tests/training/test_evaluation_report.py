@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 
 from service.cli.main import main
-from service.occupancy.evaluation_report import METRICS
 from service.occupancy.fitted_prior import FittedPriorParams, FittedPriorPredictor
 from service.occupancy.kinematic import KinematicPredictor
 from service.occupancy.prior_eval import ConstantVelocityFootprint
-from service.occupancy.training.evaluate import evaluate_predictors
+from service.training.evaluate import evaluate_predictors
+from service.training.evaluation_report import METRICS
 from sim_client.scenarios import default_data_dir
 from tests.occupancy.test_fitted_prior import _params
 
-FIXTURES = Path(__file__).parent / "fixtures"
+FIXTURES = Path(__file__).parent.parent / "occupancy" / "fixtures"
 
 
 def test_evaluate_prints_every_predictor_and_metric(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
