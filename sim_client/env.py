@@ -10,13 +10,24 @@ held action from drifting off the road, which is what makes the action space lea
 
 Observation: the frozen encoder's latent of the AV's scene from the server (`/encode`), or with
 `observation="state"` a fixed-size vector of the nearest vehicles in the AV frame, followed by
-the AV's own state. Reward (the paper's `r = -alpha T - delta C - gamma R`, plus a collision
-penalty): T the time travelled in the step, C = 1 when TTC-2 of the planned trajectory is below
-2 s (a conflict, as the paper counts it), R the risk of the planned trajectory (the current
-action held over the heatmap horizon) by the chosen metric, all from the server.
-Each episode's totals come in info["pora_episode"] at its end (Monitor owns "episode").
-An episode ends at the route's end, at a collision (SUMO's own detector, cross-checked by
-footprint overlap) or when the AV leaves the road, and is truncated at the time limit.
+the AV's own state.
+
+Reward per decision step (the paper's `r = -alpha T - delta C - gamma R` with a progress term in
+front, and a collision penalty): `r = w_p * progress_m - alpha * T - delta * C - gamma * R`;
+progress_m the new distance gained along the route in the step, T the time travelled in the
+step, C = 1 when TTC-2 of the planned trajectory is below 2 s (a conflict, as the paper counts
+it), R the risk of the planned trajectory (the current action held over the heatmap horizon) by
+the chosen metric, all from the server. Without the progress term a controller that never
+arrives pays the same time whether it moves or not, and standing still removes every other
+penalty (docs/results/rl_study.md: the controllers learned to stand still).
+An episode ends at the destination (success: terminated, info["arrived"]), at a collision
+(SUMO's own detector, cross-checked by footprint overlap), when the AV leaves the road, or at
+the time limit (truncated): twice the time SUMO's driver is expected to take for the route
+(`expected_travel_time_s`). Every ending short of the destination charges the route left
+(`w_p * remaining_m`), so neither waiting out the clock nor crashing early escapes it.
+The reward's pieces are named (highway-env style) in info["reward_terms"] every step; each
+episode's totals, route completion and mean speed come in info["pora_episode"] at its end
+(Monitor owns "episode").
 """
 
 from __future__ import annotations
@@ -50,24 +61,36 @@ from sim_client.clients import PendingCall, PoraClient, PoraError, Retry
 from sim_client.runner import SessionConfig, StepStates, SumoSession, footprint_overlaps
 from sim_client.sumo_map import NetMap
 
-__all__ = ["METRICS", "EnvConfig", "PoraDrivingEnv", "RewardWeights"]
+__all__ = ["METRICS", "EnvConfig", "PoraDrivingEnv", "RewardWeights", "expected_travel_time_s"]
 
 Metric = Literal["pora", "ttc1", "ttc2", "density"]
 METRICS: tuple[Metric, ...] = ("pora", "ttc1", "ttc2", "density")
 AV_ID = "av"
 NEIGHBOURS = 8  # vehicles described by the "state" observation
+# The reward's named pieces (info["reward_terms"]), each already weighted: they sum to the reward.
+REWARD_TERMS = ("progress", "time", "conflict", "risk", "collision", "route_left")
 OVERLAP_SHRINK_M = 0.05  # bumpers that touch are not a collision (SUMO: a gap below 0 is, with mingap-factor 0)
 
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """r = -alpha * T - delta * C - gamma * R - collision * [collided] (per decision step)."""
+    """The reward's weights, each with its unit (a decision step's reward is in reward units).
 
+    r = progress * progress_m - alpha * T - delta * C - gamma * R - collision * [collided or off road]
+    and, once at an ending short of the destination, - progress * remaining_m.
+
+    The scale: driving at 13.9 m/s (50 km/h) earns 1.39 a second, against 0.2 a second of time,
+    1 a conflicting step (2 a second at most) and up to 1 a step of risk; so risk and conflicts
+    can outweigh speed locally, but a route of at least 150 m (min_route_m) is worth 15 or more
+    reached and costs as much again when it is left, which no standing policy can make up.
+    """
+
+    progress: float = 0.1  # w_p, per metre gained along the route (and per metre left at an early end)
     alpha: float = 0.2  # per second travelled: the pressure to reach the destination
-    delta: float = 1.0  # per conflict (TTC-2 < 2 s on the planned trajectory)
-    gamma: float = 1.0  # per unit of risk of the planned trajectory, in [0, 1]
+    delta: float = 1.0  # per conflicting decision step (TTC-2 < conflict_ttc_s on the planned trajectory)
+    gamma: float = 1.0  # per unit of risk of the planned trajectory, in [0, 1], per decision step
     collision: float = 20.0  # once, at a collision or leaving the road
-    conflict_ttc_s: float = 2.0  # the paper's conflict threshold on TTC-2
+    conflict_ttc_s: float = 2.0  # s, the paper's conflict threshold on TTC-2
 
 
 @dataclass
@@ -79,13 +102,19 @@ class EnvConfig:
     server_url: str = "http://127.0.0.1:8000"
     api_key: str | None = None
     metric: Metric | None = "pora"  # None: no risk term (the metric-free evaluation reward)
+    # Metrics whose risk of the planned trajectory is computed and logged (info["risks"]) but not
+    # rewarded: the motion never depends on the metric, so one episode gives every metric's reward.
+    log_risks: tuple[Metric, ...] = ()
     control: Literal["agent", "sumo"] = "agent"  # "sumo": SUMO's own driver drives the AV (a fixed policy)
     observation: Literal["latent", "state"] = "latent"
     weights: RewardWeights = field(default_factory=RewardWeights)
     decision_dt_s: float = 0.5  # s between actions
     sumo_step_s: float = 0.1  # s per SUMO step
     warmup_s: float = 60.0  # s of traffic before the AV enters
-    max_episode_s: float = 40.0  # s, the time limit (truncation)
+    # s, the time limit (truncation); None: time_limit_factor x the time SUMO's driver is expected
+    # to take for the episode's route (expected_travel_time_s), so that arriving is possible.
+    max_episode_s: float | None = None
+    time_limit_factor: float = 2.0  # x SUMO's driver's expected travel time, with max_episode_s None
     plan_horizon_s: float = 3.0  # s the current action is held for the planned trajectory
     history_s: float = 2.0  # s of tracks in the scene sent to the server
     radius_m: float = 60.0  # m, participants and map around the AV in the scene
@@ -112,6 +141,64 @@ def _find(folder: Path, suffix: str) -> Path:
     return hits[0]
 
 
+def _red_intervals(states: Sequence[tuple[float, str]], link: int) -> tuple[list[float], float]:
+    """The lengths (s) of the cyclic intervals in which link `link` of a signal program must stop
+    (red, red-yellow, or yellow: a driver that can stop at yellow does), and the cycle (s)."""
+    cycle = sum(d for d, _ in states)
+    stop = [st[link] in "rRuy" if link < len(st) else False for _, st in states]
+    if all(stop):
+        return [cycle], cycle
+    if not any(stop):
+        return [], cycle
+    # Rotate so the cycle starts at a green phase: every red interval is then one run.
+    k = stop.index(False)
+    runs: list[float] = []
+    current = 0.0
+    for i in range(len(states)):
+        j = (k + i) % len(states)
+        if stop[j]:
+            current += states[j][0]
+        elif current > 0.0:
+            runs.append(current)
+            current = 0.0
+    if current > 0.0:
+        runs.append(current)
+    return runs, cycle
+
+
+def expected_travel_time_s(
+    net: Any, edges: Sequence[str], speed_factor: float = 1.0, max_speed_mps: float = float("inf")
+) -> float:
+    """The time (s) SUMO's driver is expected to take along `edges` with the road to itself:
+    each edge at its desired speed, min(speed limit x speed_factor, the vehicle's max speed),
+    plus at each signalised connection the mean wait of a driver arriving at a uniformly random
+    moment of the cycle, sum(red_i^2) / (2 cycle) (the best lane's, if several lead on). `net`
+    is a sumolib net read with withPrograms=True. Queues, turns and accelerating are left out:
+    the time limit's factor (2 by default) is the allowance for them (measured in docs/rl.md)."""
+    programs: dict[str, list[tuple[float, str]]] = {}
+    for tls in net.getTrafficLights():
+        progs = tls.getPrograms()
+        if progs:
+            first = progs[sorted(progs)[0]]  # the program SUMO runs unless told otherwise
+            programs[tls.getID()] = [(float(ph.duration), ph.state) for ph in first.getPhases()]
+    total = 0.0
+    for i, eid in enumerate(edges):
+        edge = net.getEdge(eid)
+        total += edge.getLength() / max(min(edge.getSpeed() * speed_factor, max_speed_mps), 0.1)
+        if i + 1 == len(edges):
+            break
+        waits = []
+        for conn in edge.getOutgoing().get(net.getEdge(edges[i + 1]), []):
+            tls_id = conn.getTLSID()
+            if not tls_id or tls_id not in programs:
+                waits.append(0.0)
+                continue
+            runs, cycle = _red_intervals(programs[tls_id], conn.getTLLinkIndex())
+            waits.append(sum(r * r for r in runs) / (2.0 * cycle) if cycle > 0 else 0.0)
+        total += min(waits, default=0.0)
+    return total
+
+
 class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
     """A gymnasium environment; one per process (libsumo runs one simulation per process)."""
 
@@ -124,7 +211,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.route_file = config.scenario_dir / f"{config.level}.rou.xml"
         if not self.route_file.exists():
             raise FileNotFoundError(f"no demand level {config.level!r} in {config.scenario_dir}")
-        self.net = sumolib.net.readNet(str(self.net_file), withInternal=False)
+        self.net = sumolib.net.readNet(str(self.net_file), withInternal=False, withPrograms=True)
         self.netmap = NetMap(self.net_file)
         self._od = self._od_pairs()
         self.client = client or PoraClient(
@@ -245,7 +332,26 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.steps = 0
         self.episode_return = 0.0
         self.conflicts = 0
-        return self._observe(), {}
+        self.terms_total = dict.fromkeys(REWARD_TERMS, 0.0)
+        self.risk_totals: dict[str, float] = {}
+        # Progress is the furthest point reached along the route: a nearest-point projection that
+        # jumps back and forth (a bend, a lateral swerve) must not pay the same metres twice.
+        self.s_start = self.s_best = self._route_progress(self.x, self.y)[0]
+        self.route_m = max(self._route_end - self.s_start, 1e-6)
+        self.expected_s = expected_travel_time_s(
+            self.net,
+            edges,
+            speed_factor=libsumo.vehicletype.getSpeedFactor("av_type"),
+            max_speed_mps=libsumo.vehicletype.getMaxSpeed("av_type"),
+        )
+        self.time_limit_s = (
+            self.cfg.max_episode_s
+            if self.cfg.max_episode_s is not None
+            else self.cfg.time_limit_factor * self.expected_s
+        )
+        self.odometer_m = 0.0
+        info = {"route_m": self.route_m, "expected_travel_time_s": self.expected_s, "time_limit_s": self.time_limit_s}
+        return self._observe(), info
 
     def _insert(self, edges: list[str]) -> bool:
         assert self.session is not None
@@ -301,8 +407,10 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         """Widen the watch range when a vehicle that needs more (faster, longer) enters; the
         states of this step read again with the new range."""
         assert self.session is not None
+        if AV_ID not in st.ids:
+            return st  # it left (arrived, removed): nothing to watch, and SUMO knows it no more
         need = self._watch_range(self.session.departed)
-        if need <= self._watch_m or AV_ID not in st.ids:
+        if need <= self._watch_m:
             return st
         self._watch_m = need
         return self.session.watch(AV_ID, need)
@@ -400,6 +508,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 i = st.ids.index(AV_ID)
                 self.x, self.y = float(st.xy[i, 0]), float(st.xy[i, 1])
                 self.heading, self.speed, self.accel = float(st.heading[i]), float(st.speed[i]), float(st.accel[i])
+            if AV_ID in st.ids:
+                self.odometer_m += self.speed * self.cfg.sumo_step_s
             if any(AV_ID in (c.collider, c.victim) for c in self.session.collisions[n_before:]):
                 collided = True
             if AV_ID not in st.ids:
@@ -412,20 +522,42 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 collided = True
             s, lat, _ = self._route_progress(self.x, self.y)
             right, left = self._margins_at(s)
-            off_road = lat < -(right + self.cfg.off_road_m) or lat > left + self.cfg.off_road_m
-            arrived = s >= self.route_s[-1] - 3.0
+            off_road = bool(lat < -(right + self.cfg.off_road_m) or lat > left + self.cfg.off_road_m)
+            arrived = bool(s >= self.route_s[-1] - 3.0)
             if collided or off_road or arrived:
                 break
-        risk, conflict = self._collect_risk(*pending)
+        risk, conflict, risks = self._collect_risk(*pending)
+        for m, v in risks.items():
+            self.risk_totals[m] = self.risk_totals.get(m, 0.0) + v
         self.steps += 1
         elapsed = self.session.time - self.t_start
-        reward = -w.alpha * self.cfg.decision_dt_s - w.delta * conflict - w.gamma * risk
-        if collided or off_road:
-            reward -= w.collision
+        if arrived:
+            s_now = self._route_end  # SUMO removes its driver at the route's end: the rest is driven
+        elif AV_ID in self._history[-1].ids:
+            s_now = self._route_progress(self.x, self.y)[0]
+        else:
+            s_now = self.s_best
+        progress_m = max(s_now - self.s_best, 0.0)
+        self.s_best += progress_m
         self.conflicts += int(conflict)
-        self.episode_return += reward
         terminated = collided or off_road or arrived or removed
-        truncated = not terminated and elapsed >= self.cfg.max_episode_s
+        truncated = not terminated and elapsed >= self.time_limit_s
+        remaining_m = self._route_end - self.s_best
+        terms = {
+            "progress": w.progress * progress_m,
+            "time": -w.alpha * self.cfg.decision_dt_s,
+            "conflict": -w.delta * float(conflict),
+            "risk": -w.gamma * risk,
+            "collision": -w.collision if collided or off_road else 0.0,
+            # Every ending short of the destination pays for the route left: at the time limit so
+            # that waiting out the clock costs the route, at a crash so that crashing cannot dodge it.
+            "route_left": -w.progress * remaining_m if (terminated or truncated) and not arrived else 0.0,
+        }
+        reward = 0.0
+        for name in REWARD_TERMS:
+            reward += terms[name]
+            self.terms_total[name] += terms[name]
+        self.episode_return += reward
         info: dict[str, Any] = {
             "risk": risk,
             "conflict": bool(conflict),
@@ -434,13 +566,26 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
             "arrived": arrived,
             "removed": removed,
             "time_s": elapsed,
+            "progress_m": progress_m,
+            "reward_terms": terms,
+            "risks": risks,
         }
         if terminated or truncated:
+            driven = self.s_best - self.s_start
             info["pora_episode"] = {
                 "return": self.episode_return,
                 "conflicts": self.conflicts,
                 "steps": self.steps,
                 "collision": collided or off_road,
+                "arrived": arrived,
+                "time_s": elapsed,
+                "time_limit_s": self.time_limit_s,
+                "expected_travel_time_s": self.expected_s,
+                "route_m": self.route_m,
+                "route_completion": min(max(driven / self.route_m, 0.0), 1.0),
+                "mean_speed_mps": self.odometer_m / elapsed if elapsed > 0 else 0.0,
+                "terms": dict(self.terms_total),
+                "risk_totals": dict(self.risk_totals),  # per metric computed: the sum of its risk over the steps
             }
         obs = self._observe() if AV_ID in self._history[-1].ids else np.zeros(self._obs_dim, np.float32)
         return obs, float(reward), terminated, truncated, info
@@ -505,41 +650,50 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._scene_cache = (key, body)
         return body
 
+    def _risk_metrics(self) -> list[Metric]:
+        """The metrics whose risk each step computes: the reward's and those only logged."""
+        out: list[Metric] = [self.cfg.metric] if self.cfg.metric is not None else []
+        return out + [m for m in self.cfg.log_risks if m not in out]
+
     def _send_risk(
         self, plan: dict[str, Any]
     ) -> tuple[PendingCall[SurrogatesResponse], PendingCall[PoraResponse] | None]:
         """Send the reward's requests for the planned trajectory: /surrogates (TTC-2 for the
-        conflict, and the metric when it is a surrogate) and, for PORA, /pora."""
+        conflict, and the metrics that are surrogates) and, for PORA, /pora."""
         sc = self._scene_json()
         cand = json.dumps(plan, separators=(",", ":"), allow_nan=False).encode()
+        wanted = self._risk_metrics()
         metrics: list[SurrogateMetric] = ["ttc2"]
-        if self.cfg.metric == "ttc1" or self.cfg.metric == "density":
-            metrics.append(self.cfg.metric)
+        for m in ("ttc1", "density"):
+            if m in wanted:
+                metrics.append(m)
         sur_body = b'{"scene":' + sc + b',"candidates":[' + cand + b'],"metrics":' + json.dumps(metrics).encode() + b"}"
         sur = self.client.start_json("/surrogates", sur_body, SurrogatesResponse)
         pora = None
-        if self.cfg.metric == "pora":
+        if "pora" in wanted:
             pora = self.client.start_json("/pora", b'{"scene":' + sc + b',"candidates":[' + cand + b"]}", PoraResponse)
         return sur, pora
 
     def _collect_risk(
         self, sur_call: PendingCall[SurrogatesResponse], pora_call: PendingCall[PoraResponse] | None
-    ) -> tuple[float, bool]:
+    ) -> tuple[float, bool, dict[str, float]]:
+        """(the reward's risk, the conflict, every computed metric's risk by name)."""
         res = sur_call.result().results[0]
         pora = pora_call.result() if pora_call is not None else None
         ttc2 = res.ttc2
         conflict = ttc2 is not None and ttc2.ttc_s is not None and ttc2.ttc_s < self.cfg.weights.conflict_ttc_s
-        if self.cfg.metric is None:
-            risk = 0.0
-        elif self.cfg.metric == "pora":
-            assert pora is not None
-            risk = pora.results[0].score
-        elif self.cfg.metric == "density":
-            risk = res.density.value if res.density else 0.0
-        else:
-            val = getattr(res, self.cfg.metric)
-            risk = val.risk if val else 0.0
-        return float(risk), bool(conflict)
+        risks: dict[str, float] = {}
+        for m in self._risk_metrics():
+            if m == "pora":
+                assert pora is not None
+                risks[m] = float(pora.results[0].score)
+            elif m == "density":
+                risks[m] = float(res.density.value) if res.density else 0.0
+            else:
+                val = getattr(res, m)
+                risks[m] = float(val.risk) if val else 0.0
+        risk = risks[self.cfg.metric] if self.cfg.metric is not None else 0.0
+        return risk, bool(conflict), risks
 
     def _own_state(self) -> np.ndarray:
         s, lat, direction = self._route_progress(self.x, self.y)
@@ -553,7 +707,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 err,
                 lat / 2.0,
                 min(remaining, 500.0) / 500.0,
-                elapsed / self.cfg.max_episode_s,
+                elapsed / self.time_limit_s,
             ],
             dtype=np.float32,
         )

@@ -71,6 +71,9 @@ def summarise(records: Sequence[EpisodeRecord]) -> list[dict[str, Any]]:
                 rm, rhalf = _mean_ci(ret)
                 lo, hi = _wilson(col, len(sel))
                 mlo, mhi = _bootstrap_min(ret)
+                # Beside the conflicts, so that a stopped controller cannot pass for a safe one.
+                rcm, rchalf = _mean_ci(np.array([r.route_completion for r in sel], dtype=float))
+                spm, sphalf = _mean_ci(np.array([r.mean_speed_mps for r in sel], dtype=float))
                 rows.append(
                     {
                         "controller": c,
@@ -88,6 +91,10 @@ def summarise(records: Sequence[EpisodeRecord]) -> list[dict[str, Any]]:
                         "collisions_lo": 100.0 * lo,
                         "collisions_hi": 100.0 * hi,
                         "arrived_share": float(np.mean([r.arrived for r in sel])),
+                        "route_completion_mean": rcm,
+                        "route_completion_ci95": rchalf,
+                        "mean_speed_mps": spm,
+                        "mean_speed_ci95": sphalf,
                     }
                 )
     return rows
@@ -125,29 +132,33 @@ def write_tables(records: Sequence[EpisodeRecord], out_dir: Path, title: str = "
             f"## {kind}",
             "",
             "| controller | episodes | avg conflicts / episode | eval avg return | "
-            "eval min return | collisions / 100 episodes | arrived |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+            "eval min return | collisions / 100 episodes | arrived | route completion | mean speed (m/s) |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for row in sub:
             lines.append(
                 f"| {row['controller']} | {row['episodes']} | {_fmt(row['conflicts_mean'], row['conflicts_ci95'])} | "
                 f"{_fmt(row['return_mean'], row['return_ci95'])} | {row['return_min']:.3f} "
                 f"[{row['return_min_lo']:.3f}, {row['return_min_hi']:.3f}] | {row['collisions_per_100']:.1f} "
-                f"[{row['collisions_lo']:.1f}, {row['collisions_hi']:.1f}] | {row['arrived_share']:.2f} |"
+                f"[{row['collisions_lo']:.1f}, {row['collisions_hi']:.1f}] | {row['arrived_share']:.2f} | "
+                f"{_fmt(row['route_completion_mean'], row['route_completion_ci95'])} | "
+                f"{_fmt(row['mean_speed_mps'], row['mean_speed_ci95'])} |"
             )
         lines.append("")
     lines += [
         "## per demand level",
         "",
-        "| controller | kind | level | episodes | conflicts | return | collisions / 100 |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: |",
+        "| controller | kind | level | episodes | conflicts | return | collisions / 100 | route completion "
+        "| mean speed (m/s) |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for row in rows:
         if row["level"] != "all":
             lines.append(
                 f"| {row['controller']} | {row['kind']} | {row['level']} | {row['episodes']} | "
                 f"{_fmt(row['conflicts_mean'], row['conflicts_ci95'])} | {_fmt(row['return_mean'], row['return_ci95'])}"
-                f" | {row['collisions_per_100']:.1f} |"
+                f" | {row['collisions_per_100']:.1f} | {row['route_completion_mean']:.2f} "
+                f"| {row['mean_speed_mps']:.1f} |"
             )
     path = out_dir / "results.md"
     path.write_text("\n".join(lines) + "\n")
@@ -155,13 +166,22 @@ def write_tables(records: Sequence[EpisodeRecord], out_dir: Path, title: str = "
 
 
 def learning_curves_png(curves: dict[str, Path], out: Path) -> Path:
-    """Average return, minimum return and conflicts per epoch (rollout) of each run's curves.csv."""
+    """Average return, minimum return, conflicts and (where the run logged them) route completion
+    and mean speed per epoch (rollout) of each run's curves.csv: a return that rises because the
+    car stopped shows as completion and speed falling to zero."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    panels = (
+        ("mean_return", "average return"),
+        ("min_return", "minimum return"),
+        ("mean_conflicts", "conflicts per episode"),
+        ("route_completion", "route completion"),
+        ("mean_speed_mps", "mean speed (m/s)"),
+    )
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.3 * len(panels), 3.6))
     for name, path in curves.items():
         if not path.exists():
             continue
@@ -170,9 +190,10 @@ def learning_curves_png(curves: dict[str, Path], out: Path) -> Path:
         if not rows:
             continue
         t = [int(r["timesteps"]) for r in rows]
-        for ax, key in zip(axes, ("mean_return", "min_return", "mean_conflicts"), strict=True):
-            ax.plot(t, [float(r[key]) for r in rows], label=name, lw=1.2)
-    for ax, label in zip(axes, ("average return", "minimum return", "conflicts per episode"), strict=True):
+        for ax, (key, _label) in zip(axes, panels, strict=True):
+            if key in rows[0]:  # runs from before the progress reward have no completion or speed
+                ax.plot(t, [float(r[key]) for r in rows], label=name, lw=1.2)
+    for ax, (_key, label) in zip(axes, panels, strict=True):
         ax.set_xlabel("decision steps")
         ax.set_title(label, fontsize=10)
     axes[0].legend(fontsize=7)

@@ -25,15 +25,22 @@ import numpy as np
 from sim_client.env import EnvConfig, Metric, PoraDrivingEnv, RewardWeights
 
 __all__ = [
+    "DEFAULT_TRAINING_SCENARIOS",
     "EpisodeRecord",
     "EpisodeTask",
     "MultiScenarioEnv",
     "TrainConfig",
+    "check_episodes",
     "evaluate_episodes",
     "latest_checkpoint",
     "run_episode",
     "train",
 ]
+
+
+# The scenarios the RL study trains on (scripts/rl_study, `pora sim scenarios` names): one urban,
+# one highway. The reward's test shows on each that standing still earns less than SUMO's driver.
+DEFAULT_TRAINING_SCENARIOS: tuple[str, ...] = ("gen-signalised-4way", "gen-highway-3lane")
 
 
 class MultiScenarioEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -99,7 +106,7 @@ class TrainConfig:
     log_std_init: float = -0.5  # initial exploration noise, std = exp(-0.5) ~ 0.6 of the action range
     checkpoint_every: int = 2_048  # decision steps between checkpoints
     warmup_s: float = 60.0  # s of traffic before the AV enters
-    max_episode_s: float = 40.0  # s, the time limit
+    max_episode_s: float | None = None  # s, the time limit; None: 2 x SUMO's driver's expected time for the route
     depart_speed_mps: float = 5.0  # the AV's speed when it enters
     weights: RewardWeights = field(default_factory=RewardWeights)
 
@@ -192,7 +199,19 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
             with self.path.open("a", newline="") as f:
                 w = csv.writer(f)
                 if new:
-                    w.writerow(["timesteps", "episodes", "mean_return", "min_return", "mean_conflicts", "collisions"])
+                    w.writerow(
+                        [
+                            "timesteps",
+                            "episodes",
+                            "mean_return",
+                            "min_return",
+                            "mean_conflicts",
+                            "collisions",
+                            "route_completion",
+                            "mean_speed_mps",
+                            "arrived",
+                        ]
+                    )
                 rets = [e["return"] for e in self.buf]
                 w.writerow(
                     [
@@ -202,6 +221,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
                         float(np.min(rets)),
                         float(np.mean([e["conflicts"] for e in self.buf])),
                         int(sum(bool(e["collision"]) for e in self.buf)),
+                        float(np.mean([e["route_completion"] for e in self.buf])),
+                        float(np.mean([e["mean_speed_mps"] for e in self.buf])),
+                        float(np.mean([bool(e["arrived"]) for e in self.buf])),
                     ]
                 )
             self.buf = []
@@ -265,7 +287,7 @@ class EpisodeTask:
     observation: str = "latent"
     api_key: str | None = None
     warmup_s: float = 60.0
-    max_episode_s: float = 40.0
+    max_episode_s: float | None = None  # None: 2 x SUMO's driver's expected time for the route
 
 
 @dataclass(frozen=True)
@@ -275,11 +297,16 @@ class EpisodeRecord:
     kind: str  # urban | highway (from scenario.json)
     level: str
     seed: int
-    episode_return: float  # the metric-free evaluation reward: -alpha T - delta C - collision
+    episode_return: float  # the metric-free evaluation reward: w_p progress - alpha T - delta C - collision - w_p left
     conflicts: int
     collision: bool
     steps: int
     arrived: bool
+    # What a low conflict count alone cannot tell apart: a safe driver and a stopped one.
+    route_completion: float  # share of the route driven, in [0, 1]
+    mean_speed_mps: float  # m/s, distance driven / episode time
+    route_m: float  # m, the episode's route from where the AV entered
+    time_s: float  # s, the episode's length
 
 
 def run_episode(task: EpisodeTask) -> EpisodeRecord:
@@ -329,9 +356,36 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
             bool(ep["collision"]),
             int(ep["steps"]),
             bool(info["arrived"]),
+            float(ep["route_completion"]),
+            float(ep["mean_speed_mps"]),
+            float(ep["route_m"]),
+            float(ep["time_s"]),
         )
     finally:
         env.close()
+
+
+def check_episodes(model: Path, cfg: TrainConfig, episodes: int = 1, seed: int = 1000) -> list[EpisodeRecord]:
+    """`episodes` seeded evaluation episodes of a trained controller per training scenario, at the
+    training level: its route completion and mean speed beside its conflicts, so that a policy
+    that learned to stop shows as one before anyone reads its conflict count."""
+    tasks = [
+        EpisodeTask(
+            controller=cfg.metric,
+            policy=str(model),
+            scenario_dir=str(s),
+            level=cfg.level,
+            seed=seed + i,
+            server_url=cfg.server_url,
+            observation=cfg.observation,
+            api_key=cfg.api_key,
+            warmup_s=cfg.warmup_s,
+            max_episode_s=cfg.max_episode_s,
+        )
+        for s in cfg.scenarios
+        for i in range(episodes)
+    ]
+    return evaluate_episodes(tasks)
 
 
 def evaluate_episodes(

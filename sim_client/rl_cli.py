@@ -57,8 +57,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--address", default=None, help="with --executor ray: an existing cluster (default: start one)")
     t.add_argument("--n-steps", type=int, default=256, help="rollout length per environment")
     t.add_argument("--checkpoint-every", type=int, default=2048)
+    t.add_argument(
+        "--check-episodes",
+        type=int,
+        default=1,
+        help="check episodes of the trained controller per scenario, printed and kept in OUT/check.json: "
+        "route completion and mean speed beside conflicts (0: none)",
+    )
     t.add_argument("--warmup-s", type=float, default=60.0, help="simulated seconds before the AV enters")
-    t.add_argument("--max-episode-s", type=float, default=40.0)
+    t.add_argument(
+        "--max-episode-s",
+        type=float,
+        default=None,
+        help="s, the time limit (default: 2 x the time SUMO's driver is expected to take for the route)",
+    )
     t.set_defaults(func=_train)
 
     e = rsub.add_parser(
@@ -82,7 +94,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--warmup-s", type=float, default=60.0)
-    e.add_argument("--max-episode-s", type=float, default=40.0)
+    e.add_argument(
+        "--max-episode-s",
+        type=float,
+        default=None,
+        help="s, the time limit (default: 2 x the time SUMO's driver is expected to take for the route)",
+    )
     e.set_defaults(func=_evaluate)
 
     c = rsub.add_parser(
@@ -139,7 +156,23 @@ def _train(args: argparse.Namespace) -> int:
         max_episode_s=args.max_episode_s,
     )
     final = train(cfg)
-    print(json.dumps({"model": str(final), "curves": str(out / "curves.csv")}))
+    result: dict[str, Any] = {"model": str(final), "curves": str(out / "curves.csv")}
+    if args.check_episodes > 0:
+        from dataclasses import asdict
+
+        from sim_client.rl import check_episodes
+
+        checks = [asdict(r) for r in check_episodes(final, cfg, args.check_episodes)]
+        (out / "check.json").write_text(json.dumps(checks, indent=2) + "\n")
+        for c in checks:
+            print(
+                f"pora rl: check {c['controller']} {c['scenario']} seed {c['seed']}: route completion "
+                f"{c['route_completion']:.2f}, mean speed {c['mean_speed_mps']:.2f} m/s, arrived {c['arrived']}, "
+                f"conflicts {c['conflicts']}, collision {c['collision']}, return {c['episode_return']:.2f}",
+                file=sys.stderr,
+            )
+        result["check"] = str(out / "check.json")
+    print(json.dumps(result))
     return 0
 
 
@@ -231,7 +264,12 @@ def add_sim_evaluate(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--address", default=None)
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--warmup-s", type=float, default=60.0)
-    e.add_argument("--max-episode-s", type=float, default=40.0)
+    e.add_argument(
+        "--max-episode-s",
+        type=float,
+        default=None,
+        help="s, the time limit (default: 2 x the time SUMO's driver is expected to take for the route)",
+    )
 
     def run(args: argparse.Namespace) -> int:
         args.controllers = [f"{args.policy}={args.policy}"]

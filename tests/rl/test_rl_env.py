@@ -62,11 +62,14 @@ def test_reward_terms_come_from_the_server(server, catalogue) -> None:
         env.reset(seed=3)
         _, r, _, _, info = env.step(np.zeros(2, np.float32))
         w = env.cfg.weights
-        expected = -w.alpha * env.cfg.decision_dt_s - w.delta * info["conflict"] - w.gamma * info["risk"]
-        if info["collision"] or info["off_road"]:
-            expected -= w.collision
+        terms = info["reward_terms"]
+        assert terms["time"] == -w.alpha * env.cfg.decision_dt_s
+        assert terms["conflict"] == -w.delta * info["conflict"]
+        assert terms["risk"] == -w.gamma * info["risk"]
+        assert terms["progress"] == w.progress * info["progress_m"] and info["progress_m"] > 0.0  # it entered moving
+        assert terms["collision"] == (-w.collision if info["collision"] or info["off_road"] else 0.0)
         assert 0.0 <= info["risk"] <= 1.0
-        assert r == expected
+        assert r == sum(terms.values())
     finally:
         env.close()
 

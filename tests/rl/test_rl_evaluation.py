@@ -65,11 +65,20 @@ def test_two_episode_evaluation_writes_the_table_and_the_plots(server, catalogue
     assert len(rows) == 4 and {r["kind"] for r in rows} == {"urban", "highway"}
     summary = list(csv.DictReader((out / "summary.csv").open()))
     assert {"conflicts_mean", "return_min", "collisions_per_100", "collisions_lo"} <= set(summary[0])
+    # Route completion and mean speed beside the conflicts: a stopped controller shows as one.
+    assert "route completion | mean speed (m/s)" in md
+    for r in rows:
+        assert 0.0 <= float(r["route_completion"]) <= 1.0 and float(r["mean_speed_mps"]) >= 0.0
+        driven = float(r["route_completion"]) * float(r["route_m"])
+        # The odometer covers the route driven (less the last 0.1 s step, in which SUMO removes its driver at the end).
+        assert float(r["mean_speed_mps"]) * float(r["time_s"]) >= driven - 5.0
+    assert all(float(r["mean_speed_mps"]) > 1.0 for r in rows if r["controller"] == "sumo")
     # learning curves from a run folder's curves.csv
     run = tmp_path / "run"
     run.mkdir()
     (run / "curves.csv").write_text(
-        "timesteps,episodes,mean_return,min_return,mean_conflicts,collisions\n256,3,-10,-12,0.5,1\n512,4,-8,-9,0.25,0\n"
+        "timesteps,episodes,mean_return,min_return,mean_conflicts,collisions,route_completion,mean_speed_mps,arrived\n"
+        "256,3,-10,-12,0.5,1,0.2,3.0,0.0\n512,4,-8,-9,0.25,0,0.5,6.0,0.25\n"
     )
     png = tmp_path / "curves.png"
     assert main(["rl", "curves", str(run), "--out", str(png)]) == 0
