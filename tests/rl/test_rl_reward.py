@@ -104,3 +104,48 @@ def test_a_crash_does_not_dodge_the_route_left(server, tmp_path) -> None:
     assert left_m > 100.0
     assert ep["terms"]["route_left"] == pytest.approx(-ep["w_p"] * left_m, rel=1e-6)
     assert ep["terms"]["collision"] < 0.0
+
+
+def test_train_prints_a_check_episode_with_completion_and_speed(server, tmp_path, capsys) -> None:
+    """`pora rl train` ends with a check episode per scenario: route completion and mean speed
+    beside the conflicts, printed and kept in check.json."""
+    import json
+
+    from service.cli.main import main
+
+    road = build_straight_road(tmp_path / "straight")
+    out = tmp_path / "run"
+    code = main(
+        [
+            "rl",
+            "train",
+            "--metric",
+            "ttc2",
+            "--scenarios",
+            str(road),
+            "--level",
+            "low",
+            "--timesteps",
+            "64",
+            "--n-steps",
+            "64",
+            "--server",
+            server.url,
+            "--observation",
+            "state",
+            "--out",
+            str(out),
+            "--warmup-s",
+            "5",
+            "--max-episode-s",
+            "10",
+        ]
+    )
+    assert code == 0
+    checks = json.loads((out / "check.json").read_text())
+    assert len(checks) == 1 and checks[0]["scenario"] == "straight"
+    c = checks[0]
+    assert 0.0 <= c["route_completion"] <= 1.0 and c["mean_speed_mps"] >= 0.0
+    assert c["time_s"] > 0.0 and c["mean_speed_mps"] * c["time_s"] >= c["route_completion"] * c["route_m"] - 5.0
+    err = capsys.readouterr().err
+    assert f"route completion {c['route_completion']:.2f}, mean speed {c['mean_speed_mps']:.2f} m/s" in err
