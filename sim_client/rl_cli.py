@@ -77,7 +77,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "evaluate",
         help="Monte Carlo evaluation of controllers in scenarios",
         description="Runs --episodes seeded episodes per controller, scenario and level and writes "
-        "episodes.csv, summary.csv and results.md (the paper's layout, 95 %% intervals). A "
+        "episodes.csv, summary.csv and results.md (the paper's layout, 95 % intervals, with route completion "
+        "and mean speed beside the conflicts, so that a controller that stopped shows as one). A "
         "controller is NAME=PATH.zip (repeat a NAME to pool seeds), NAME=sumo (SUMO's own driver as the AV) "
         "or NAME=cruise.",
     )
@@ -250,7 +251,8 @@ def add_sim_evaluate(sub: argparse._SubParsersAction) -> None:
         help="Monte Carlo evaluation of a fixed driving policy (SUMO's own driver as the AV)",
         description="Runs --episodes seeded episodes per scenario and level with SUMO's driver model (or the "
         "route-following cruise policy) driving the AV and writes the same tables as `pora rl evaluate`: "
-        "conflicts per episode (TTC-2 < 2 s from the server), returns and collisions with 95 %% intervals.",
+        "conflicts per episode (TTC-2 < 2 s from the server), returns, collisions, route completion and mean speed "
+        "with 95 % intervals.",
     )
     e.add_argument("--policy", choices=["sumo", "cruise"], default="sumo")
     e.add_argument("--scenarios", type=Path, required=True, nargs="+")

@@ -48,7 +48,8 @@ def test_ppo_learns_to_brake_behind_a_slow_vehicle(server, tmp_path) -> None:
     assert final.exists()
     rows = list(csv.DictReader((tmp_path / "run" / "curves.csv").open()))
     first, last = rows[0], rows[-2:]
-    # Holding 15 m/s rear-ends the 6 m/s leader (about -30); braking in time costs only time (about -3).
+    # Holding 15 m/s rear-ends the 6 m/s leader (the collision, 20, and the route left, 0.1 /m); braking in
+    # time pays the route left at the 15 s limit too, but 20 less and more metres driven.
     assert float(first["mean_return"]) < -15.0 and int(first["collisions"]) > 0
     late = sum(float(r["mean_return"]) for r in last) / len(last)
     assert late > float(first["mean_return"]) + 10.0, rows
