@@ -302,7 +302,8 @@ def register(subparsers: Any) -> None:
         help="Monte Carlo evaluation of a fixed driving policy (SUMO's own driver as the AV)",
         description="Runs --episodes seeded episodes per scenario and level with SUMO's driver model (or the "
         "route-following cruise policy) driving the AV and writes the same tables as `pora rl evaluate`: "
-        "conflicts per episode (TTC-2 < 2 s from the server), returns and collisions with 95 %% intervals.",
+        "conflicts per episode (TTC-2 < 2 s from the server), returns, collisions, route completion and mean speed "
+        "with 95 % intervals.",
     )
     e.add_argument("--policy", choices=["sumo", "cruise"], default="sumo")
     e.add_argument("--scenarios", type=Path, required=True, nargs="+")
@@ -316,5 +317,10 @@ def register(subparsers: Any) -> None:
     e.add_argument("--address", default=None)
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--warmup-s", type=float, default=60.0)
-    e.add_argument("--max-episode-s", type=float, default=40.0)
+    e.add_argument(
+        "--max-episode-s",
+        type=float,
+        default=None,
+        help="s, the time limit (default: 2 x the time SUMO's driver is expected to take for the route)",
+    )
     e.set_defaults(func=_evaluate_fixed_policy)
