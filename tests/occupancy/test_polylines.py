@@ -8,9 +8,10 @@ import itertools
 import numpy as np
 import pytest
 
+from service.contract.limits import map_points
 from service.contract.schemas import DrivableArea, Lane, MapData
 from service.occupancy.features import FeatureConfig
-from service.occupancy.polylines import MODEL_SPACING_M, map_points, resample_map, resample_polyline
+from service.occupancy.polylines import MODEL_SPACING_M, resample_map, resample_polyline
 
 
 def _dist_to_polyline(q: np.ndarray, p: np.ndarray) -> np.ndarray:
