@@ -3,7 +3,7 @@
 A served predict allocates and frees a few dozen arrays of about 1 MB (the kinematic prior's
 per-cell arrays, the 6 x 192 x 192 heatmaps, the decoder's maps). With glibc's defaults the top
 of the heap is handed back to the kernel once more than a few MB are free, and the next request
-takes about a thousand page faults to get it back: 1-3 ms per predict on the development VM.
+takes about a thousand page faults to get it back (measured in docs/model.md, Speed).
 Raising the trim and mmap thresholds keeps that memory mapped; the process's footprint is
 still its peak working set, which it reaches anyway.
 """

@@ -123,7 +123,7 @@ def kinematic_heatmaps(
 def _erf(a: float) -> float:
     """erf(a) to 1e-7: the odd-13 / even-8 rational fit on [-4, 4] that Eigen and XLA use for float32
     (beyond it float32 rounds erf to +-1), evaluated in float64. Polynomials vectorise; libm's erf
-    (numba's math.erf) does not and took 9 ms where this takes 1."""
+    (numba's math.erf) does not (docs/model.md, Speed, has the timings)."""
     x = min(max(a, -4.0), 4.0)
     x2 = x * x
     p = x2 * -2.72614225801306e-10 + 2.77068142495902e-08
@@ -144,7 +144,7 @@ def _free_row(row: np.ndarray, u0: float, du: float, v0: float, dv: float, hl: f
     """row[j] *= 1 - p at the cells u = u0 + j du, v = v0 + j dv (in sigma-sqrt-2 units) of one window row.
 
     A function of its own so that its loop vectorises: inside the window loop LLVM cannot tell
-    `row` from the window arrays, and the loop stayed scalar (2.2 ms instead of 1.2 here).
+    `row` from the window arrays, and the loop stayed scalar (about twice as slow).
     """
     for j in range(row.size):
         u = u0 + du * j

@@ -120,7 +120,7 @@ class LearnedPredictor:
         Features are padded to the config's maxima (64 participants, 128 polylines), and padding is
         masked out of every attention and pooling (the outputs do not depend on it; tested), so the
         cut changes only the work, and the numbers by float rounding (~1e-6): the encoder on the
-        `/pora` bench scene, which has no map, 4.8 -> 3.6 ms.
+        `/pora` bench scene, which has no map, a quarter less (docs/model.md).
         """
         return feature_tensors(trim_padding(collate(feats)), self.device)
 
@@ -183,8 +183,8 @@ class EncoderHandover:
     """The encoder's z of the last few `/encode` scenes, each taken (once) by a prediction of the same scene.
 
     An RL controller asks `/encode` for its observation of a state, then `/pora` or `/surrogates`
-    for the next step's reward on that very state: without this the encoder ran twice on it (about
-    3 ms each, a sixth of a learned predict here). Keyed by the exact feature bytes the encoder
+    for the next step's reward on that very state: without this the encoder ran twice on it (a
+    sixth of a learned predict; docs/model.md). Keyed by the exact feature bytes the encoder
     reads, so a hit is the encoder's own output for those inputs. A prediction takes its entry
     and stores nothing: repeated predictions of one scene still run the encoder each time, and
     an empty hand-over (no `/encode` traffic) costs nothing to look up.

@@ -1,6 +1,6 @@
 """A dataset in the Argoverse 2 layout -> one cached file of model inputs and targets.
 
-Reading parquet + map JSON and rasterising costs ~70 ms a sample; training reads each sample
+Reading parquet + map JSON and rasterising costs far more than a training step; training reads each sample
 many times, so `build_cache` does it once and writes `<out>.npz` (plus the large arrays as
 `.npy` files beside it, memory-mapped when read):
 
