@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,6 +21,7 @@ __all__ = [
     "machine_key",
     "print_table",
     "process_cpu_s",
+    "start_server",
     "time_call",
     "write_results",
 ]
@@ -148,3 +151,30 @@ def _fmt(v: object) -> str:
     if isinstance(v, float):
         return f"{v:.3f}" if abs(v) < 1000 else f"{v:.0f}"
     return "" if v is None else str(v)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_server(model: str) -> tuple[subprocess.Popen[bytes], int, int]:
+    """`pora serve --model MODEL --threads 1` on free loopback ports, once ready: (process, http, grpc)."""
+    import httpx
+
+    http, grpc = _free_port(), _free_port()
+    cmd = [sys.executable, "-m", "service.cli.main", "serve", "--model", model, "--http-port", str(http)]
+    cmd += ["--grpc-port", str(grpc), "--threads", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ})
+    for _ in range(600):
+        try:
+            if httpx.get(f"http://127.0.0.1:{http}/readyz", timeout=1.0).status_code == 200:
+                return proc, http, grpc
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("the server did not become ready")

@@ -17,17 +17,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import socket
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bench.common import machine, print_table, time_call, write_results
+from bench.common import machine, print_table, start_server, time_call, write_results
 
 BUDGET_MS = 100.0
 
@@ -40,30 +36,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--seconds", type=float, default=10.0, help="simulated s per metric and timing (10 decisions a second)"
     )
     p.add_argument("--seed", type=int, default=1)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _start_server(model: str) -> tuple[subprocess.Popen[bytes], int]:
-    import httpx
-
-    http, grpc = _free_port(), _free_port()
-    cmd = [sys.executable, "-m", "service.cli.main", "serve", "--model", model, "--http-port", str(http)]
-    cmd += ["--grpc-port", str(grpc), "--threads", "1"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ})
-    for _ in range(600):
-        try:
-            if httpx.get(f"http://127.0.0.1:{http}/readyz", timeout=1.0).status_code == 200:
-                return proc, grpc
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("the server did not become ready")
 
 
 def _request_build(lat: Any) -> dict[str, float]:
@@ -87,7 +59,7 @@ def main(args: argparse.Namespace) -> int:
     from sim_client.planner.loop import PlannerConfig, as_driver, run_episode
     from sim_client.scenarios import build_catalogue
 
-    proc, grpc_port = _start_server(args.model)
+    proc, _, grpc_port = start_server(args.model)
     started = machine()
     rows: list[dict[str, Any]] = []
     results: dict[str, Any] = {}

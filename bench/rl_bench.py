@@ -15,9 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -25,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import machine, print_table, process_cpu_s, write_results
+from bench.common import machine, print_table, process_cpu_s, start_server, write_results
 
 TARGET_STEPS_PER_S_PER_CORE = {"pora": 100.0, "ttc1": 200.0, "ttc2": 200.0, "density": 100.0}
 
@@ -36,47 +33,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=200, help="decision steps timed per metric (after 5 warm-up steps)")
     p.add_argument("--episodes", type=int, default=4, help="evaluation episodes per executor configuration")
     p.add_argument("--scenario", default="gen-highway-3lane")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _start_server(model: str) -> tuple[subprocess.Popen[bytes], str]:
-    import httpx
-
-    http, grpc = _free_port(), _free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "service.cli.main",
-            "serve",
-            "--model",
-            model,
-            "--http-port",
-            str(http),
-            "--grpc-port",
-            str(grpc),
-            "--threads",
-            "1",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env={**os.environ},
-    )
-    url = f"http://127.0.0.1:{http}"
-    for _ in range(600):
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("the server did not become ready")
 
 
 class _Waits:
@@ -180,7 +136,8 @@ def main(args: argparse.Namespace) -> int:
     from sim_client.rl import EpisodeTask, evaluate_episodes
     from sim_client.scenarios import build_catalogue
 
-    proc, url = _start_server(args.model)
+    proc, http_port, _ = start_server(args.model)
+    url = f"http://127.0.0.1:{http_port}"
     rows: list[dict[str, Any]] = []
     results: dict[str, Any] = {"decision_steps": {}, "episodes": {}}
     started = machine()

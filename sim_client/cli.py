@@ -9,39 +9,10 @@ from pathlib import Path
 from typing import Any
 
 from service.contract.errors import BadInput
-from sim_client.cli_guard import guard
+from sim_client.cli_common import add_episode_limit, guard, levels, positive_float, positive_int
+from sim_client.demand import LEVELS
 
 __all__ = ["register"]
-
-LEVELS = ("low", "free", "congested")
-
-
-def _levels(text: str) -> tuple[str, ...]:
-    levels = tuple(x.strip() for x in text.split(",") if x.strip())
-    bad = [x for x in levels if x not in LEVELS]
-    if bad or not levels:
-        raise argparse.ArgumentTypeError(f"levels must be a comma list of {', '.join(LEVELS)}; got {text!r}")
-    return levels
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not v > 0 or v != v or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
-    return v
 
 
 # ----------------------------------------------------------------------------- scenarios
@@ -220,7 +191,7 @@ def register(subparsers: Any) -> None:
         "--osm", nargs="+", metavar="FILE", help="OpenStreetMap extracts to import (default: every file in data/osm/)"
     )
     p.add_argument("--data", help="the reference-data folder (default $PORA_DATA_DIR or ../shared/data)")
-    p.add_argument("--duration", type=_positive_float, default=3600.0, help="demand duration in s (default 3600)")
+    p.add_argument("--duration", type=positive_float, default=3600.0, help="demand duration in s (default 3600)")
     p.add_argument("--only", nargs="+", metavar="NAME", help="build only these scenarios")
     p.add_argument(
         "--holdout", action="store_true", help="build the separate evaluation-only catalogue from data/holdout/"
@@ -239,24 +210,24 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--scenarios", required=True, help="a catalogue folder from `pora sim scenarios`")
     p.add_argument("--out", required=True, help="output folder (keep datasets out of git)")
-    p.add_argument("--samples", required=True, type=_positive_int, help="samples in total (split over jobs)")
-    p.add_argument("--levels", type=_levels, default=LEVELS, help="comma list of low,free,congested (default all)")
+    p.add_argument("--samples", required=True, type=positive_int, help="samples in total (split over jobs)")
+    p.add_argument("--levels", type=levels, default=LEVELS, help="comma list of low,free,congested (default all)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument(
         "--workers",
-        type=_positive_int,
+        type=positive_int,
         default=min(2, os.cpu_count() or 1),
         help="parallel simulations (processes; default min(2, cores))",
     )
     p.add_argument("--only", nargs="+", metavar="NAME", help="use only these scenarios")
     p.add_argument(
         "--stride",
-        type=_positive_float,
+        type=positive_float,
         default=2.0,
         help="seconds between windows (default 2: consecutive windows share 9 of 11 s)",
     )
-    p.add_argument("--focal-per-window", type=_positive_int, default=3, help="focal vehicles per window (default 3)")
-    p.add_argument("--max-sim", type=_positive_float, default=3600.0, help="simulated seconds per job at most")
+    p.add_argument("--focal-per-window", type=positive_int, default=3, help="focal vehicles per window (default 3)")
+    p.add_argument("--max-sim", type=positive_float, default=3600.0, help="simulated seconds per job at most")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--executor",
@@ -276,10 +247,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--net", required=True, help="the .net.xml the FCD was recorded on")
     p.add_argument("--fcd", required=True, help="fcd-output XML recorded every 0.1 s")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--window", type=_positive_float, default=11.0, help="window length in s (must be 11)")
-    p.add_argument("--stride", type=_positive_float, default=1.0, help="seconds between windows (default 1)")
+    p.add_argument("--window", type=positive_float, default=11.0, help="window length in s (must be 11)")
+    p.add_argument("--stride", type=positive_float, default=1.0, help="seconds between windows (default 1)")
     p.add_argument("--routes", nargs="+", metavar="FILE", help="route files with the vTypes (footprints, classes)")
-    p.add_argument("--focal-per-window", type=_positive_int, default=1, help="focal vehicles per window")
+    p.add_argument("--focal-per-window", type=positive_int, default=1, help="focal vehicles per window")
     p.add_argument("--name", help="scenario name in the sample ids (default: the FCD file's name)")
     p.set_defaults(func=guard(_sumo2argo))
 
@@ -291,8 +262,8 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--dataset", required=True, help="a dataset folder from `pora sim dataset`")
     p.add_argument("--sample", nargs="+", metavar="ID", help="sample ids (default: the first --first samples)")
-    p.add_argument("--first", type=_positive_int, default=1, help="without --sample: this many samples")
-    p.add_argument("--rollouts", type=_positive_int, default=16, help="rollouts per sample (default 16)")
+    p.add_argument("--first", type=positive_int, default=1, help="without --sample: this many samples")
+    p.add_argument("--rollouts", type=positive_int, default=16, help="rollouts per sample (default 16)")
     p.add_argument("--seed", type=int, default=0, help="seed of the rollouts' seeds")
     p.set_defaults(func=guard(_montecarlo))
 
@@ -317,10 +288,5 @@ def register(subparsers: Any) -> None:
     e.add_argument("--address", default=None)
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--warmup-s", type=float, default=60.0)
-    e.add_argument(
-        "--max-episode-s",
-        type=float,
-        default=None,
-        help="s, the time limit (default: 2 x the time SUMO's driver is expected to take for the route)",
-    )
+    add_episode_limit(e)
     e.set_defaults(func=_evaluate_fixed_policy)

@@ -20,24 +20,26 @@ from scipy import stats
 
 from sim_client.rl import EpisodeRecord
 
-__all__ = ["learning_curves_png", "summarise", "write_tables"]
+__all__ = ["learning_curves_png", "mean_ci", "summarise", "wilson", "write_tables"]
 
 
-def _mean_ci(x: np.ndarray) -> tuple[float, float]:
-    if x.size < 2:
-        return float(x.mean()) if x.size else float("nan"), float("nan")
-    half = float(stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
-    return float(x.mean()), half
+def mean_ci(x: Sequence[float] | np.ndarray) -> tuple[float, float]:
+    """Mean and the half-width of its 95 % Student's t interval (nan with fewer than 2)."""
+    a = np.asarray(x, dtype=float)
+    if a.size < 2:
+        return (float(a.mean()) if a.size else float("nan")), float("nan")
+    return float(a.mean()), float(stats.t.ppf(0.975, a.size - 1) * a.std(ddof=1) / math.sqrt(a.size))
 
 
-def _wilson(k: int, n: int) -> tuple[float, float]:
+def wilson(k: int, n: int) -> tuple[float, float]:
+    """The 95 % Wilson interval of a proportion k / n (clipped to [0, 1] against rounding)."""
     if n == 0:
         return float("nan"), float("nan")
     z = 1.959963984540054
     p = k / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return centre - half, centre + half
+    return max(centre - half, 0.0), min(centre + half, 1.0)
 
 
 def _bootstrap_min(x: np.ndarray, seed: int = 0, draws: int = 2000) -> tuple[float, float]:
@@ -67,13 +69,13 @@ def summarise(records: Sequence[EpisodeRecord]) -> list[dict[str, Any]]:
                 conf = np.array([r.conflicts for r in sel], dtype=float)
                 ret = np.array([r.episode_return for r in sel], dtype=float)
                 col = sum(r.collision for r in sel)
-                cm, chalf = _mean_ci(conf)
-                rm, rhalf = _mean_ci(ret)
-                lo, hi = _wilson(col, len(sel))
+                cm, chalf = mean_ci(conf)
+                rm, rhalf = mean_ci(ret)
+                lo, hi = wilson(col, len(sel))
                 mlo, mhi = _bootstrap_min(ret)
                 # Beside the conflicts, so that a stopped controller cannot pass for a safe one.
-                rcm, rchalf = _mean_ci(np.array([r.route_completion for r in sel], dtype=float))
-                spm, sphalf = _mean_ci(np.array([r.mean_speed_mps for r in sel], dtype=float))
+                rcm, rchalf = mean_ci(np.array([r.route_completion for r in sel], dtype=float))
+                spm, sphalf = mean_ci(np.array([r.mean_speed_mps for r in sel], dtype=float))
                 rows.append(
                     {
                         "controller": c,

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from service.contract.errors import BadInput
+from sim_client.cli_common import add_episode_limit
 
 __all__ = ["evaluate", "register"]
 
@@ -73,12 +74,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "route completion and mean speed beside conflicts (0: none)",
     )
     t.add_argument("--warmup-s", type=float, default=60.0, help="simulated seconds before the AV enters")
-    t.add_argument(
-        "--max-episode-s",
-        type=float,
-        default=None,
-        help="s, the time limit (default: 2 x the time SUMO's driver is expected to take for the route)",
-    )
+    add_episode_limit(t)
     t.set_defaults(func=_train)
 
     e = rsub.add_parser(
@@ -103,12 +99,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--warmup-s", type=float, default=60.0)
-    e.add_argument(
-        "--max-episode-s",
-        type=float,
-        default=None,
-        help="s, the time limit (default: 2 x the time SUMO's driver is expected to take for the route)",
-    )
+    add_episode_limit(e)
     e.set_defaults(func=evaluate)
 
     c = rsub.add_parser(

@@ -29,9 +29,11 @@ from service.contract.grpc_stubs import pora_pb2 as pb
 __all__ = [
     "columns_from_proto",
     "columns_to_proto",
+    "encode_varint",
     "from_proto",
     "heatmaps_response_from_proto",
     "heatmaps_response_to_proto",
+    "length_delimited",
     "request_from_proto",
     "to_proto",
 ]
@@ -80,7 +82,8 @@ def _varint(buf: bytes, pos: int) -> tuple[int, int]:
         shift += 7
 
 
-def _encode_varint(n: int) -> bytes:
+def encode_varint(n: int) -> bytes:
+    """n as a protobuf base-128 varint (tags and lengths on the wire)."""
     out = bytearray()
     while True:
         b = n & 0x7F
@@ -90,6 +93,11 @@ def _encode_varint(n: int) -> bytes:
         else:
             out.append(b)
             return bytes(out)
+
+
+def length_delimited(field: int, payload: bytes) -> bytes:
+    """A length-delimited field (wire type 2) on the wire: tag, length, the bytes."""
+    return encode_varint((field << 3) | 2) + encode_varint(len(payload)) + payload
 
 
 def columns_from_proto(msg: Message) -> dict[str, np.ndarray]:
@@ -125,7 +133,7 @@ def columns_to_proto(columns: dict[str, Any], target: Message) -> None:
         if number is None:
             raise ValueError(f"{_COLUMNS} has no field {name!r}")
         data = np.asarray(values, dtype="<f8").tobytes()  # a JSON null (absent there) is NaN
-        parts += [_encode_varint(number << 3 | 2), _encode_varint(len(data)), data]
+        parts.append(length_delimited(number, data))
     target.SetInParent()
     target.MergeFromString(b"".join(parts))
 

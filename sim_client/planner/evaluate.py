@@ -19,18 +19,16 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from scipy import stats
 
+from sim_client.evaluation import mean_ci, wilson
 from sim_client.planner.loop import EpisodeResult, PlannerConfig, as_driver, run_episode
 
 __all__ = [
     "EvalPlan",
     "best_w_risk",
     "evaluate",
-    "mean_ci",
     "read_rows",
     "summarise",
-    "wilson",
     "write_table",
 ]
 
@@ -167,25 +165,6 @@ def evaluate(
 
 
 # ----------------------------------------------------------------------------- statistics
-
-
-def mean_ci(x: Sequence[float]) -> tuple[float, float]:
-    """Mean and the half-width of its 95 % Student's t interval (nan with fewer than 2)."""
-    a = np.asarray(x, dtype=float)
-    if a.size < 2:
-        return (float(a.mean()) if a.size else float("nan")), float("nan")
-    return float(a.mean()), float(stats.t.ppf(0.975, a.size - 1) * a.std(ddof=1) / math.sqrt(a.size))
-
-
-def wilson(k: int, n: int) -> tuple[float, float]:
-    """The 95 % Wilson interval of a proportion k / n."""
-    if n == 0:
-        return float("nan"), float("nan")
-    z = 1.959963984540054
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(centre - half, 0.0), min(centre + half, 1.0)
 
 
 def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:

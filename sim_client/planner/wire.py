@@ -1,7 +1,7 @@
 """Protobuf wire bytes of the planner's requests, written straight from the lattice's arrays.
 
 A lattice is ~60 candidates of 30 states; building them as message objects one state at a time
-took 19 ms of the 100 ms cycle on this machine. Every state is the same six doubles, so its wire
+took a fifth of the 100 ms cycle. Every state is the same six doubles, so its wire
 form is a fixed 56-byte record that numpy writes for all states at once; a request is then its
 fields' bytes concatenated (the wire format allows fields in any order and a message is the
 concatenation of its fields). Tests parse these bytes with the generated classes and compare
@@ -14,29 +14,15 @@ import struct
 
 import numpy as np
 
-__all__ = ["candidates_field", "frame_bytes", "length_delimited", "pora_request", "surrogates_request"]
+from service.contract.proto_convert import encode_varint, length_delimited
+
+__all__ = ["candidates_field", "frame_bytes", "pora_request", "surrogates_request"]
 
 # CandidateState: t_s=1, x=2, y=3, vx=4, vy=5, heading=6, all double (wire type 1).
 _STATE = np.dtype(
     [("tag", "u1"), ("len", "u1")] + [item for k in range(1, 7) for item in ((f"k{k}", "u1"), (f"v{k}", "<f8"))]
 )
 _STATE_LEN = 6 * 9  # the CandidateState message's own length
-
-
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        b = n & 0x7F
-        n >>= 7
-        if n:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return bytes(out)
-
-
-def length_delimited(field: int, payload: bytes) -> bytes:
-    return _varint((field << 3) | 2) + _varint(len(payload)) + payload
 
 
 def candidates_field(field: int, ids: list[str], states: np.ndarray) -> bytes:
@@ -65,10 +51,10 @@ def surrogates_request(scene: bytes, candidates: bytes, metrics: list[str], hori
     out = length_delimited(2, scene) + candidates
     for m in metrics:
         out += length_delimited(4, m.encode())
-    return out + _varint((5 << 3) | 1) + struct.pack("<d", horizon_s)
+    return out + encode_varint((5 << 3) | 1) + struct.pack("<d", horizon_s)
 
 
 def frame_bytes(frame_id: int, request: bytes, latest_only: bool) -> bytes:
     """StreamFrame: frame_id = 1 (uint64), request = 2, latest_only = 3 (bool)."""
-    out = _varint(1 << 3) + _varint(frame_id) + length_delimited(2, request)
+    out = encode_varint(1 << 3) + encode_varint(frame_id) + length_delimited(2, request)
     return out + (b"\x18\x01" if latest_only else b"")

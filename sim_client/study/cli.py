@@ -5,56 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from service.contract.errors import BadInput
-from sim_client.cli_guard import guard
+from sim_client.cli_common import guard, levels, positive_float, positive_int, unit
 
 __all__ = ["add_stress_args", "register"]
-
-LEVELS = ("low", "free", "congested")
-
-
-def _unit(name: str) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}: expected a number in [0, 1], got {text!r}") from None
-        if not 0.0 <= v <= 1.0:
-            raise argparse.ArgumentTypeError(f"{name}: expected a number in [0, 1], got {text!r}")
-        return v
-
-    return parse
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (v > 0 and v != float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
-    return v
-
-
-def _levels(text: str) -> tuple[str, ...]:
-    levels = tuple(x.strip() for x in text.split(",") if x.strip())
-    if not levels or any(x not in LEVELS for x in levels):
-        raise argparse.ArgumentTypeError(f"levels must be a comma list of {', '.join(LEVELS)}; got {text!r}")
-    return levels
 
 
 def _families(text: str) -> tuple[str, ...]:
@@ -312,13 +269,13 @@ def add_stress_args(p: argparse.ArgumentParser, many: bool = False) -> None:
         "demand); see docs/sim_platform.md, Stress families",
     )
     if many:
-        p.add_argument("--severity", type=_unit("--severity"), nargs="+", default=[0.8], help="severities in [0, 1]")
-        p.add_argument("--frequency", type=_unit("--frequency"), nargs="+", default=[0.1], help="frequencies in [0, 1]")
+        p.add_argument("--severity", type=unit("--severity"), nargs="+", default=[0.8], help="severities in [0, 1]")
+        p.add_argument("--frequency", type=unit("--frequency"), nargs="+", default=[0.1], help="frequencies in [0, 1]")
     else:
-        p.add_argument("--severity", type=_unit("--severity"), default=0.8, help="severity in [0, 1] (default 0.8)")
+        p.add_argument("--severity", type=unit("--severity"), default=0.8, help="severity in [0, 1] (default 0.8)")
         p.add_argument(
             "--frequency",
-            type=_unit("--frequency"),
+            type=unit("--frequency"),
             default=0.1,
             help="share of vehicles (persons) acting out the family, in [0, 1] (default 0.1)",
         )
@@ -343,11 +300,11 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--scenarios", required=True, help="a catalogue folder from `pora sim scenarios`")
     p.add_argument("--out", required=True, help="output folder (keep it out of git)")
-    p.add_argument("--episodes", required=True, type=_positive_int, help="simulation episodes")
+    p.add_argument("--episodes", required=True, type=positive_int, help="simulation episodes")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    p.add_argument("--sim-s", type=_positive_float, default=300.0, help="simulated seconds per episode (default 300)")
+    p.add_argument("--sim-s", type=positive_float, default=300.0, help="simulated seconds per episode (default 300)")
     p.add_argument(
-        "--levels", type=_levels, default=("free", "congested"), help="demand levels (default free,congested)"
+        "--levels", type=levels, default=("free", "congested"), help="demand levels (default free,congested)"
     )
     p.add_argument("--only", nargs="+", metavar="NAME", help="use only these scenarios")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -366,8 +323,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--server", help="the server's REST base URL, e.g. http://127.0.0.1:8000")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--api-key", help="API key, when the server asks for one")
-    p.add_argument("--frame-stride", type=_positive_int, default=1, help="score every n-th frame (default 1: all)")
-    p.add_argument("--bootstrap", type=_positive_int, default=500, help="bootstrap resamples (default 500)")
+    p.add_argument("--frame-stride", type=positive_int, default=1, help="score every n-th frame (default 1: all)")
+    p.add_argument("--bootstrap", type=positive_int, default=500, help="bootstrap resamples (default 500)")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     p.add_argument("--test-networks", nargs="+", metavar="NAME", help="the networks of the test split")
     p.add_argument("--frames", help="recompute the figures from an existing frames.csv (no server)")
@@ -388,8 +345,8 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--weightings", nargs="+", default=["linear", "quadratic", "cosine", "uniform"], help="weightings f to try"
     )
-    p.add_argument("--frame-stride", type=_positive_int, default=1, help="use every n-th frame (default 1)")
-    p.add_argument("--bootstrap", type=_positive_int, default=500, help="bootstrap resamples (default 500)")
+    p.add_argument("--frame-stride", type=positive_int, default=1, help="use every n-th frame (default 1)")
+    p.add_argument("--bootstrap", type=positive_int, default=500, help="bootstrap resamples (default 500)")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     p.add_argument("--test-networks", nargs="+", metavar="NAME", help="the networks of the test split")
     p.add_argument("--api-key", help="API key, when the server asks for one")
@@ -406,7 +363,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--corpus", required=True, help="a folder from `pora study corpus`")
     p.add_argument("--server", required=True, help="the server's REST base URL")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--frame-stride", type=_positive_int, default=1, help="use every n-th frame (default 1)")
+    p.add_argument("--frame-stride", type=positive_int, default=1, help="use every n-th frame (default 1)")
     p.add_argument("--api-key", help="API key, when the server asks for one")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=guard(_correlation))
@@ -419,8 +376,8 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--scenarios", required=True, help="a catalogue folder")
     p.add_argument("--only", nargs="+", metavar="NAME", help="use only these scenarios")
-    p.add_argument("--levels", type=_levels, default=("free",), help="demand levels (default free)")
-    p.add_argument("--sim-s", type=_positive_float, default=300.0, help="simulated seconds (default 300)")
+    p.add_argument("--levels", type=levels, default=("free",), help="demand levels (default free)")
+    p.add_argument("--sim-s", type=positive_float, default=300.0, help="simulated seconds (default 300)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--work", default="/tmp/pora-study-rates", help="folder for the stressed route files")
     p.add_argument("--json", help="also write the rows as JSON here")

@@ -2,30 +2,18 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from scipy import stats
 
 from service.cli.main import main as pora
-from sim_client.planner.evaluate import EvalPlan, best_w_risk, evaluate, mean_ci, read_rows, wilson, write_table
+from sim_client.evaluation import mean_ci, wilson
+from sim_client.planner.evaluate import EvalPlan, best_w_risk, evaluate, read_rows, write_table
 from sim_client.planner.loop import PlannerConfig
-from tests.rl.rl_helpers import Server, build_straight_road, make_server
+from tests.rl.rl_helpers import Server
 
 TIMING = ("decision_ms_p50", "decision_ms_p99", "decision_overruns")
-
-
-@pytest.fixture(scope="module")
-def server() -> Iterator[Server]:
-    srv = make_server().start()
-    yield srv
-    srv.kill()
-
-
-@pytest.fixture(scope="module")
-def road(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return build_straight_road(tmp_path_factory.mktemp("eval-road"))
 
 
 def test_intervals_match_textbook_values() -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -11,19 +10,7 @@ import pytest
 
 from sim_client.planner.cost import CostWeights
 from sim_client.planner.loop import PlannerConfig, run_episode
-from tests.rl.rl_helpers import Server, build_straight_road, make_server
-
-
-@pytest.fixture(scope="module")
-def server() -> Iterator[Server]:
-    srv = make_server().start()
-    yield srv
-    srv.kill()
-
-
-@pytest.fixture(scope="module")
-def road(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return build_straight_road(tmp_path_factory.mktemp("planner-road"))
+from tests.rl.rl_helpers import Server
 
 
 def _cfg(road: Path, server: Server, **kw: object) -> PlannerConfig:
