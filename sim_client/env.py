@@ -32,6 +32,7 @@ episode's totals, route completion and mean speed come in info["pora_episode"] a
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import random
@@ -59,6 +60,7 @@ from service.contract.schemas import (
 )
 from sim_client.clients import PendingCall, PoraClient, PoraError, Retry
 from sim_client.runner import SessionConfig, StepStates, SumoSession, footprint_overlaps
+from sim_client.stress import StressRuntime, StressSpec, write_stressed_level
 from sim_client.sumo_map import NetMap
 
 __all__ = ["METRICS", "EnvConfig", "PoraDrivingEnv", "RewardWeights", "expected_travel_time_s"]
@@ -133,6 +135,10 @@ class EnvConfig:
     # context subscription, see _watch_range); "all": every vehicle (the same episodes, slower).
     sumo_states: Literal["around_av", "all"] = "around_av"
     sumo_args: tuple[str, ...] = ()  # extra SUMO options (the planner's device.ssm cross-check)
+    # A stress family acted out around the AV (sim_client.stress): the level's demand is rewritten
+    # per episode with the spec's severity and frequency, its seed drawn from the episode's seed, and
+    # its run-time events (a leader's abrupt braking, forced cut-ins) applied every SUMO step.
+    stress: StressSpec | None = None
 
 
 def _find(folder: Path, suffix: str) -> Path:
@@ -227,6 +233,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(self._obs_dim,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self.session: SumoSession | None = None
+        self._stress_runtime: StressRuntime | None = None
         self._tmp = tempfile.TemporaryDirectory(prefix="pora-env-")
         self._history: deque[StepStates] = deque(maxlen=round(config.history_s / config.sumo_step_s) + 1)
         # The scene JSON of the present state: the observation at the end of a step and the
@@ -296,18 +303,31 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         rng = random.Random(int(self.np_random.integers(0, 2**31 - 1)))
         self._close_session()
+        sumo_seed = rng.randrange(1 << 30)
+        self._stress_runtime = None
+        route_file = self.route_file
+        if self.cfg.stress is not None:
+            # A stressed copy of the level's demand, drawn from the episode's seed (so every driver
+            # on that seed meets the same stressed traffic).
+            spec = dataclasses.replace(self.cfg.stress, seed=rng.randrange(1 << 30))
+            route_file = Path(self._tmp.name) / f"{self.cfg.level}.stressed.rou.xml"
+            meta = json.loads((self.cfg.scenario_dir / "scenario.json").read_text())
+            plan = write_stressed_level(
+                self.route_file, route_file, spec, self.net_file, float(meta.get("duration_s", 3600.0))
+            )
+            self._stress_runtime = StressRuntime(plan, step_length=self.cfg.sumo_step_s)
         self.session = SumoSession(
             SessionConfig(
                 self.net_file,
-                [self.route_file],
-                seed=rng.randrange(1 << 30),
+                [route_file],
+                seed=sumo_seed,
                 step_length=self.cfg.sumo_step_s,
                 states_of="watched" if self.cfg.sumo_states == "around_av" else "all",
                 extra_args=list(self.cfg.sumo_args),
             )
         ).start()
         for _ in range(round(self.cfg.warmup_s / self.cfg.sumo_step_s)):
-            self.session.step()
+            self.advance()
         for _attempt in range(20):
             src, dst = rng.choice(self._od)
             edges = [
@@ -369,7 +389,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
             AV_ID, rid, typeID="av_type", depart="now", departSpeed=str(self.cfg.depart_speed_mps), departLane="best"
         )
         for _ in range(round(10.0 / self.cfg.sumo_step_s)):  # it enters when its lane has room
-            st = self.session.step()
+            st = self.advance()
             if self.cfg.sumo_states == "around_av" and AV_ID in self.session.departed:
                 self._watch_m = self._watch_range(libsumo.vehicle.getIDList())
                 st = self.session.watch(AV_ID, self._watch_m)
@@ -416,6 +436,14 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
             return st
         self._watch_m = need
         return self.session.watch(AV_ID, need)
+
+    def advance(self) -> StepStates:
+        """One SUMO step, then the stress family's run-time events (if any) for the vehicles it saw."""
+        assert self.session is not None
+        st = self.session.step()
+        if self._stress_runtime is not None:
+            self._stress_runtime.step(self.session.time, self.session.departed)
+        return st
 
     def _close_session(self) -> None:
         if self.session is not None:
@@ -502,7 +530,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 libsumo.vehicle.moveToXY(AV_ID, "", -1, fx, fy, 90.0 - math.degrees(self.heading), keepRoute=2)
                 libsumo.vehicle.setSpeed(AV_ID, self.speed)
             n_before = len(self.session.collisions)
-            st = self.session.step()
+            st = self.advance()
             if self.session.departed and self.cfg.sumo_states == "around_av":
                 st = self._watch_departures(st)
             self._history.append(st)

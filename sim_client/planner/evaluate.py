@@ -22,6 +22,7 @@ import numpy as np
 
 from sim_client.evaluation import mean_ci, wilson
 from sim_client.planner.loop import EpisodeResult, PlannerConfig, as_driver, run_episode
+from sim_client.stress import StressSpec
 
 __all__ = [
     "EvalPlan",
@@ -47,6 +48,14 @@ class EvalPlan:
     metrics: tuple[str, ...]
     w_risks: tuple[float, ...]
     sumo_baseline: bool = True
+    # Stress families ("none": the plain demand), each run on every seed, scenario and level, with
+    # the shared severity and frequency (sim_client.stress).
+    families: tuple[str, ...] = ("none",)
+    severity: float = 0.8
+    frequency: float = 0.1
+
+    def _stress(self, family: str) -> StressSpec | None:
+        return None if family == "none" else StressSpec((family,), self.severity, self.frequency)
 
     def tasks(self) -> list[PlannerConfig]:
         out = []
@@ -54,26 +63,28 @@ class EvalPlan:
         for seed in self.seeds:
             for scen in self.scenarios:
                 for level in self.levels:
-                    drivers: list[tuple[str, float]] = [(m, w) for m in self.metrics for w in self.w_risks]
-                    if self.sumo_baseline:
-                        drivers.append(("sumo", self.base.weights.w_risk))
-                    for m, w in drivers:
-                        weights = dataclasses.replace(self.base.weights, w_risk=w)
-                        out.append(
-                            dataclasses.replace(
-                                self.base,
-                                scenario_dir=scen,
-                                level=level,
-                                seed=seed,
-                                driver=as_driver(m),
-                                weights=weights,
+                    for family in self.families:
+                        drivers: list[tuple[str, float]] = [(m, w) for m in self.metrics for w in self.w_risks]
+                        if self.sumo_baseline:
+                            drivers.append(("sumo", self.base.weights.w_risk))
+                        for m, w in drivers:
+                            weights = dataclasses.replace(self.base.weights, w_risk=w)
+                            out.append(
+                                dataclasses.replace(
+                                    self.base,
+                                    scenario_dir=scen,
+                                    level=level,
+                                    seed=seed,
+                                    driver=as_driver(m),
+                                    weights=weights,
+                                    stress=self._stress(family),
+                                )
                             )
-                        )
         return out
 
 
 def task_key(cfg: PlannerConfig) -> tuple[str, ...]:
-    return (cfg.driver, cfg.scenario_dir.name, cfg.level, "none", str(cfg.seed), f"{cfg.weights.w_risk:g}")
+    return (cfg.driver, cfg.scenario_dir.name, cfg.level, cfg.family, str(cfg.seed), f"{cfg.weights.w_risk:g}")
 
 
 def row_key(row: dict[str, Any]) -> tuple[str, ...]:
@@ -251,11 +262,21 @@ def write_table(
             f"{_fmt(s['mean_speed_mps'], s['mean_speed_mps_ci95'], 1)} | {miss} |"
         )
 
-    for kind in ("mixed", "urban", "highway"):
-        sel_kind = [r for r in rows if int(r["seed"]) in test_seeds and (kind == "mixed" or r["kind"] == kind)]
+    test_rows = [r for r in rows if int(r["seed"]) in test_seeds]
+    families = sorted({str(r["family"]) for r in rows})
+    parts: list[tuple[str, str, list[dict[str, Any]]]] = [
+        (kind, f"{kind} (test seeds)", [r for r in test_rows if kind == "mixed" or r["kind"] == kind])
+        for kind in ("mixed", "urban", "highway")
+    ]
+    if families != ["none"]:  # a stressed run: every family apart, mixed kinds
+        parts += [
+            (f"family={fam}", f"stress family {fam} (test seeds, mixed)", [r for r in test_rows if r["family"] == fam])
+            for fam in families
+        ]
+    for kind, heading, sel_kind in parts:
         if not sel_kind:
             continue
-        lines += [f"## {kind} (test seeds)", "", header]
+        lines += [f"## {heading}", "", header]
         for m, w in chosen.items():
             sel = [r for r in sel_kind if r["metric"] == m and float(r["w_risk"]) == w]
             if sel:  # a run stopped part-way may not have reached this metric's test episodes

@@ -9,6 +9,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from sim_client.cli_common import unit
+
 __all__ = ["register"]
 
 METRICS = ("pora", "ttc1", "ttc2", "density")
@@ -40,7 +42,19 @@ def register(psub: argparse._SubParsersAction, common: Callable[[argparse.Argume
         default=0,
         help="how many of the first seeds choose each metric's w_risk (the table reports the rest)",
     )
-    e.add_argument("--stress", default=None, help="stress families (not yet available: the validity issue's)")
+    e.add_argument(
+        "--stress",
+        default=None,
+        help="comma list of stress families to run every seed under: none (the plain demand), braking, cutin, "
+        "violation, pedestrian (docs/sim_platform.md, Stress families); default: none alone",
+    )
+    e.add_argument("--severity", type=unit("--severity"), default=0.8, help="stress severity in [0, 1] (default 0.8)")
+    e.add_argument(
+        "--frequency",
+        type=unit("--frequency"),
+        default=0.1,
+        help="share of vehicles (persons) acting out a family, in [0, 1] (default 0.1)",
+    )
     e.add_argument("--no-sumo", action="store_true", help="leave out SUMO's driver")
     e.add_argument("--out", type=Path, required=True, help="output folder")
     e.add_argument(
@@ -62,12 +76,19 @@ def _evaluate(args: argparse.Namespace) -> int:
     bad = [m for m in metrics if m not in METRICS]
     if bad or not metrics:
         raise _fail("--metrics", f"unknown {bad}; choose from {', '.join(METRICS)}")
+    families: tuple[str, ...] = ("none",)
     if args.stress:
-        raise _fail(
-            "--stress",
-            "not run by the planner yet: build a stressed catalogue with `pora sim scenarios --stress ...` "
-            "and give it as --scenarios",
-        )
+        from sim_client.stress import parse_families
+
+        names = [f.strip() for f in args.stress.split(",") if f.strip()]
+        rest = ",".join(f for f in names if f != "none")
+        try:
+            stressed = parse_families(rest) if rest else ()
+        except ValueError as exc:
+            raise _fail("--stress", str(exc).removeprefix("--stress: ")) from None
+        if names.count("none") > 1:
+            raise _fail("--stress", "none is named twice")
+        families = (("none",) if "none" in names else ()) + stressed
     if args.episodes < 1:
         raise _fail("--episodes", "must be at least 1")
     if not 0 <= args.calibration_seeds < args.episodes:
@@ -106,6 +127,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         metrics=metrics,
         w_risks=sweep,
         sumo_baseline=not args.no_sumo,
+        families=families,
+        severity=args.severity,
+        frequency=args.frequency,
     )
     bar = tqdm(total=len(plan.tasks()), desc="episodes", unit="episode", dynamic_ncols=True)
 
@@ -129,7 +153,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         f"Command: `pora plan {' '.join(sys.argv[sys.argv.index('plan') + 1 :]) if 'plan' in sys.argv else ''}`",
         f"Scenarios {', '.join(p.name for p in all_scen)}; levels {', '.join(levels)}; seeds {args.seed}.."
         f"{args.seed + args.episodes - 1}; {args.timing} timing at {args.decision_hz:g} Hz; "
-        f"{args.max_episode_s:g} s episodes after {args.warmup_s:g} s of warm-up.",
+        f"{args.max_episode_s:g} s episodes after {args.warmup_s:g} s of warm-up; stress "
+        + (", ".join(families) + f" (severity {args.severity:g}, frequency {args.frequency:g})"),
     ]
     path, chosen = write_table(rows, args.out / "results.md", cal, "Sampling planner: Monte Carlo", notes)
     (args.out / "run.json").write_text(

@@ -36,6 +36,7 @@ from sim_client.planner.cost import CostWeights, off_road, total_cost
 from sim_client.planner.lattice import FrenetState, Lattice, LatticeConfig, build_lattice, reference_line, to_frenet
 from sim_client.planner.transport import PlannerTransport, scene_bytes
 from sim_client.runner import footprint_overlaps
+from sim_client.stress import StressSpec
 
 __all__ = ["DRIVERS", "Decision", "EpisodeResult", "EpisodeRun", "PlannerConfig", "as_driver", "run_episode"]
 
@@ -81,6 +82,21 @@ class PlannerConfig:
     weights: CostWeights = field(default_factory=CostWeights)
     ssm: bool = True  # SUMO's device.ssm on the AV, the conflicts' cross-check
     keep_decisions: bool = False  # keep every decision's lattice and scene (for the picture)
+    # PORA's Cox coefficient sent with every request; None: the served model's calibrated default.
+    # The closed-loop beta calibration (`pora study beta-loop`) varies it.
+    pora_beta: float | None = None
+    # A stress family acted out in the episode's traffic (sim_client.stress; one family), None: the
+    # plain demand. Its draws come from the episode's seed, so every driver meets the same events.
+    stress: StressSpec | None = None
+
+    @property
+    def family(self) -> str:
+        """The stress family's name, "none" for the plain demand."""
+        return self.stress.families[0] if self.stress is not None else "none"
+
+    def __post_init__(self) -> None:
+        if self.stress is not None and len(self.stress.families) != 1:
+            raise ValueError(f"stress: one family per episode; got {', '.join(self.stress.families)}")
 
 
 @dataclass(frozen=True)
@@ -104,7 +120,7 @@ class EpisodeResult:
     scenario: str
     kind: str  # urban | highway (scenario.json)
     level: str
-    family: str  # stress family ("none" until the validity issue's families exist)
+    family: str  # stress family (sim_client.stress), "none" for the plain demand
     seed: int
     w_risk: float
     collisions: int  # 0 or 1: the episode ends at the first
@@ -188,6 +204,7 @@ class _Episode:
             av_length_m=cfg.av_length_m,
             av_width_m=cfg.av_width_m,
             sumo_args=_ssm_args(self.ssm_file, cfg.conflict_ttc_s) if cfg.ssm else (),
+            stress=cfg.stress,
         )
         self.env = PoraDrivingEnv(env_cfg)
         self.transport = PlannerTransport(cfg.grpc_target, cfg.api_key, cfg.ttc_horizon_s)
@@ -260,7 +277,7 @@ def _drive(ep: _Episode) -> EpisodeRun:
             timed = frame > 0 and cfg.timing == "wall"
             deadline = tic + (budget if timed else FIRST_DECISION_S)
             if metric == "pora":
-                risk = ep.transport.pora(frame, scene, lat.ids, lat.states, deadline)
+                risk = ep.transport.pora(frame, scene, lat.ids, lat.states, deadline, cfg.pora_beta)
             else:
                 fut = ep.transport.surrogates_start(
                     scene, lat.ids, lat.states, [metric], max(deadline - time.perf_counter(), 1e-3)
@@ -319,7 +336,7 @@ def _drive(ep: _Episode) -> EpisodeRun:
             scenario=cfg.scenario_dir.name,
             kind=ep.kind,
             level=cfg.level,
-            family="none",
+            family=cfg.family,
             seed=cfg.seed,
             w_risk=w.w_risk,
             collisions=int(collided),
@@ -368,7 +385,7 @@ def _sumo_step(env: PoraDrivingEnv) -> tuple[bool, bool, bool, bool]:
     session = env.session
     assert session is not None
     n_before = len(session.collisions)
-    st = session.step()
+    st = env.advance()
     if session.departed and env.cfg.sumo_states == "around_av":
         st = env._watch_departures(st)
     env._history.append(st)

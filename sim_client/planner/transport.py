@@ -107,14 +107,20 @@ class PlannerTransport:
         self._reader.start()
 
     def pora(
-        self, frame_id: int, scene: bytes, ids: list[str], states: np.ndarray, deadline: float
+        self,
+        frame_id: int,
+        scene: bytes,
+        ids: list[str],
+        states: np.ndarray,
+        deadline: float,
+        beta: float | None = None,
     ) -> np.ndarray | None:
         """PORA scores in candidate order, or None when no answer to this frame came by `deadline`
-        (time.perf_counter() seconds)."""
+        (time.perf_counter() seconds); `beta` the Cox coefficient (None: the served model's default)."""
         if self._frames is None:
             self._open_stream()
         assert self._frames is not None
-        req = wire.pora_request(scene, wire.candidates_field(7, ids, states))
+        req = wire.pora_request(scene, wire.candidates_field(7, ids, states), beta)
         self._frames.put(wire.frame_bytes(frame_id, req, latest_only=True))
         while True:
             left = deadline - time.perf_counter()

@@ -41,9 +41,13 @@ def candidates_field(field: int, ids: list[str], states: np.ndarray) -> bytes:
     return b"".join(out)
 
 
-def pora_request(scene: bytes, candidates: bytes) -> bytes:
-    """PoraRequest: scene = 2 (serialised Scene), candidates = 7 (from candidates_field(7, ...))."""
-    return length_delimited(2, scene) + candidates
+def pora_request(scene: bytes, candidates: bytes, beta: float | None = None) -> bytes:
+    """PoraRequest: scene = 2 (serialised Scene), candidates = 7 (from candidates_field(7, ...)),
+    params = 8 with PoraParams.beta = 1 (double) when `beta` is given (else the served default)."""
+    out = length_delimited(2, scene) + candidates
+    if beta is not None:
+        out += length_delimited(8, encode_varint((1 << 3) | 1) + struct.pack("<d", beta))
+    return out
 
 
 def surrogates_request(scene: bytes, candidates: bytes, metrics: list[str], horizon_s: float) -> bytes:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -9,7 +10,7 @@ from scipy import stats
 
 from service.cli.main import main as pora
 from sim_client.evaluation import mean_ci, wilson
-from sim_client.planner.evaluate import EvalPlan, best_w_risk, evaluate, read_rows, write_table
+from sim_client.planner.evaluate import EvalPlan, best_w_risk, evaluate, read_rows, task_key, write_table
 from sim_client.planner.loop import PlannerConfig
 from tests.rl.rl_helpers import Server
 
@@ -88,6 +89,22 @@ def test_evaluate_resumes_and_ray_writes_the_same_rows(road: Path, server: Serve
     assert set(chosen) == {"ttc2"} and "## mixed (test seeds)" in text and "| sumo |" in text
 
 
+def test_stress_families_multiply_the_tasks_and_key_the_rows(road: Path, server: Server, tmp_path: Path) -> None:
+    plan = dataclasses.replace(_plan(road, server), w_risks=(1.0,), families=("none", "braking"), severity=1.0)
+    tasks = plan.tasks()
+    assert len(tasks) == 2 * 2 * (1 + 1)  # seeds x families x (w_risk + SUMO's driver)
+    assert len({task_key(t) for t in tasks}) == len(tasks)
+    assert {t.family for t in tasks} == {"none", "braking"}
+    assert all((t.stress is None) == (t.family == "none") for t in tasks)
+    braking = [t for t in tasks if t.stress is not None]
+    assert all(t.stress is not None and t.stress.severity == 1.0 for t in braking)
+    one = dataclasses.replace(plan, seeds=(0,), metrics=(), families=("braking",))
+    rows = evaluate(one, tmp_path / "stressed")
+    assert [r["family"] for r in rows] == ["braking"]
+    text = write_table(rows, tmp_path / "results.md", set(), "t")[0].read_text()
+    assert "## stress family braking (test seeds, mixed)" in text
+
+
 def test_bad_input_exits_2_naming_the_field(road: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cat = str(road.parent)
     assert pora(["plan", "run", "--scenarios", cat, "--scenario", "nowhere", "--metric", "pora"]) == 2
@@ -104,6 +121,8 @@ def test_bad_input_exits_2_naming_the_field(road: Path, capsys: pytest.CaptureFi
     assert "--calibration-seeds" in capsys.readouterr().err
     assert pora([*args, "--levels", "free"]) == 2
     assert "--levels" in capsys.readouterr().err
+    assert pora([*args, "--stress", "none,brakes"]) == 2
+    assert "--stress" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         pora(["plan", "run", "--scenarios", cat, "--scenario", road.name, "--metric", "risk"])
     assert exc.value.code == 2

@@ -163,6 +163,12 @@ def test_wire_bytes_parse_as_the_messages_built_the_obvious_way() -> None:
     assert frame == pb.StreamFrame(
         frame_id=2**40 + 3, latest_only=True, request=pb.PoraRequest(scene=scene, candidates=candidates_pb(ids, states))
     )
+    # With a beta the request carries PoraParams.beta, and nothing else of the params.
+    with_beta = pb.PoraRequest.FromString(wire.pora_request(sb, wire.candidates_field(7, ids, states), 2.5))
+    assert with_beta == pb.PoraRequest(
+        scene=scene, candidates=candidates_pb(ids, states), params=pb.PoraParams(beta=2.5)
+    )
+    assert not pb.PoraRequest.FromString(wire.pora_request(sb, b"")).HasField("params")
 
 
 @pytest.mark.parametrize("v0", [0.0, 6.1, 13.0, 25.0])

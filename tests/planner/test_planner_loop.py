@@ -65,3 +65,48 @@ def test_lockstep_episodes_repeat_exactly(road: Path, server: Server) -> None:
     assert dataclasses.replace(
         a.result, decision_ms_p50=0, decision_ms_p99=0, decision_overruns=0
     ) == dataclasses.replace(b.result, decision_ms_p50=0, decision_ms_p99=0, decision_overruns=0)
+
+
+def test_a_stress_family_acts_in_the_planners_traffic_and_names_the_row(road: Path, server: Server) -> None:
+    # Braking at frequency 1, severity 1: the only other vehicle (the 6 m/s leader) brakes to a
+    # standstill once, 10-60 s after it departs, at 9.5 m/s^2; the episode row names the family.
+    from sim_client.env import EnvConfig, PoraDrivingEnv
+    from sim_client.stress import StressSpec
+
+    spec = StressSpec(("braking",), severity=1.0, frequency=1.0)
+    env = PoraDrivingEnv(
+        EnvConfig(
+            road,
+            level="low",
+            server_url="http://127.0.0.1:9",
+            metric=None,
+            control="sumo",
+            observation="state",
+            warmup_s=5.0,
+            stress=spec,
+        )
+    )
+    try:
+        env.reset(seed=3)
+        runtime = env._stress_runtime
+        assert runtime is not None and [e.vehicle for e in runtime.plan.braking] == ["leader"]
+        speeds = []
+        for _ in range(700):  # 70 s: past the latest drawn braking time
+            env.advance()
+            speeds.append(libsumo_speed("leader"))
+            if runtime.fired and speeds[-1] == 0.0:
+                break
+        assert [(kind, v) for _t, kind, v in runtime.fired] == [("braking", "leader")]
+        assert speeds[-1] == 0.0  # it stopped, at the run-time event's deceleration
+    finally:
+        env.close()
+    row = run_episode(_cfg(road, server, driver="sumo", max_episode_s=3.0, stress=spec)).result
+    assert row.family == "braking"
+    with pytest.raises(ValueError, match="one family per episode"):
+        PlannerConfig(road, stress=StressSpec(("braking", "cutin")))
+
+
+def libsumo_speed(vid: str) -> float:
+    import libsumo
+
+    return float(libsumo.vehicle.getSpeed(vid)) if vid in libsumo.vehicle.getIDList() else float("nan")
