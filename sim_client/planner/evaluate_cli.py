@@ -7,13 +7,79 @@ import json
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from sim_client.cli_common import unit
 
-__all__ = ["register"]
+__all__ = ["Scope", "add_plan_args", "plan_scope", "register"]
 
 METRICS = ("pora", "ttc1", "ttc2", "density")
+
+
+@dataclass(frozen=True)
+class Scope:
+    """Which episodes: scenario folders, demand levels, stress families (checked against the catalogue)."""
+
+    scenarios: tuple[Path, ...]
+    levels: tuple[str, ...]
+    families: tuple[str, ...]
+
+
+def plan_scope(args: argparse.Namespace) -> Scope:
+    """--scenarios/--scenario-names, --levels and --stress checked; BadInput naming the option."""
+    from sim_client.planner.cli import _fail
+
+    families: tuple[str, ...] = ("none",)
+    if args.stress:
+        from sim_client.stress import parse_families
+
+        names = [f.strip() for f in args.stress.split(",") if f.strip()]
+        rest = ",".join(f for f in names if f != "none")
+        try:
+            stressed = parse_families(rest) if rest else ()
+        except ValueError as exc:
+            raise _fail("--stress", str(exc).removeprefix("--stress: ")) from None
+        if names.count("none") > 1:
+            raise _fail("--stress", "none is named twice")
+        families = (("none",) if "none" in names else ()) + stressed
+    all_scen = sorted(p for p in args.scenarios.iterdir() if (p / "scenario.json").exists())
+    if args.scenario_names:
+        names = [n.strip() for n in args.scenario_names.split(",")]
+        missing = [n for n in names if not (args.scenarios / n / "scenario.json").exists()]
+        if missing:
+            raise _fail("--scenario-names", f"not in {args.scenarios}: {', '.join(missing)}")
+        all_scen = [args.scenarios / n for n in names]
+    if not all_scen:
+        raise _fail("--scenarios", f"no scenarios in {args.scenarios}")
+    levels = tuple(lv.strip() for lv in args.levels.split(","))
+    for scen in all_scen:
+        for lv in levels:
+            if not (scen / f"{lv}.rou.xml").exists():
+                raise _fail("--levels", f"{scen.name} has no demand level {lv!r}")
+    return Scope(tuple(all_scen), levels, families)
+
+
+def add_plan_args(p: argparse.ArgumentParser) -> None:
+    """The options that say which episodes run and where (shared with `pora study beta-loop`)."""
+    p.add_argument("--scenario-names", default=None, help="comma-separated folders of --scenarios (default: all)")
+    p.add_argument("--levels", default="low,free,congested", help="comma-separated demand levels")
+    p.add_argument(
+        "--stress",
+        default=None,
+        help="comma list of stress families to run every seed under: none (the plain demand), braking, cutin, "
+        "violation, pedestrian (docs/sim_platform.md, Stress families); default: none alone",
+    )
+    p.add_argument("--severity", type=unit("--severity"), default=0.8, help="stress severity in [0, 1] (default 0.8)")
+    p.add_argument(
+        "--frequency",
+        type=unit("--frequency"),
+        default=0.1,
+        help="share of vehicles (persons) acting out a family, in [0, 1] (default 0.1)",
+    )
+    p.add_argument("--executor", choices=["local", "ray"], default="local")
+    p.add_argument("--workers", type=int, default=2, help="Ray workers (one CPU each; libsumo: one simulation each)")
+    p.add_argument("--address", default=None, help="with --executor ray: an existing cluster")
 
 
 def register(psub: argparse._SubParsersAction, common: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -31,8 +97,6 @@ def register(psub: argparse._SubParsersAction, common: Callable[[argparse.Argume
     e.add_argument(
         "--metrics", default="pora,ttc1,ttc2,density", help="comma-separated subset of pora,ttc1,ttc2,density"
     )
-    e.add_argument("--scenario-names", default=None, help="comma-separated folders of --scenarios (default: all)")
-    e.add_argument("--levels", default="low,free,congested", help="comma-separated demand levels")
     e.add_argument("--episodes", type=int, default=10, help="seeds per scenario and level (default 10)")
     e.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")
     e.add_argument("--sweep", default=None, help="comma-separated w_risk values to sweep (default: --w-risk alone)")
@@ -42,27 +106,12 @@ def register(psub: argparse._SubParsersAction, common: Callable[[argparse.Argume
         default=0,
         help="how many of the first seeds choose each metric's w_risk (the table reports the rest)",
     )
-    e.add_argument(
-        "--stress",
-        default=None,
-        help="comma list of stress families to run every seed under: none (the plain demand), braking, cutin, "
-        "violation, pedestrian (docs/sim_platform.md, Stress families); default: none alone",
-    )
-    e.add_argument("--severity", type=unit("--severity"), default=0.8, help="stress severity in [0, 1] (default 0.8)")
-    e.add_argument(
-        "--frequency",
-        type=unit("--frequency"),
-        default=0.1,
-        help="share of vehicles (persons) acting out a family, in [0, 1] (default 0.1)",
-    )
     e.add_argument("--no-sumo", action="store_true", help="leave out SUMO's driver")
     e.add_argument("--out", type=Path, required=True, help="output folder")
     e.add_argument(
         "--table-only", action="store_true", help="run nothing: write results.md from the episodes OUT already holds"
     )
-    e.add_argument("--executor", choices=["local", "ray"], default="local")
-    e.add_argument("--workers", type=int, default=2, help="Ray workers (one CPU each; libsumo: one simulation each)")
-    e.add_argument("--address", default=None, help="with --executor ray: an existing cluster")
+    add_plan_args(e)
     e.set_defaults(func=_evaluate)
 
 
@@ -76,19 +125,6 @@ def _evaluate(args: argparse.Namespace) -> int:
     bad = [m for m in metrics if m not in METRICS]
     if bad or not metrics:
         raise _fail("--metrics", f"unknown {bad}; choose from {', '.join(METRICS)}")
-    families: tuple[str, ...] = ("none",)
-    if args.stress:
-        from sim_client.stress import parse_families
-
-        names = [f.strip() for f in args.stress.split(",") if f.strip()]
-        rest = ",".join(f for f in names if f != "none")
-        try:
-            stressed = parse_families(rest) if rest else ()
-        except ValueError as exc:
-            raise _fail("--stress", str(exc).removeprefix("--stress: ")) from None
-        if names.count("none") > 1:
-            raise _fail("--stress", "none is named twice")
-        families = (("none",) if "none" in names else ()) + stressed
     if args.episodes < 1:
         raise _fail("--episodes", "must be at least 1")
     if not 0 <= args.calibration_seeds < args.episodes:
@@ -99,21 +135,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise _fail("--sweep", f"{args.sweep!r} is not a comma-separated list of numbers") from None
     if any(w < 0 for w in sweep):
         raise _fail("--sweep", "weights must be >= 0")
-    all_scen = sorted(p for p in args.scenarios.iterdir() if (p / "scenario.json").exists())
-    if args.scenario_names:
-        names = [n.strip() for n in args.scenario_names.split(",")]
-        missing = [n for n in names if not (args.scenarios / n / "scenario.json").exists()]
-        if missing:
-            raise _fail("--scenario-names", f"not in {args.scenarios}: {', '.join(missing)}")
-        all_scen = [args.scenarios / n for n in names]
-    if not all_scen:
-        raise _fail("--scenarios", f"no scenarios in {args.scenarios}")
-    levels = tuple(lv.strip() for lv in args.levels.split(","))
-    for scen in all_scen:
-        for lv in levels:
-            if not (scen / f"{lv}.rou.xml").exists():
-                raise _fail("--levels", f"{scen.name} has no demand level {lv!r}")
-
+    scope = plan_scope(args)
+    all_scen, levels, families = scope.scenarios, scope.levels, scope.families
     from tqdm import tqdm
 
     from sim_client.planner.evaluate import EvalPlan, evaluate, write_table

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -258,6 +259,178 @@ def _rates(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- beta, closed loop
+
+
+def _candidates(items: list[str] | None) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        try:
+            beta = float(value)
+        except ValueError:
+            beta = float("nan")
+        if not sep or not name or not 0.0 <= beta <= 50.0:
+            raise BadInput(f"--candidates: {item!r} is not NAME=BETA with BETA in [0, 50]")
+        out[name] = beta
+    return out
+
+
+def _beta_loop(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from sim_client.planner.cli import check_common, planner_config
+    from sim_client.planner.evaluate import EvalPlan
+    from sim_client.planner.evaluate_cli import plan_scope
+    from sim_client.study.beta_loop import (
+        BetaLoopConfig,
+        argmin_interval,
+        episode_costs,
+        evaluate_beta,
+        golden_section,
+        summarise_beta,
+    )
+
+    check_common(args)
+    scope = plan_scope(args)
+    try:
+        cfg = BetaLoopConfig(
+            lo=args.beta_range[0],
+            hi=args.beta_range[1],
+            evaluations=args.evaluations,
+            collision_weight=args.collision_weight,
+            n_boot=args.bootstrap,
+            seed=args.seed,
+        )
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    candidates = _candidates(args.candidates)
+    cal_seeds = tuple(range(args.first_seed, args.first_seed + args.calibration_seeds))
+    test_seeds = tuple(range(cal_seeds[-1] + 1, cal_seeds[-1] + 1 + args.test_seeds)) if args.test_seeds else ()
+    base = planner_config(args, scope.scenarios[0], "pora", scope.levels[0], cal_seeds[0])
+    plan = EvalPlan(
+        base=base,
+        scenarios=scope.scenarios,
+        levels=scope.levels,
+        seeds=cal_seeds,
+        metrics=("pora",),
+        w_risks=(args.w_risk,),
+        sumo_baseline=False,
+        families=scope.families,
+        severity=args.severity,
+        frequency=args.frequency,
+    )
+    out = Path(args.out)
+    per_beta = len(plan.tasks())
+    total = per_beta * (args.evaluations + 2) + per_beta // len(cal_seeds) * len(test_seeds) * (len(candidates) + 1)
+    bar = tqdm(total=total, desc="beta loop", unit="episode", dynamic_ncols=True, disable=args.quiet)
+    done = 0
+    t0 = time.perf_counter()
+
+    def run(p: EvalPlan, beta: float, root: Path) -> list[dict[str, Any]]:
+        nonlocal done
+        start = done
+
+        def progress(n: int, _total: int) -> None:
+            bar.n = start + n
+            bar.refresh()
+
+        rows = evaluate_beta(p, beta, root, args.executor, args.workers, args.address, progress)
+        done = start + len(rows)
+        return rows
+
+    search_rows: dict[float, list[dict[str, Any]]] = {}
+
+    def j(beta: float) -> float:
+        rows = run(plan, beta, out / "calibration")
+        search_rows[beta] = rows
+        cost = episode_costs(rows, cfg.collision_weight)
+        return float(sum(cost.values()) / max(len(cost), 1))
+
+    history = golden_section(j, cfg.lo, cfg.hi, cfg.evaluations)
+    costs = {b: episode_costs(search_rows[b], cfg.collision_weight) for b, _ in history}
+    best, (lo, hi) = argmin_interval(costs, cfg.n_boot, cfg.seed)
+    res: dict[str, Any] = {
+        "criterion": f"J(beta) = mean over episodes of ({cfg.collision_weight:g} x collisions + conflicts) of the "
+        "PORA planner (conflicts: TTC-2 of the followed plan < 2 s, counted as events)",
+        "search": "golden section on [lo, hi] after both ends; the best beta evaluated; interval: paired bootstrap "
+        "over episodes of the argmin among the evaluated betas",
+        "config": dataclasses.asdict(cfg),
+        "planner": {
+            "scenarios": [p.name for p in scope.scenarios],
+            "levels": list(scope.levels),
+            "families": list(scope.families),
+            "severity": args.severity,
+            "frequency": args.frequency,
+            "w_risk": args.w_risk,
+            "timing": args.timing,
+            "max_episode_s": args.max_episode_s,
+            "warmup_s": args.warmup_s,
+            "server": args.server,
+        },
+        "calibration_seeds": list(cal_seeds),
+        "test_seeds": list(test_seeds),
+        "evaluations": [{"beta": b, **summarise_beta(search_rows[b], cfg)} for b, _ in sorted(history)],
+        "chosen": {"beta": best, "ci95": [lo, hi]},
+    }
+    if test_seeds:
+        test_plan = dataclasses.replace(plan, seeds=test_seeds)
+        named = {**candidates, "closed_loop": best}
+        res["test"] = {
+            name: {"beta": b, **summarise_beta(run(test_plan, b, out / "test"), cfg)} for name, b in named.items()
+        }
+    bar.close()
+    res["wall_s"] = round(time.perf_counter() - t0, 1)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "beta_loop.json").write_text(json.dumps(res, indent=1) + "\n")
+    _beta_loop_plot(res, out / "beta_loop.png")
+    print(f"{'beta':>8} {'episodes':>8} {'J':>7}  95 % interval   collisions/100  conflicts/ep  completion")
+    for e in res["evaluations"]:
+        print(
+            f"{e['beta']:8.4f} {e['episodes']:8d} {e['J']['value']:7.3f}  [{e['J']['ci95'][0]:.3f}, "
+            f"{e['J']['ci95'][1]:.3f}]  {e['collisions_per_100']['value']:13.1f}  "
+            f"{e['conflicts_per_episode']['value']:11.3f}  {e['route_completion']['value']:.3f}"
+        )
+    print(f"chosen on the calibration seeds: beta {best:g}, 95 % interval [{lo:g}, {hi:g}]")
+    for name, t in res.get("test", {}).items():
+        print(f"test seeds, {name} (beta {t['beta']:g}): J {t['J']['value']:.3f} {t['J']['ci95']}")
+    print(f"{out / 'beta_loop.json'}, {out / 'beta_loop.png'} ({res['wall_s']:.0f} s)")
+    return 0
+
+
+def _beta_loop_plot(res: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ev = res["evaluations"]
+    b = [e["beta"] for e in ev]
+    v = [e["J"]["value"] for e in ev]
+    lo = [e["J"]["value"] - e["J"]["ci95"][0] for e in ev]
+    hi = [e["J"]["ci95"][1] - e["J"]["value"] for e in ev]
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.errorbar(b, v, yerr=[lo, hi], fmt="o-", capsize=3, label="calibration seeds (95 % bootstrap)")
+    for name, t in res.get("test", {}).items():
+        ax.errorbar(
+            [t["beta"]],
+            [t["J"]["value"]],
+            yerr=[[t["J"]["value"] - t["J"]["ci95"][0]], [t["J"]["ci95"][1] - t["J"]["value"]]],
+            fmt="s",
+            capsize=3,
+            label=f"test seeds: {name}",
+        )
+    c = res["chosen"]
+    ax.axvspan(c["ci95"][0], c["ci95"][1], color="tab:orange", alpha=0.15, label="argmin, 95 % interval")
+    ax.set_xlabel("beta")
+    ax.set_ylabel("J = collisions + conflicts per episode")
+    ax.set_title("PORA planner: closed-loop cost against the Cox beta")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 # ----------------------------------------------------------------------------- parser
 
 
@@ -352,6 +525,41 @@ def register(subparsers: Any) -> None:
     p.add_argument("--api-key", help="API key, when the server asks for one")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=guard(_beta))
+
+    p = sub.add_parser(
+        "beta-loop",
+        help="closed-loop beta: golden-section search of the PORA planner's collisions + conflicts over beta",
+        description="The paper's simulation-based calibration, argmin_beta J(beta): the PORA planner (`pora plan`) "
+        "drives the same episodes (scenarios x levels x stress families x calibration seeds, lockstep timing by "
+        "default) once per beta, sending beta with every request; J = collision weight x collisions + "
+        "conflicts, per episode. Golden section on --beta-range after both ends; interval by a paired bootstrap "
+        "over episodes. Then every --candidates beta and the chosen one on the test seeds. Writes "
+        "OUT/beta_loop.json and OUT/beta_loop.png; rerun the same command to resume (episodes under OUT/).",
+    )
+    from sim_client.planner.cli import _common as planner_common
+    from sim_client.planner.evaluate_cli import add_plan_args
+
+    planner_common(p)
+    add_plan_args(p)
+    p.set_defaults(timing="lockstep")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--first-seed", type=int, default=0, help="the first calibration seed (default 0)")
+    p.add_argument("--calibration-seeds", type=positive_int, default=3, help="seeds that choose beta (default 3)")
+    p.add_argument("--test-seeds", type=int, default=3, help="seeds after them that compare the candidates")
+    p.add_argument("--beta-range", type=float, nargs=2, default=[0.0, 10.0], metavar=("LO", "HI"), help="default 0 10")
+    p.add_argument("--evaluations", type=positive_int, default=6, help="golden-section evaluations (default 6)")
+    p.add_argument("--collision-weight", type=float, default=1.0, help="a collision counts as this many conflicts")
+    p.add_argument(
+        "--candidates",
+        nargs="*",
+        metavar="NAME=BETA",
+        default=["labelled=0"],
+        help="other betas to compare on the test seeds, e.g. labelled=0 separation=10",
+    )
+    p.add_argument("--bootstrap", type=positive_int, default=500, help="bootstrap resamples (default 500)")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=guard(_beta_loop))
 
     p = sub.add_parser(
         "correlation",
