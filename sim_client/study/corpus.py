@@ -13,6 +13,8 @@ among those present throughout that have no collision within 6 s after any of it
                        (crash | safe), ego_id, t0_index, t_s, time_to_collision_s (null for
                        safe), future {t_s, x, y, vx, vy} (the ego's next 3 s at 10 Hz)
     OUT/manifest.json  config, episodes (with their collisions), counts
+    OUT/episodes/<episode id>.json  each episode's checkpoint (its record and windows): a rerun
+                       skips the episodes it finds, so a stopped run resumes and more --episodes extend
 """
 
 from __future__ import annotations
@@ -194,27 +196,68 @@ def _remove(folder: Path) -> None:
     folder.rmdir()
 
 
+def _config_key(scenarios: Sequence[Scenario], cfg: CorpusConfig) -> dict[str, Any]:
+    """What an episode's content depends on (not the episode count: episode i is the same in any run)."""
+    return {
+        "seed": cfg.seed,
+        "sim_s": cfg.sim_s,
+        "families": list(cfg.families) or ["none"],
+        "severity": cfg.severity,
+        "frequency": cfg.frequency,
+        "levels": list(cfg.levels),
+        "networks": [s.name for s in scenarios],
+    }
+
+
+def _episode_done(out: Path, ep: Episode) -> dict[str, Any] | None:
+    f = out / "episodes" / f"{ep.episode_id}.json"
+    return json.loads(f.read_text()) if f.exists() else None
+
+
 def build_corpus(scenarios: Sequence[Scenario], out: Path, cfg: CorpusConfig, progress: bool = True) -> dict[str, Any]:
+    """Run the episodes OUT lacks and assemble labels.jsonl and manifest.json from every episode's
+    checkpoint (OUT/episodes/<id>.json, written as each episode ends): a stopped run resumes where it
+    stopped, and a rerun with more --episodes extends the corpus."""
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
+    key = _config_key(scenarios, cfg)
+    key_file = out / "corpus_config.json"
+    if key_file.exists() and json.loads(key_file.read_text()) != key:
+        raise ValueError(
+            f"--out {out}: holds a corpus built with other settings ({key_file}); use a new folder to change them"
+        )
+    key_file.write_text(json.dumps(key, indent=1) + "\n")
+    (out / "episodes").mkdir(exist_ok=True)
     episodes = plan_episodes(scenarios, cfg)
     maps: dict[str, NetMap] = {}
     records, lines = [], []
     counts = {"crash_windows": 0, "safe_windows": 0, "frames": 0}
     skipped: dict[str, int] = {}
     for ep in tqdm(episodes, desc="corpus", unit="episode", disable=not progress, dynamic_ncols=True):
-        netmap = maps.setdefault(ep.scenario.name, NetMap(ep.scenario.net_file))
-        rec = _Recorder(ep, out, netmap, np.random.default_rng([cfg.seed, ep.seed, 7]))
-        res = run_episode(ep, out / "routes", cfg.sim_s, rec.on_step)
-        wins = rec.confirmed(res.sim_s)
-        for k, n in rec.skipped.items():
+        done = _episode_done(out, ep)
+        if done is None:
+            # An episode stopped part-way may have left window folders: they are redone whole.
+            for stale in (out / "samples").glob(f"{ep.episode_id}-*"):
+                _remove(stale)
+            netmap = maps.setdefault(ep.scenario.name, NetMap(ep.scenario.net_file))
+            rec = _Recorder(ep, out, netmap, np.random.default_rng([cfg.seed, ep.seed, 7]))
+            res = run_episode(ep, out / "routes", cfg.sim_s, rec.on_step)
+            wins = rec.confirmed(res.sim_s)
+            done = {
+                "record": {**res.as_dict(), "windows": [w["window_id"] for w in wins], "skipped": rec.skipped},
+                "windows": [{"kind": w["kind"], "frames": w["frames"]} for w in wins],
+            }
+            tmp = out / "episodes" / f"{ep.episode_id}.json.tmp"
+            tmp.write_text(json.dumps(done, separators=(",", ":")))
+            tmp.replace(out / "episodes" / f"{ep.episode_id}.json")  # atomic: no half checkpoint
+        for k, n in done["record"]["skipped"].items():
             skipped[k] = skipped.get(k, 0) + n
-        for win in wins:
+        for win in done["windows"]:
             counts[f"{win['kind']}_windows"] += 1
             counts["frames"] += len(win["frames"])
             lines += [json.dumps(f, separators=(",", ":")) for f in win["frames"]]
-        records.append({**res.as_dict(), "windows": [w["window_id"] for w in wins], "skipped": rec.skipped})
+        records.append(done["record"])
     (out / "labels.jsonl").write_text("\n".join(lines) + ("\n" if lines else ""))
     manifest = {
         "config": {

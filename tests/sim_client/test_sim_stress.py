@@ -115,6 +115,42 @@ def test_crash_windows_end_in_the_egos_collision(corpus: Path) -> None:
     assert scene.ego.track[-1]["t_s"] == pytest.approx(2.0)
 
 
+def test_a_corpus_resumes_from_its_episode_checkpoints(
+    catalogue: dict[str, Scenario], corpus: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import shutil
+
+    scen = [catalogue["gen-highway-3lane"], catalogue["gen-onramp-merge"]]
+    cfg = CorpusConfig(episodes=2, seed=1, sim_s=120.0, families=("braking",), severity=1.0, frequency=0.3)
+    copy = tmp_path / "copy"
+    shutil.copytree(corpus, copy)
+    labels = (corpus / "labels.jsonl").read_text()
+    # A run stopped during episode 2: its checkpoint is missing and a window folder of it is left over.
+    second = sorted((copy / "episodes").iterdir())[1]
+    second.unlink()
+    stale = copy / "samples" / f"{second.name.removesuffix('.json')}-crash-left-over"
+    stale.mkdir()
+    (stale / "part.parquet").write_bytes(b"half")
+    ran: list[str] = []
+    import sim_client.study.corpus as corpus_mod
+
+    real = corpus_mod.run_episode
+
+    def counting(ep, *a, **kw):  # type: ignore[no-untyped-def]
+        ran.append(ep.episode_id)
+        return real(ep, *a, **kw)
+
+    monkeypatch.setattr(corpus_mod, "run_episode", counting)  # the real episode, counted
+    build_corpus(scen, copy, cfg, progress=False)
+    assert ran == [second.name.removesuffix(".json")]  # only the missing episode ran again
+    assert (copy / "labels.jsonl").read_text() == labels and not stale.exists()
+    assert sorted(p.name for p in (copy / "samples").iterdir()) == sorted(
+        p.name for p in (corpus / "samples").iterdir()
+    )
+    with pytest.raises(ValueError, match="other settings"):
+        build_corpus(scen, copy, CorpusConfig(episodes=2, seed=2, sim_s=120.0), progress=False)
+
+
 def test_separation_through_a_real_server(corpus: Path, tmp_path: Path) -> None:
     srv = make_server("kinematic").start()
     try:
