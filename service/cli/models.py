@@ -87,6 +87,48 @@ def _verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+def _set_beta(args: argparse.Namespace) -> int:
+    import hashlib
+    from pathlib import Path
+
+    from service.contract.errors import BadInput
+    from service.training.beta_record import served_beta
+
+    def load(opt: str, path: str | None) -> tuple[dict[str, Any] | None, dict[str, str] | None]:
+        if path is None:
+            return None, None
+        f = Path(path)
+        if not f.is_file():
+            raise BadInput(f"{opt} {path}: no such file")
+        raw = f.read_bytes()
+        try:
+            return json.loads(raw), {"file": str(f), "sha256": hashlib.sha256(raw).hexdigest()}
+        except json.JSONDecodeError as exc:
+            raise BadInput(f"{opt} {path}: not JSON ({exc})") from None
+
+    store = _store(args)
+    name, version = store.resolve(args.spec)
+    loop, loop_src = load("--closed-loop", args.closed_loop)
+    sep, sep_src = load("--separation", args.separation)
+    assert loop is not None
+    try:
+        params = served_beta(
+            store.manifest(f"{name}/{version}").get("calibrated_params") or {},
+            loop,
+            sep,
+            {"closed_loop": loop_src, "separation": sep_src},
+        )
+    except (KeyError, ValueError) as exc:
+        raise BadInput(f"--closed-loop/--separation: {exc}") from None
+    print(json.dumps({k: params[k] for k in ("beta", "chosen_by")}, indent=1))
+    if args.write:
+        store.update_manifest(f"{name}/{version}", calibrated_params=params)
+        print(f"{name}/{version}: calibrated_params written; the server serves beta {params['beta']:g} by default")
+    else:
+        print("(not written: add --write to record it in the manifest)")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("models", help="list, show, promote and verify stored models")
     p.add_argument("--store", default=None, help="store root (default $PORA_MODEL_STORE or model_store/models)")
@@ -105,4 +147,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q = sub.add_parser("verify", help="check weights against manifest hashes (every model when none is named)")
     q.add_argument("spec", nargs="?", default=None)
     q.set_defaults(func=_verify)
+    q = sub.add_parser(
+        "set-beta",
+        help="record the three beta calibrations and serve the one that wins on the test split",
+        description="Keep the labelled calibration already in the manifest, add the separation-optimal beta "
+        "(`pora study beta`'s beta.json) and the closed-loop one (`pora study beta-loop`'s beta_loop.json) with "
+        "their files' hashes, and set the served default to the candidate with the least collisions + conflicts "
+        "per episode on the closed-loop test seeds (service/training/beta_record.py). Prints the choice; "
+        "--write records it.",
+    )
+    q.add_argument("spec", help="production or NAME/VERSION")
+    q.add_argument("--closed-loop", required=True, help="beta_loop.json of `pora study beta-loop`")
+    q.add_argument("--separation", default=None, help="beta.json of `pora study beta`")
+    q.add_argument("--write", action="store_true", help="write calibrated_params into the manifest")
+    q.set_defaults(func=_set_beta)
     p.set_defaults(func=lambda a: (p.print_help(), 0)[1])
