@@ -13,7 +13,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -53,6 +53,10 @@ class EvalPlan:
     families: tuple[str, ...] = ("none",)
     severity: float = 0.8
     frequency: float = 0.1
+    # Two phases: the seeds in `calibration_seeds` run the whole w_risk sweep; every other seed
+    # runs each metric at its `chosen` w_risk alone (None: every seed runs the sweep).
+    calibration_seeds: tuple[int, ...] = ()
+    chosen: Mapping[str, float] | None = None
 
     def _stress(self, family: str) -> StressSpec | None:
         return None if family == "none" else StressSpec((family,), self.severity, self.frequency)
@@ -64,7 +68,10 @@ class EvalPlan:
             for scen in self.scenarios:
                 for level in self.levels:
                     for family in self.families:
-                        drivers: list[tuple[str, float]] = [(m, w) for m in self.metrics for w in self.w_risks]
+                        if self.chosen is not None and seed not in self.calibration_seeds:
+                            drivers = [(m, self.chosen[m]) for m in self.metrics if m in self.chosen]
+                        else:
+                            drivers = [(m, w) for m in self.metrics for w in self.w_risks]
                         if self.sumo_baseline:
                             drivers.append(("sumo", self.base.weights.w_risk))
                         for m, w in drivers:
@@ -285,12 +292,14 @@ def write_table(
         if sumo:
             lines.append(line("sumo", "-", sumo, "test", kind))
         lines.append("")
-    lines += ["## the w_risk sweep (every seed, mixed)", "", header]
+    # The sweep on the calibration seeds (where every weight ran), or on every seed without a split.
+    swept = [r for r in rows if int(r["seed"]) in calibration_seeds] or list(rows)
+    where = "calibration seeds" if calibration_seeds else "every seed"
+    lines += [f"## the w_risk sweep ({where}, mixed)", "", header]
     for m in metrics:
-        for w in sorted({float(r["w_risk"]) for r in rows if r["metric"] == m}):
-            lines.append(
-                line(m, f"{w:g}", [r for r in rows if r["metric"] == m and float(r["w_risk"]) == w], "sweep", "mixed")
-            )
+        for w in sorted({float(r["w_risk"]) for r in swept if r["metric"] == m}):
+            sel = [r for r in swept if r["metric"] == m and float(r["w_risk"]) == w]
+            lines.append(line(m, f"{w:g}", sel, "sweep", "mixed"))
     lines.append("")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")

@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from sim_client.cli_common import unit
 
@@ -107,12 +108,38 @@ def register(psub: argparse._SubParsersAction, common: Callable[[argparse.Argume
         help="how many of the first seeds choose each metric's w_risk (the table reports the rest)",
     )
     e.add_argument("--no-sumo", action="store_true", help="leave out SUMO's driver")
+    e.add_argument(
+        "--all-sweep",
+        action="store_true",
+        help="run the whole w_risk sweep on the test seeds too (default: with --calibration-seeds, the test "
+        "seeds run each metric at the w_risk chosen on the calibration seeds only)",
+    )
     e.add_argument("--out", type=Path, required=True, help="output folder")
     e.add_argument(
         "--table-only", action="store_true", help="run nothing: write results.md from the episodes OUT already holds"
     )
     add_plan_args(e)
     e.set_defaults(func=_evaluate)
+
+
+def _two_phase(plan: Any, args: argparse.Namespace, cal: set[int], bar: Any, progress: Any) -> list[dict[str, Any]]:
+    """The calibration seeds' whole sweep, each metric's w_risk chosen on it, then the test seeds
+    at that w_risk: 1 + (sweep - 1) x calibration share of the episodes a sweep on every seed runs."""
+    import dataclasses
+
+    from sim_client.planner.evaluate import best_w_risk, evaluate
+
+    first = dataclasses.replace(plan, seeds=tuple(s for s in plan.seeds if s in cal))
+    rows = evaluate(first, args.out, args.executor, args.workers, args.address, progress)
+    chosen = {m: w for m in plan.metrics if (w := best_w_risk(rows, m, cal)) is not None}
+    done = len(rows)
+
+    def later(n: int, _total: int) -> None:
+        bar.n = max(done, n)
+        bar.refresh()
+
+    both = dataclasses.replace(plan, calibration_seeds=tuple(sorted(cal)), chosen=chosen)
+    return evaluate(both, args.out, args.executor, args.workers, args.address, later)
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -154,7 +181,14 @@ def _evaluate(args: argparse.Namespace) -> int:
         severity=args.severity,
         frequency=args.frequency,
     )
-    bar = tqdm(total=len(plan.tasks()), desc="episodes", unit="episode", dynamic_ncols=True)
+    cal = set(range(args.seed, args.seed + args.calibration_seeds))
+    # With a calibration split and a sweep, the test seeds run each metric at its chosen w_risk only.
+    two_phase = bool(cal) and len(sweep) > 1 and not args.all_sweep
+    total = len(plan.tasks())
+    if two_phase:
+        n_test = args.episodes - len(cal)
+        total = total - n_test * len(scope.scenarios) * len(levels) * len(families) * len(metrics) * (len(sweep) - 1)
+    bar = tqdm(total=total, desc="episodes", unit="episode", dynamic_ncols=True)
 
     def progress(n: int, total: int) -> None:
         bar.n = n
@@ -168,10 +202,13 @@ def _evaluate(args: argparse.Namespace) -> int:
         if not rows:
             raise _fail("--out", f"no episodes.csv rows in {args.out}")
     else:
-        rows = evaluate(plan, args.out, args.executor, args.workers, args.address, progress)
+        rows = (
+            _two_phase(plan, args, cal, bar, progress)
+            if two_phase
+            else evaluate(plan, args.out, args.executor, args.workers, args.address, progress)
+        )
     bar.close()
     wall = time.time() - t0
-    cal = set(range(args.seed, args.seed + args.calibration_seeds))
     notes = [
         f"Command: `pora plan {' '.join(sys.argv[sys.argv.index('plan') + 1 :]) if 'plan' in sys.argv else ''}`",
         f"Scenarios {', '.join(p.name for p in all_scen)}; levels {', '.join(levels)}; seeds {args.seed}.."

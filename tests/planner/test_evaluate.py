@@ -105,6 +105,26 @@ def test_stress_families_multiply_the_tasks_and_key_the_rows(road: Path, server:
     assert "## stress family braking (test seeds, mixed)" in text
 
 
+def test_the_test_seeds_run_each_metric_at_its_chosen_weight_only(road: Path, server: Server, tmp_path: Path) -> None:
+    plan = dataclasses.replace(_plan(road, server), calibration_seeds=(0,), chosen={"ttc2": 2.0})
+    assert [(t.seed, t.driver, t.weights.w_risk) for t in plan.tasks()] == [
+        (0, "ttc2", 0.5), (0, "ttc2", 2.0), (0, "sumo", 1.0), (1, "ttc2", 2.0), (1, "sumo", 1.0)
+    ]  # fmt: skip
+    out = tmp_path / "two-phase"
+    args = [
+        "plan", "evaluate", "--scenarios", str(road.parent), "--scenario-names", road.name, "--levels", "low",
+        "--server", f"127.0.0.1:{server.grpc_port}", "--warmup-s", "5", "--max-episode-s", "3", "--timing",
+        "lockstep", "--metrics", "ttc2", "--sweep", "0.5,2", "--episodes", "2", "--calibration-seeds", "1",
+        "--out", str(out),
+    ]  # fmt: skip
+    assert pora(args) == 0
+    rows = read_rows(out / "episodes.csv")
+    chosen = best_w_risk(rows, "ttc2", {0})
+    test = [(r["metric"], float(r["w_risk"])) for r in rows if r["seed"] == 1]
+    assert sorted(test) == sorted([("ttc2", chosen), ("sumo", 1.0)])
+    assert "## the w_risk sweep (calibration seeds, mixed)" in (out / "results.md").read_text()
+
+
 def test_bad_input_exits_2_naming_the_field(road: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cat = str(road.parent)
     assert pora(["plan", "run", "--scenarios", cat, "--scenario", "nowhere", "--metric", "pora"]) == 2
