@@ -91,20 +91,27 @@ def calibrate_labelled(
     )
 
 
-def golden_section(f: Callable[[float], float], lo: float, hi: float, tol: float = 0.05) -> tuple[float, float]:
-    """(argmin, min) of a unimodal f on [lo, hi] to within tol."""
+def golden_section(
+    f: Callable[[float], float], lo: float, hi: float, tol: float = 0.05, max_evaluations: int | None = None
+) -> tuple[float, float]:
+    """(argmin, min) over the points evaluated by a golden-section search of a unimodal f on [lo, hi],
+    until the bracket is narrower than tol or f has been called max_evaluations times (>= 2)."""
     inv_phi = (math.sqrt(5) - 1) / 2
     a, b = lo, hi
     c, d = b - inv_phi * (b - a), a + inv_phi * (b - a)
     fc, fd = f(c), f(d)
-    while b - a > tol:
-        if fc <= fd:
+    best = min((fc, c), (fd, d))
+    calls = 2
+    while b - a > tol and (max_evaluations is None or calls < max_evaluations):
+        if fc <= fd:  # ties keep the smaller side
             b, d, fd = d, c, fc
             c = b - inv_phi * (b - a)
             fc = f(c)
+            best = min(best, (fc, c))
         else:
             a, c, fc = c, d, fd
             d = a + inv_phi * (b - a)
             fd = f(d)
-    x = (a + b) / 2
-    return x, f(x)
+            best = min(best, (fd, d))
+        calls += 1
+    return best[1], best[0]

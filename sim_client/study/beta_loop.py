@@ -16,7 +16,6 @@ separation study's) are then compared on the test seeds with intervals.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from service.risk.calibration import golden_section
 from sim_client.evaluation import mean_ci, wilson
 from sim_client.planner.evaluate import EvalPlan, evaluate
 
@@ -32,11 +32,10 @@ __all__ = [
     "argmin_interval",
     "episode_costs",
     "evaluate_beta",
-    "golden_section",
+    "search",
     "summarise_beta",
 ]
 
-INVPHI = (math.sqrt(5.0) - 1.0) / 2.0  # 1 / golden ratio
 Key = tuple[str, str, str, int]  # (scenario, level, family, seed): one episode, the same for every beta
 
 
@@ -60,9 +59,10 @@ class BetaLoopConfig:
             raise ValueError(f"--collision-weight: must be >= 0; got {self.collision_weight}")
 
 
-def golden_section(f: Callable[[float], float], lo: float, hi: float, evaluations: int) -> list[tuple[float, float]]:
-    """Every (beta, J) evaluated, in order: both ends, then `evaluations` golden-section points.
-    Betas are rounded to 1e-4 so that a rerun names the same evaluations (and resumes them)."""
+def search(f: Callable[[float], float], lo: float, hi: float, evaluations: int) -> list[tuple[float, float]]:
+    """Every (beta, J) evaluated, in order: both ends, then `evaluations` golden-section points
+    (service.risk.calibration.golden_section). Betas are rounded to 1e-4 so that a rerun names the
+    same evaluations (and resumes them)."""
     seen: dict[float, float] = {}
 
     def g(x: float) -> float:
@@ -73,18 +73,7 @@ def golden_section(f: Callable[[float], float], lo: float, hi: float, evaluation
 
     g(lo)
     g(hi)
-    a, b = lo, hi
-    c, d = b - INVPHI * (b - a), a + INVPHI * (b - a)
-    fc, fd = g(c), g(d)
-    for _ in range(max(evaluations - 2, 0)):
-        if fc <= fd:  # ties keep the smaller beta's side
-            b, d, fd = d, c, fc
-            c = b - INVPHI * (b - a)
-            fc = g(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + INVPHI * (b - a)
-            fd = g(d)
+    golden_section(g, lo, hi, tol=0.0, max_evaluations=evaluations)
     return list(seen.items())
 
 

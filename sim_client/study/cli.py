@@ -287,7 +287,7 @@ def _beta_loop(args: argparse.Namespace) -> int:
         argmin_interval,
         episode_costs,
         evaluate_beta,
-        golden_section,
+        search,
         summarise_beta,
     )
 
@@ -347,7 +347,7 @@ def _beta_loop(args: argparse.Namespace) -> int:
         cost = episode_costs(rows, cfg.collision_weight)
         return float(sum(cost.values()) / max(len(cost), 1))
 
-    history = golden_section(j, cfg.lo, cfg.hi, cfg.evaluations)
+    history = search(j, cfg.lo, cfg.hi, cfg.evaluations)
     costs = {b: episode_costs(search_rows[b], cfg.collision_weight) for b, _ in history}
     best, (lo, hi) = argmin_interval(costs, cfg.n_boot, cfg.seed)
     res: dict[str, Any] = {

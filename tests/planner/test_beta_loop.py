@@ -10,25 +10,25 @@ import numpy as np
 import pytest
 
 from service.cli.main import main as pora
-from sim_client.study.beta_loop import BetaLoopConfig, argmin_interval, episode_costs, golden_section
+from sim_client.study.beta_loop import BetaLoopConfig, argmin_interval, episode_costs, search
 from tests.rl.rl_helpers import Server
 
 
-def test_golden_section_finds_the_minimum_of_a_unimodal_cost() -> None:
+def test_search_finds_the_minimum_of_a_unimodal_cost() -> None:
     calls: list[float] = []
 
     def f(x: float) -> float:
         calls.append(x)
         return (x - 3.3) ** 2
 
-    hist = golden_section(f, 0.0, 10.0, 14)
+    hist = search(f, 0.0, 10.0, 14)
     assert len(hist) == len(calls) == 2 + 14  # both ends, then one new point per step
     best = min(hist, key=lambda h: h[1])[0]
     # After n golden-section steps the bracket is 10 * 0.618^(n - 1) wide.
     assert abs(best - 3.3) < 10 * 0.618**13
     assert hist[0][0] == 0.0 and hist[1][0] == 10.0
     # A cost falling all the way to the end is answered with the end itself (evaluated first).
-    hist = golden_section(lambda x: -x, 0.0, 10.0, 3)
+    hist = search(lambda x: -x, 0.0, 10.0, 3)
     assert min(hist, key=lambda h: h[1])[0] == 10.0
 
 
