@@ -260,16 +260,7 @@ def build_corpus(scenarios: Sequence[Scenario], out: Path, cfg: CorpusConfig, pr
         records.append(done["record"])
     (out / "labels.jsonl").write_text("\n".join(lines) + ("\n" if lines else ""))
     manifest = {
-        "config": {
-            "episodes": cfg.episodes,
-            "seed": cfg.seed,
-            "sim_s": cfg.sim_s,
-            "families": list(cfg.families) or ["none"],
-            "severity": cfg.severity,
-            "frequency": cfg.frequency,
-            "levels": list(cfg.levels),
-            "networks": [s.name for s in scenarios],
-        },
+        "config": {"episodes": cfg.episodes, **key},
         "counts": counts,
         "skipped": skipped,
         "episodes": records,
