@@ -60,7 +60,7 @@ from service.contract.schemas import (
 )
 from sim_client.clients import PendingCall, PoraClient, PoraError, Retry
 from sim_client.runner import SessionConfig, StepStates, SumoSession, footprint_overlaps
-from sim_client.stress import StressRuntime, StressSpec, write_stressed_level
+from sim_client.stress import ROUTE_ERRORS, StressRuntime, StressSpec, write_stressed_level
 from sim_client.sumo_map import NetMap
 
 __all__ = ["METRICS", "EnvConfig", "PoraDrivingEnv", "RewardWeights", "expected_travel_time_s"]
@@ -323,7 +323,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 seed=sumo_seed,
                 step_length=self.cfg.sumo_step_s,
                 states_of="watched" if self.cfg.sumo_states == "around_av" else "all",
-                extra_args=list(self.cfg.sumo_args),
+                extra_args=list(self.cfg.sumo_args) + (list(ROUTE_ERRORS) if self.cfg.stress is not None else []),
             )
         ).start()
         for _ in range(round(self.cfg.warmup_s / self.cfg.sumo_step_s)):

@@ -37,6 +37,7 @@ import numpy as np
 
 __all__ = [
     "FAMILIES",
+    "ROUTE_ERRORS",
     "BrakeEvent",
     "CutInEvent",
     "StressPlan",
@@ -49,6 +50,8 @@ __all__ = [
 ]
 
 FAMILIES: tuple[str, ...] = ("braking", "cutin", "violation", "pedestrian")
+# SUMO options a stressed simulation needs: a walk SUMO cannot route is dropped, not fatal.
+ROUTE_ERRORS: tuple[str, ...] = ("--ignore-route-errors", "true")
 PEDESTRIANS_PER_HOUR = 360.0
 BRAKE_HOLD_S = 2.0
 CUTIN_ARMED_S = 60.0  # how long an armed cut-in waits for a small gap before giving up
@@ -252,7 +255,11 @@ def _persons(net_file: Path, spec: StressSpec, duration_s: float, plan: StressPl
         if bad:
             plan.retyped[pid] = "pedestrian"
         ptype = "ped__violation" if bad else "ped"
-        lines.append(f'  <person id="{pid}" type="{ptype}" depart="{t:.1f}"><walk edges="{" ".join(r)}"/></person>')
+        # From and to only: SUMO's pedestrian router picks the lanes (an edge sequence from
+        # sumolib's graph once made a person leave a sidewalk mid-walk, a fatal SUMO error on an
+        # OSM city); a pair SUMO cannot route is dropped with --ignore-route-errors (ROUTE_ERRORS).
+        walk = f'<walk from="{r[0]}" to="{r[-1]}"/>'
+        lines.append(f'  <person id="{pid}" type="{ptype}" depart="{t:.1f}">{walk}</person>')
         i += 1
         t += float(rng.exponential(3600.0 / PEDESTRIANS_PER_HOUR))
     plan.persons = i

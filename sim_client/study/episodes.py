@@ -17,7 +17,7 @@ import numpy as np
 
 from sim_client.runner import Collision, SessionConfig, StepStates, SumoSession
 from sim_client.scenarios import Scenario
-from sim_client.stress import StressPlan, StressRuntime, StressSpec, write_stressed_level
+from sim_client.stress import ROUTE_ERRORS, StressPlan, StressRuntime, StressSpec, write_stressed_level
 
 __all__ = ["Episode", "EpisodeResult", "PersonStates", "run_episode"]
 
@@ -93,7 +93,9 @@ def run_episode(
         ep.scenario.route_file(ep.level), route, ep.spec, ep.scenario.net_file, duration
     )
     runtime = StressRuntime(plan)
-    cfg = SessionConfig(ep.scenario.net_file, [route], seed=ep.seed, collision_action="warn")
+    cfg = SessionConfig(
+        ep.scenario.net_file, [route], seed=ep.seed, collision_action="warn", extra_args=list(ROUTE_ERRORS)
+    )
     seen: dict[tuple[str, str], Collision] = {}
     vehicles: set[str] = set()
     with SumoSession(cfg) as sess:
