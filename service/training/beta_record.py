@@ -71,7 +71,8 @@ def served_beta(
             "--candidates " + " ".join(f"{n}={b:g}" for n, b in cand.items() if n != "closed_loop") + ")"
         )
     ranked = sorted(cand.items(), key=lambda kv: (tested[kv[1]]["J"]["value"], kv[1]))
-    name, beta = ranked[0]
+    beta = ranked[0][1]
+    name = " and ".join(n for n, b in cand.items() if b == beta)  # calibrations that agree share the win
     return {
         "beta": beta,
         "chosen_by": f"{name}: the least J (collisions + conflicts per episode) of the PORA planner on the "

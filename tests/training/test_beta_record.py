@@ -39,6 +39,8 @@ def test_the_least_test_cost_is_served_and_every_calibration_is_kept() -> None:
     # Ties go to the smaller beta; beta 0 is served when the data say so.
     tie = _loop(3.82, {"labelled": (0.0, 0.7), "separation": (10.0, 0.7), "closed_loop": (3.82, 0.7)})
     assert served_beta(LABELLED, tie, SEPARATION)["beta"] == 0.0
+    agree = _loop(0.0, {"labelled": (0.0, 0.6), "separation": (10.0, 0.7)})
+    assert served_beta(LABELLED, agree, SEPARATION)["chosen_by"].startswith("labelled and closed_loop:")
     # A candidate the test seeds did not run is refused, with the command that runs it.
     with pytest.raises(ValueError, match="separation=10"):
         served_beta(LABELLED, _loop(3.82, {"labelled": (0.0, 0.9), "closed_loop": (3.82, 0.8)}), SEPARATION)
