@@ -89,7 +89,7 @@ def _separation(args: argparse.Namespace) -> int:
             raise BadInput("--server: required unless --frames gives scored frames")
         from sim_client.clients import PoraClient
 
-        labels = read_labels(corpus, args.frame_stride)
+        labels = read_labels(corpus, args.frame_stride, args.max_windows_per_episode)
         if not labels:
             raise BadInput(f"--corpus {corpus}: no frames")
         with PoraClient(args.server, api_key=args.api_key, timeout_s=120.0) as client:
@@ -154,7 +154,7 @@ def _beta(args: argparse.Namespace) -> int:
     if any(b < 0 or b > 50 for b in args.betas):
         raise BadInput(f"--betas: each in [0, 50]; got {args.betas}")
     combos = _combos(sorted(set(args.betas) | {0.0}), args.weightings)
-    labels = read_labels(corpus, args.frame_stride)
+    labels = read_labels(corpus, args.frame_stride, args.max_windows_per_episode)
     splits = assign_splits([r["network"] for r in labels], args.test_networks)
     t0 = time.perf_counter()
     with PoraClient(args.server, api_key=args.api_key, timeout_s=120.0) as client:
@@ -187,7 +187,7 @@ def _correlation(args: argparse.Namespace) -> int:
     corpus = Path(args.corpus)
     if not (corpus / "labels.jsonl").is_file():
         raise BadInput(f"--corpus {corpus}: no labels.jsonl (build one with `pora study corpus`)")
-    labels = read_labels(corpus, args.frame_stride)
+    labels = read_labels(corpus, args.frame_stride, args.max_windows_per_episode)
     t0 = time.perf_counter()
     with PoraClient(args.server, api_key=args.api_key, timeout_s=120.0) as client:
         client.wait_ready(60.0)
@@ -497,6 +497,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--api-key", help="API key, when the server asks for one")
     p.add_argument("--frame-stride", type=positive_int, default=1, help="score every n-th frame (default 1: all)")
+    p.add_argument(
+        "--max-windows-per-episode",
+        type=positive_int,
+        default=None,
+        help="score at most this many crash and this many safe windows of each episode (a seeded draw; default all)",
+    )
     p.add_argument("--bootstrap", type=positive_int, default=500, help="bootstrap resamples (default 500)")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     p.add_argument("--test-networks", nargs="+", metavar="NAME", help="the networks of the test split")
@@ -519,6 +525,12 @@ def register(subparsers: Any) -> None:
         "--weightings", nargs="+", default=["linear", "quadratic", "cosine", "uniform"], help="weightings f to try"
     )
     p.add_argument("--frame-stride", type=positive_int, default=1, help="use every n-th frame (default 1)")
+    p.add_argument(
+        "--max-windows-per-episode",
+        type=positive_int,
+        default=None,
+        help="score at most this many crash and this many safe windows of each episode (a seeded draw; default all)",
+    )
     p.add_argument("--bootstrap", type=positive_int, default=500, help="bootstrap resamples (default 500)")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     p.add_argument("--test-networks", nargs="+", metavar="NAME", help="the networks of the test split")
@@ -572,6 +584,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--server", required=True, help="the server's REST base URL")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--frame-stride", type=positive_int, default=1, help="use every n-th frame (default 1)")
+    p.add_argument(
+        "--max-windows-per-episode",
+        type=positive_int,
+        default=None,
+        help="score at most this many crash and this many safe windows of each episode (a seeded draw; default all)",
+    )
     p.add_argument("--api-key", help="API key, when the server asks for one")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=guard(_correlation))

@@ -10,9 +10,12 @@ PORA score, `1 - min(TTC, 5) / 5` for the TTCs, the density value.
 from __future__ import annotations
 
 import json
+import zlib
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from service.contract.schemas import PoraResponse, SurrogatesResponse
 from service.occupancy.av2_format import read_map, read_scenario, to_scene
@@ -26,11 +29,30 @@ HISTORY_STEPS = 20  # 2 s at 10 Hz
 IN_FLIGHT = 4  # frames whose requests are out at once
 
 
-def read_labels(corpus: Path, frame_stride: int = 1) -> list[dict[str, Any]]:
-    """The corpus's frame labels; with a stride, every n-th frame of each window (the last kept)."""
+def read_labels(
+    corpus: Path, frame_stride: int = 1, max_windows: int | None = None, seed: int = 0
+) -> list[dict[str, Any]]:
+    """The corpus's frame labels; with a stride, every n-th frame of each window (the last kept);
+    with `max_windows`, at most that many crash and that many safe windows of each episode, a
+    seeded draw (a real city's stressed episode can hold hundreds of collisions, which would
+    otherwise outweigh every other episode and take hours to score)."""
     rows = [json.loads(ln) for ln in (corpus / "labels.jsonl").read_text().splitlines() if ln.strip()]
     if frame_stride > 1:
         rows = [r for r in rows if (79 - r["t0_index"]) % frame_stride == 0]
+    if max_windows is not None:
+        groups: dict[tuple[str, str], list[str]] = {}
+        for r in rows:
+            ids = groups.setdefault((r["episode_id"], r["kind"]), [])
+            if not ids or ids[-1] != r["window_id"]:
+                ids.append(r["window_id"])
+        keep: set[str] = set()
+        for (episode, kind), ids in groups.items():
+            ids = sorted(set(ids))
+            if len(ids) > max_windows:
+                rng = np.random.default_rng([seed, zlib.crc32(f"{episode}/{kind}".encode())])
+                ids = [ids[i] for i in sorted(rng.choice(len(ids), size=max_windows, replace=False))]
+            keep.update(ids)
+        rows = [r for r in rows if r["window_id"] in keep]
     return rows
 
 

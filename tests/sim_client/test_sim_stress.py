@@ -151,6 +151,23 @@ def test_a_corpus_resumes_from_its_episode_checkpoints(
         build_corpus(scen, copy, CorpusConfig(episodes=2, seed=2, sim_s=120.0), progress=False)
 
 
+def test_a_window_cap_draws_the_same_windows_of_each_episode(corpus: Path) -> None:
+    from sim_client.study.scoring import read_labels
+
+    every = read_labels(corpus)
+    capped = read_labels(corpus, max_windows=1)
+    assert capped == read_labels(corpus, max_windows=1)  # seeded
+    per: dict[tuple[str, str], set[str]] = {}
+    for r in capped:
+        per.setdefault((r["episode_id"], r["kind"]), set()).add(r["window_id"])
+    assert per and all(len(w) == 1 for w in per.values())
+    kinds = {(r["episode_id"], r["kind"]) for r in every}
+    assert set(per) == kinds  # every episode keeps both kinds it had
+    kept = {r["window_id"] for r in capped}
+    assert [r for r in every if r["window_id"] in kept] == capped  # whole windows, in order
+    assert len(read_labels(corpus, frame_stride=6, max_windows=1)) == 10 * len(kept)
+
+
 def test_separation_through_a_real_server(corpus: Path, tmp_path: Path) -> None:
     srv = make_server("kinematic").start()
     try:
