@@ -237,6 +237,10 @@ def write_table(
     seeds, in the paper's layout; then every w_risk on every seed (the sweep). Also summary.csv."""
     metrics = [m for m in ("pora", "ttc1", "ttc2", "density") if any(r["metric"] == m for r in rows)]
     chosen = {m: w for m in metrics if (w := best_w_risk(rows, m, calibration_seeds)) is not None}
+    for m in metrics:  # no calibration seeds: a metric run at one weight is reported at it
+        weights = {float(r["w_risk"]) for r in rows if r["metric"] == m}
+        if m not in chosen and len(weights) == 1:
+            chosen[m] = weights.pop()
     all_seeds = {int(r["seed"]) for r in rows}
     test_seeds = all_seeds - calibration_seeds or all_seeds
     lines = [f"# {title}", ""]

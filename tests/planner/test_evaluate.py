@@ -103,6 +103,10 @@ def test_stress_families_multiply_the_tasks_and_key_the_rows(road: Path, server:
     assert [r["family"] for r in rows] == ["braking"]
     text = write_table(rows, tmp_path / "results.md", set(), "t")[0].read_text()
     assert "## stress family braking (test seeds, mixed)" in text
+    # Without calibration seeds a metric run at one weight is still tabled, at that weight.
+    fake = [{**rows[0], "metric": "ttc2", "w_risk": 2.0}, *rows]
+    path, chosen = write_table(fake, tmp_path / "one-weight.md", set(), "t")
+    assert chosen == {"ttc2": 2.0} and "| ttc2 | 2 | 1 |" in path.read_text()
 
 
 def test_the_test_seeds_run_each_metric_at_its_chosen_weight_only(road: Path, server: Server, tmp_path: Path) -> None:
