@@ -87,6 +87,7 @@ def _dataset(args: argparse.Namespace) -> int:
         stride_s=args.stride,
         focal_per_window=args.focal_per_window,
         max_sim_s=args.max_sim,
+        chunk_samples=args.chunk,
     )
     manifest = build_dataset(
         scenarios, Path(args.out), cfg, progress_bar=not args.quiet, executor=args.executor, address=args.address
@@ -228,6 +229,13 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--focal-per-window", type=positive_int, default=3, help="focal vehicles per window (default 3)")
     p.add_argument("--max-sim", type=positive_float, default=3600.0, help="simulated seconds per job at most")
+    p.add_argument(
+        "--chunk",
+        type=positive_int,
+        default=400,
+        help="samples per job at most: a larger share of a (scenario, level) is split over slices of its "
+        "demand, each a resumable job (default 400)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--executor",

@@ -10,9 +10,19 @@ focal within `cooldown_s`. Each (window, focal) pair is one sample:
     OUT/<sample_id>/log_map_archive_<sample_id>.json
     OUT/manifest.json            counts per scenario, level and trigger; seed; content hash
 
+A (scenario, level) whose quota exceeds `chunk_samples` is split into chunks: chunk c
+simulates its own slice of the demand's hour (SUMO `--begin` at the slice start, a fresh
+warm-up, samples until the slice ends), with its own SUMO seed. So a 50,000-sample build is
+many short jobs, each resumable on its own, and its samples spread over the whole demand
+instead of its first minutes.
+
 A finished job leaves `OUT/.jobs/<job>.json`; a rerun skips finished jobs (resumable) and
 re-creates unfinished ones identically (everything is seeded). Jobs run in parallel over
 processes (libsumo runs one simulation per process).
+
+Persons are simulated and exported (SPEC `pedestrian`), as are bicycles (`cyclist`); only a
+motor vehicle is ever the AV or the focal track. Holdout scenarios never mix with training
+ones, and a scenario whose source lies under a `holdout` folder must say so.
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ import os
 import queue
 import time
 import zlib
+from collections import Counter
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
@@ -37,12 +48,15 @@ import pyarrow.parquet as pq
 
 from service.occupancy.av2_format import scenario_table
 from sim_client.runner import SessionConfig, SumoSession, footprint_overlaps
-from sim_client.scenarios import Scenario, load_scenarios
+from sim_client.scenarios import Scenario, holdout_names, load_scenarios
 from sim_client.sumo_map import NetMap
 from sim_client.triggers import TRIGGERS, LaneTriggers
 from sim_client.windows import T0_ROW, WINDOW_STEPS, WindowBuffer, cut_sample
 
-__all__ = ["DatasetConfig", "Job", "SampleCutter", "build_dataset", "plan_jobs", "run_job"]
+__all__ = ["MOTOR_TYPES", "DatasetConfig", "Job", "SampleCutter", "build_dataset", "plan_jobs", "run_job"]
+
+# The participant types that may be the AV (and the focal track): an automated vehicle's peers.
+MOTOR_TYPES = frozenset({"vehicle", "truck", "bus", "motorcyclist"})
 
 
 @dataclass(frozen=True)
@@ -57,6 +71,8 @@ class DatasetConfig:
     warmup_s: float = 60.0
     max_sim_s: float = 3600.0
     radius_m: float = 100.0
+    # At most this many samples per job: a larger quota is split over slices of the demand.
+    chunk_samples: int = 400
 
 
 @dataclass(frozen=True)
@@ -72,36 +88,56 @@ class Job:
     warmup_s: float
     max_sim_s: float
     radius_m: float
+    chunk: int = 0
+    begin_s: float = 0.0  # SUMO --begin: the slice of the demand this chunk simulates
 
     @property
     def key(self) -> str:
-        return f"{self.scenario}__{self.level}__s{self.seed}"
+        # Chunk 0 keeps the unchunked key (and so its SUMO seed and sample ids).
+        return f"{self.scenario}__{self.level}__s{self.seed}" + (f"__c{self.chunk}" if self.chunk else "")
 
     def sim_seed(self) -> int:
         return zlib.crc32(self.key.encode()) & 0x7FFFFFFF
 
 
 def plan_jobs(scenarios: Sequence[Scenario], cfg: DatasetConfig) -> list[Job]:
+    """One job per (scenario, level, chunk). The chunks of a pair split its quota evenly and
+    the simulated horizon (`max_sim_s`, or the demand's duration if shorter) into equal
+    slices; the last chunk may run on to `max_sim_s`."""
     pairs = [(s, lv) for s in scenarios for lv in cfg.levels]
     if not pairs:
         raise ValueError("no scenarios and levels to build from")
     quota = math.ceil(cfg.samples / len(pairs))
-    return [
-        Job(
-            s.name,
-            str(s.path),
-            lv,
-            cfg.seed,
-            quota,
-            max(1, round(cfg.stride_s * 10)),
-            cfg.focal_per_window,
-            round(cfg.cooldown_s * 10),
-            cfg.warmup_s,
-            cfg.max_sim_s,
-            cfg.radius_m,
-        )
-        for s, lv in pairs
-    ]
+    chunks = max(1, math.ceil(quota / cfg.chunk_samples))
+    per_chunk = math.ceil(quota / chunks)
+    jobs = []
+    for s, lv in pairs:
+        horizon = min(cfg.max_sim_s, float(s.meta.get("duration_s", cfg.max_sim_s)))
+        span = horizon / chunks
+        if chunks > 1 and span <= cfg.warmup_s:
+            raise ValueError(
+                f"{s.name}: {chunks} chunks of {span:.0f} s leave no time after the {cfg.warmup_s:.0f} s warm-up; "
+                "build the catalogue with a longer --duration or raise --chunk"
+            )
+        for c in range(chunks):
+            jobs.append(
+                Job(
+                    s.name,
+                    str(s.path),
+                    lv,
+                    cfg.seed,
+                    per_chunk,
+                    max(1, round(cfg.stride_s * 10)),
+                    cfg.focal_per_window,
+                    round(cfg.cooldown_s * 10),
+                    cfg.warmup_s,
+                    cfg.max_sim_s if c == chunks - 1 else round((c + 1) * span, 1),
+                    cfg.radius_m,
+                    c,
+                    round(c * span, 1),
+                )
+            )
+    return jobs
 
 
 def _parquet_bytes(table: pa.Table) -> bytes:
@@ -153,6 +189,9 @@ class SampleCutter:
         self.cooldown_steps, self.warmup_s, self.radius_m = cooldown_steps, warmup_s, radius_m
         self.map_id = zlib.crc32(scenario.encode())
         self.last_focal: dict[str, int] = {}
+        # Which run made the samples (Monte Carlo rebuilds its states from these).
+        self.job_key = f"{scenario}__{level}__s{seed}"
+        self.begin_s = 0.0
 
     def due(self, buf: WindowBuffer, time_s: float) -> bool:
         return buf.full and time_s >= self.warmup_s and (buf.rows - WINDOW_STEPS) % self.stride_steps == 0
@@ -164,6 +203,8 @@ class SampleCutter:
         labels: dict[int, str] = {}
         for slot in full:
             s = int(slot)
+            if w.types[s] not in MOTOR_TYPES:
+                continue
             vid = w.ids[s]
             if buf.rows - self.last_focal.get(vid, -(10**9)) < self.cooldown_steps:
                 continue
@@ -183,6 +224,7 @@ class SampleCutter:
                 city=self.scenario,
                 radius_m=self.radius_m,
                 start_timestamp_ns=round((time_s - (WINDOW_STEPS - 1) * 0.1) * 1e9),
+                focal_types=MOTOR_TYPES,
             )
             if len(tracks.tracks) < 2:
                 continue
@@ -205,6 +247,9 @@ class SampleCutter:
                     "t0_sim_s": t0,
                     "focal_vehicle": vid,
                     "tracks": len(tracks.tracks),
+                    "track_types": dict(sorted(Counter(t.object_type for t in tracks.tracks).items())),
+                    "job": self.job_key,
+                    "begin_s": self.begin_s,
                     "sha256": hashlib.sha256(pbytes + map_text.encode()).hexdigest(),
                 }
             )
@@ -226,11 +271,19 @@ def run_job(job: Job, out: Path, progress: Callable[[int], None] | None = None) 
         job.stride_steps,
         job.focal_per_window,
         job.cooldown_steps,
-        job.warmup_s,
+        job.begin_s + job.warmup_s,
         job.radius_m,
     )
+    cutter.job_key, cutter.begin_s = job.key, job.begin_s
     buf = WindowBuffer()
-    cfg = SessionConfig(scen.net_file, [scen.route_file(job.level)], seed=job.sim_seed(), collision_action="warn")
+    cfg = SessionConfig(
+        scen.net_file,
+        [scen.route_file(job.level)],
+        seed=job.sim_seed(),
+        begin=job.begin_s,
+        collision_action="warn",
+        persons=True,
+    )
     samples: list[dict[str, Any]] = []
     collisions: list[dict[str, Any]] = []
     steps = 0
@@ -309,12 +362,14 @@ def write_manifest(
 ) -> dict[str, Any]:
     counts: dict[str, dict[str, int]] = {}
     triggers: dict[str, int] = dict.fromkeys(TRIGGERS, 0)
+    track_types: Counter[str] = Counter()
     samples = []
     for rec in sorted(records, key=lambda r: r["key"]):
         for s in rec["samples"]:
             counts.setdefault(s["scenario"], {}).setdefault(s["level"], 0)
             counts[s["scenario"]][s["level"]] += 1
             triggers[s["trigger"]] = triggers.get(s["trigger"], 0) + 1
+            track_types.update(s.get("track_types", {}))
             samples.append(s)
     h = hashlib.sha256()
     for s in sorted(samples, key=lambda s: s["id"]):
@@ -330,6 +385,11 @@ def write_manifest(
         "samples_total": len(samples),
         "counts": counts,
         "triggers": triggers,
+        # Tracks per Argoverse 2 object type over all samples (pedestrian and cyclist shares).
+        "track_types": dict(sorted(track_types.items())),
+        "samples_with": {
+            t: sum(1 for s in samples if s.get("track_types", {}).get(t)) for t in ("pedestrian", "cyclist")
+        },
         "collisions": sum(len(r["collisions"]) for r in records),
         # SUMO's own list, so that collision episodes can be labelled with its times (beta calibration).
         "collision_events": [
@@ -344,6 +404,22 @@ def write_manifest(
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     return manifest
+
+
+def _refuse_unmarked_holdout(scenarios: Sequence[Scenario]) -> None:
+    """A training scenario built from holdout data (a copied or edited scenario.json, a network
+    named as a holdout one) is refused: the holdout flag must not be lost on the way."""
+    held = holdout_names()
+    for s in scenarios:
+        if s.holdout:
+            continue
+        src = s.meta.get("source", {})
+        path = src.get("file") or src.get("folder") or ""
+        if "holdout" in Path(path).parts or s.name in held:
+            raise ValueError(
+                f"{s.name}: built from holdout data ({path or s.name}) but not marked holdout: evaluation only, "
+                "never training data"
+            )
 
 
 def build_dataset(
@@ -361,6 +437,7 @@ def build_dataset(
     holdout = {s.holdout for s in scenarios}
     if len(holdout) > 1:
         raise ValueError("holdout and training scenarios cannot be mixed in one dataset")
+    _refuse_unmarked_holdout(scenarios)
     out.mkdir(parents=True, exist_ok=True)
     jobs = plan_jobs(scenarios, cfg)
     records: list[dict[str, Any]] = []

@@ -58,7 +58,8 @@ def monte_carlo_heatmaps(
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """[K, rows, cols] float32 frequencies in [0, 1] over `rollouts` runs from `state_file`.
 
-    `grid` is already placed in the ego frame at t0. Every vehicle but `ego_vehicle` counts.
+    `grid` is already placed in the ego frame at t0. Every participant but `ego_vehicle` counts
+    (persons too, when the config reports them, as a dataset job's does).
     Rollouts differ by SUMO's seed (Krauss `sigma` dawdling, lane-change draws, the types and
     speed factors of vehicles inserted later) and, for the vehicles present at t0, by speed
     factors redrawn per rollout (times N(1, `speed_factor_sd`); 0 turns this off).
@@ -95,12 +96,15 @@ def _job_config(manifest: dict[str, Any], rec: dict[str, Any]) -> SessionConfig:
     """The session a dataset job ran (same network, routes and seed), so its states can be rebuilt."""
     scen_path = Path(manifest["scenarios"][rec["scenario"]]["path"])
     scen = load_scenarios(scen_path.parent, [rec["scenario"]])[0]
-    job_key = f"{rec['scenario']}__{rec['level']}__s{manifest['seed']}"
+    # Datasets before chunking name no job: theirs was the unchunked one, from time 0.
+    job_key = rec.get("job") or f"{rec['scenario']}__{rec['level']}__s{manifest['seed']}"
     return SessionConfig(
         scen.net_file,
         [scen.route_file(rec["level"])],
         seed=zlib.crc32(job_key.encode()) & 0x7FFFFFFF,
+        begin=float(rec.get("begin_s", 0.0)),
         collision_action="warn",
+        persons=True,
     )
 
 

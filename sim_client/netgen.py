@@ -209,6 +209,30 @@ OSM_FLAGS = (
 )
 
 
+# Sidewalks and crossings where a street would have them (netconvert's guess: edges between
+# 5.8 and 13.89 m/s, so no motorway), and OSM's cycleways as bicycle lanes: persons and
+# bicycles of the demand need somewhere to go.
+WALKWAY_FLAGS = ("--sidewalks.guess", "true", "--crossings.guess", "true")
+
+
+def add_walkways(net_file: Path, out_file: Path) -> Path:
+    """A copy of a ready network with guessed sidewalks and crossings (edge ids unchanged)."""
+    out_file.parent.mkdir(parents=True, exist_ok=True)
+    _run(
+        [
+            sumo_binary("netconvert"),
+            "-s",
+            str(net_file),
+            *WALKWAY_FLAGS,
+            "-o",
+            str(out_file),
+            "--no-warnings",
+            "true",
+        ]
+    )
+    return out_file
+
+
 def import_osm(osm_file: Path, out_dir: Path, name: str) -> Path:
     """netconvert an OpenStreetMap extract (plain or .gz) into `out_dir/name.net.xml`."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -219,6 +243,9 @@ def import_osm(osm_file: Path, out_dir: Path, name: str) -> Path:
             "--osm-files",
             str(osm_file),
             *OSM_FLAGS,
+            *WALKWAY_FLAGS,
+            "--osm.bike-access",
+            "true",
             "--no-turnarounds",
             "true",
             "--remove-edges.isolated",

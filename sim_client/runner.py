@@ -12,6 +12,10 @@ By default every vehicle is subscribed (SUMO evaluates each subscription inside
 `states_of="watched"` subscribes none: its states are empty until `watch(vid, range)`, and from
 then on hold only the vehicles within that range of `vid` (SUMO's context subscription), the
 same values in the same order as the full subscription gives for them.
+
+With `persons=True` the states also hold every person (SUMO persons walking on sidewalks,
+crossings and walking areas) after the vehicles, as SPEC `pedestrian`s; off by default, so
+that sessions that steer or score vehicles see what they always saw.
 """
 
 from __future__ import annotations
@@ -130,6 +134,8 @@ class SessionConfig:
     # "all": every vehicle's state each step; "watched": only those around the vehicle given to
     # SumoSession.watch (none before), which spares SUMO the evaluation of every vehicle's subscription.
     states_of: Literal["all", "watched"] = "all"
+    # Report persons too (only with states_of="all"): what a dataset of vulnerable road users needs.
+    persons: bool = False
 
     def command(self) -> list[str]:
         cmd = [
@@ -185,7 +191,10 @@ class SumoSession:
     def __init__(self, config: SessionConfig) -> None:
         self.config = config
         self._vars = _var_ids()
+        # SUMO has no acceleration variable for persons; theirs is reported as 0.
+        self._person_vars = tuple(v for v in self._vars if v != self._vars[3])
         self._static: dict[str, tuple[float, float, str]] = {}
+        self._person_static: dict[str, tuple[float, float]] = {}
         self.collisions: list[Collision] = []
         self.departed: tuple[str, ...] = ()  # the vehicles the last step inserted
         self._watched: str | None = None
@@ -199,6 +208,7 @@ class SumoSession:
         self._open = True
         for vid in libsumo.vehicle.getIDList():  # vehicles of a loaded state
             self._track(vid)
+        self._track_persons(libsumo.person.getIDList())
         return self
 
     def close(self) -> None:
@@ -206,6 +216,7 @@ class SumoSession:
             libsumo.close()
             self._open = False
             self._static.clear()
+            self._person_static.clear()
             self._watched = None
 
     def __enter__(self) -> SumoSession:
@@ -227,9 +238,11 @@ class SumoSession:
         anew; a watched session reports nothing until watch() is called again."""
         libsumo.simulation.loadState(str(path))
         self._static.clear()
+        self._person_static.clear()
         self._watched = None
         for vid in libsumo.vehicle.getIDList():
             self._track(vid)
+        self._track_persons(libsumo.person.getIDList())
 
     def perturb_speed_factors(self, rng: np.random.Generator, sd: float, exclude: Sequence[str] = ()) -> int:
         """Multiply every vehicle's speed factor by a draw of N(1, sd) clipped to [1 - 3 sd, 1 + 3 sd].
@@ -281,6 +294,13 @@ class SumoSession:
             VCLASS_TYPES.get(vclass, "unknown"),
         )
 
+    def _track_persons(self, pids: Sequence[str]) -> None:
+        if not (self.config.persons and self.config.states_of == "all"):
+            return
+        for pid in pids:
+            libsumo.person.subscribe(pid, self._person_vars)
+            self._person_static[pid] = (libsumo.person.getLength(pid), libsumo.person.getWidth(pid))
+
     # -- stepping
     def step(self) -> StepStates:
         """Advance one step; returns the states after it and records SUMO's collisions."""
@@ -290,6 +310,10 @@ class SumoSession:
             self._track(vid)
         for vid in libsumo.simulation.getArrivedIDList():
             self._static.pop(vid, None)
+        if self.config.persons:
+            self._track_persons(libsumo.simulation.getDepartedPersonIDList())
+            for pid in libsumo.simulation.getArrivedPersonIDList():
+                self._person_static.pop(pid, None)
         t = self.time
         if libsumo.simulation.getCollidingVehiclesNumber():
             for c in libsumo.simulation.getCollisions():
@@ -326,7 +350,33 @@ class SumoSession:
         types = [m[2] for m in meta]
         heading = sumo_angle_to_heading(angle)
         centre = front - 0.5 * length[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+        if self._person_static:
+            return self._with_persons(
+                StepStates(t, ids, centre, heading, speed, accel, length, width, types, lanes, lane_pos)
+            )
         return StepStates(t, ids, centre, heading, speed, accel, length, width, types, lanes, lane_pos)
+
+    def _with_persons(self, s: StepStates) -> StepStates:
+        """The vehicles' states followed by the persons' (a person's position is its centre)."""
+        res = libsumo.person.getAllSubscriptionResults()
+        vp, va, vs, vl, vlp = self._person_vars
+        pids = [p for p in res if p in self._person_static]
+        rows = [res[p] for p in pids]
+        xy = np.array([r[vp] for r in rows], dtype=np.float64).reshape(len(pids), 2)
+        heading = sumo_angle_to_heading(np.array([r[va] for r in rows], dtype=np.float64))
+        return StepStates(
+            s.time_s,
+            s.ids + pids,
+            np.concatenate([s.xy, xy]),
+            np.concatenate([s.heading, heading]),
+            np.concatenate([s.speed, np.array([r[vs] for r in rows], dtype=np.float64)]),
+            np.concatenate([s.accel, np.zeros(len(pids))]),
+            np.concatenate([s.length, np.array([self._person_static[p][0] for p in pids], dtype=np.float64)]),
+            np.concatenate([s.width, np.array([self._person_static[p][1] for p in pids], dtype=np.float64)]),
+            s.types + ["pedestrian"] * len(pids),
+            s.lane + [str(r[vl]) for r in rows],
+            np.concatenate([s.lane_pos, np.array([r[vlp] for r in rows], dtype=np.float64)]),
+        )
 
 
 # ----------------------------------------------------------------------------- overlap cross-check

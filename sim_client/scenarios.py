@@ -8,15 +8,22 @@ per level, network statistics). Sources:
   intersections, a T-junction, a three-lane highway, an on-ramp merge; and an urban grid
   (netgenerate);
 * OpenStreetMap imports (`data/osm/`, or any `--osm FILE`), with the flags of data/README.md;
-* the ready SUMO scenarios of `data/sumo/` (their network, and demand generated here over the
-  origin-destination pairs of their own trips).
+* the ready SUMO scenarios of `data/sumo/` (their network with sidewalks and crossings added
+  by netconvert, and demand generated here over the origin-destination pairs of their own
+  trips).
+
+Demand comes with driver heterogeneity (`demand.DriverHeterogeneity`, recorded in
+scenario.json) and, on urban networks, bicycles and persons.
 
 The holdout catalogue (`build_holdout_catalogue`, from `data/holdout/` only) is separate: its
 scenario.json files say `"holdout": true`, and the dataset builder refuses to mix the two.
+An OSM extract that is a copy of a holdout one (same bytes or same name) is refused for the
+training catalogue wherever it lies.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -31,7 +38,14 @@ import sumolib
 
 from sim_client import demand, netgen
 
-__all__ = ["Scenario", "build_catalogue", "build_holdout_catalogue", "default_data_dir", "load_scenarios"]
+__all__ = [
+    "Scenario",
+    "build_catalogue",
+    "build_holdout_catalogue",
+    "default_data_dir",
+    "holdout_names",
+    "load_scenarios",
+]
 
 
 def default_data_dir() -> Path:
@@ -40,6 +54,10 @@ def default_data_dir() -> Path:
     if env:
         return Path(env)
     return Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+# The training catalogue's drivers: heterogeneous by default (issue 15: data that generalises).
+DRIVERS = demand.DriverHeterogeneity()
 
 
 @dataclass(frozen=True)
@@ -110,6 +128,7 @@ def _write_scenario(
     duration_s: float,
     holdout: bool = False,
     od_pairs: Callable[[Path], list[tuple[str, str]]] | None = None,
+    drivers: demand.DriverHeterogeneity | None = None,
 ) -> Scenario:
     folder = out_dir / name
     folder.mkdir(parents=True, exist_ok=True)
@@ -118,7 +137,9 @@ def _write_scenario(
         target = folder / f"{name}.net.xml"
         shutil.copyfile(net, target)
         net = target
-    stats = demand.write_demand(net, folder, kind, seed, duration_s, od_pairs=od_pairs(net) if od_pairs else None)
+    stats = demand.write_demand(
+        net, folder, kind, seed, duration_s, od_pairs=od_pairs(net) if od_pairs else None, drivers=drivers
+    )
     meta = {
         "name": name,
         "kind": kind,
@@ -127,6 +148,7 @@ def _write_scenario(
         "holdout": holdout,
         "net_file": net.name,
         "duration_s": duration_s,
+        "drivers": drivers.as_dict() if drivers is not None else None,
         "levels": {lv: {"route_file": f"{lv}.rou.xml", **st.as_dict()} for lv, st in stats.items()},
         "network": network_stats(net),
     }
@@ -150,18 +172,57 @@ def _osm_name(osm: Path) -> str:
     return "osm-" + stem
 
 
-def _osm_scenario(out: Path, osm: Path, seed: int, duration_s: float, holdout: bool = False) -> Scenario:
+def _osm_scenario(
+    out: Path,
+    osm: Path,
+    seed: int,
+    duration_s: float,
+    holdout: bool = False,
+    drivers: demand.DriverHeterogeneity | None = None,
+) -> Scenario:
     name = _osm_name(osm)
     tmp = out / name
     net = netgen.import_osm(osm, tmp, name)
     kind = _osm_kind(net)
     return _write_scenario(
-        out, name, kind, {"type": "osm", "file": str(osm)}, seed, lambda _f: net, duration_s, holdout
+        out, name, kind, {"type": "osm", "file": str(osm)}, seed, lambda _f: net, duration_s, holdout, drivers=drivers
     )
 
 
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def holdout_names(data_dir: Path | None = None) -> set[str]:
+    """The scenario names the holdout catalogue builds (never names of training scenarios)."""
+    data = (data_dir or default_data_dir()) / "holdout"
+    names = {_osm_name(f) for f in (data / "osm").glob("*.osm*")}
+    if (data / "sumo").is_dir():
+        names |= {"sumo-" + p.name for p in (data / "sumo").iterdir() if p.is_dir()}
+    return names
+
+
+def _refuse_holdout_copies(osm: Sequence[Path], data: Path) -> None:
+    """A holdout extract copied elsewhere is still holdout: refuse it by name and by content."""
+    held = sorted((data / "holdout" / "osm").glob("*.osm*"))
+    names = holdout_names(data)
+    digests = {_sha256(f): f for f in held}
+    for f in osm:
+        if _osm_name(Path(f)) in names:
+            raise ValueError(f"{f}: its scenario name {_osm_name(Path(f))} is a holdout network's (evaluation only)")
+        twin = digests.get(_sha256(Path(f)))
+        if twin is not None:
+            raise ValueError(f"{f} has the same bytes as the holdout extract {twin}: evaluation only")
+
+
 def _ready_scenario(
-    out: Path, folder: Path, seed: int, duration_s: float, holdout: bool = False, kind: str = "urban"
+    out: Path,
+    folder: Path,
+    seed: int,
+    duration_s: float,
+    holdout: bool = False,
+    kind: str = "urban",
+    drivers: demand.DriverHeterogeneity | None = None,
 ) -> Scenario:
     nets = sorted(folder.glob("*.net.xml"))
     routes = sorted(folder.glob("*.rou.xml"))
@@ -172,16 +233,21 @@ def _ready_scenario(
     def od(_net: Path) -> list[tuple[str, str]]:
         return _trip_od_pairs(routes[0], nets[0]) if routes else []
 
+    def walkable(f: Path) -> Path:
+        # The shipped networks have almost no sidewalks and no crossings; persons need both.
+        return netgen.add_walkways(nets[0], f / f"{name}.net.xml")
+
     return _write_scenario(
         out,
         name,
         kind,
         {"type": "sumo", "folder": str(folder), "original_routes": [str(r) for r in routes]},
         seed,
-        lambda _f: nets[0],
+        walkable,
         duration_s,
         holdout,
         od_pairs=od,
+        drivers=drivers,
     )
 
 
@@ -193,8 +259,9 @@ def build_catalogue(
     duration_s: float = 3600.0,
     only: Sequence[str] | None = None,
     progress: Callable[[str], None] | None = None,
+    drivers: demand.DriverHeterogeneity | None = DRIVERS,
 ) -> list[Scenario]:
-    """Build the training catalogue (never anything under data/holdout/)."""
+    """Build the training catalogue (never anything under data/holdout/, nor a copy of it)."""
     data = data_dir or default_data_dir()
     out.mkdir(parents=True, exist_ok=True)
     holdout_root = (data / "holdout").resolve()
@@ -202,6 +269,7 @@ def build_catalogue(
     for f in osm:
         if holdout_root in Path(f).resolve().parents:
             raise ValueError(f"{f} is holdout data: build it with --holdout, never into a training catalogue")
+    _refuse_holdout_copies(osm, data)
     jobs: list[tuple[str, Callable[[], Scenario]]] = []
     for spec in netgen.GENERATED.values():
         jobs.append(
@@ -216,6 +284,7 @@ def build_catalogue(
                     seed,
                     partial(_build_generated, spec),
                     duration_s,
+                    drivers=drivers,
                 ),
             )
         )
@@ -231,14 +300,17 @@ def build_catalogue(
                 seed,
                 partial(netgen.build_grid, "gen-grid-3x3"),
                 duration_s,
+                drivers=drivers,
             ),
         )
     )
     for f in osm:
-        jobs.append((_osm_name(Path(f)), partial(_osm_scenario, out, Path(f), seed, duration_s)))
+        jobs.append((_osm_name(Path(f)), partial(_osm_scenario, out, Path(f), seed, duration_s, drivers=drivers)))
     if (data / "sumo").is_dir():
         for folder in sorted(p for p in (data / "sumo").iterdir() if p.is_dir()):
-            jobs.append(("sumo-" + folder.name, partial(_ready_scenario, out, folder, seed, duration_s)))
+            jobs.append(
+                ("sumo-" + folder.name, partial(_ready_scenario, out, folder, seed, duration_s, drivers=drivers))
+            )
     built = []
     for name, job in jobs:
         if only and name not in only:
@@ -255,18 +327,19 @@ def build_holdout_catalogue(
     data_dir: Path | None = None,
     duration_s: float = 3600.0,
     progress: Callable[[str], None] | None = None,
+    drivers: demand.DriverHeterogeneity | None = DRIVERS,
 ) -> list[Scenario]:
     """The evaluation-only catalogue from data/holdout/ (OSM extracts and SUMO scenarios)."""
     data = (data_dir or default_data_dir()) / "holdout"
     out.mkdir(parents=True, exist_ok=True)
     built = []
     for f in sorted((data / "osm").glob("*.osm*")):
-        built.append(_osm_scenario(out, f, seed, duration_s, holdout=True))
+        built.append(_osm_scenario(out, f, seed, duration_s, holdout=True, drivers=drivers))
         if progress:
             progress(_osm_name(f))
     for folder in sorted(p for p in (data / "sumo").iterdir() if p.is_dir()) if (data / "sumo").is_dir() else []:
         kind = _osm_kind(sorted(folder.glob("*.net.xml"))[0])
-        built.append(_ready_scenario(out, folder, seed, duration_s, holdout=True, kind=kind))
+        built.append(_ready_scenario(out, folder, seed, duration_s, holdout=True, kind=kind, drivers=drivers))
         if progress:
             progress("sumo-" + folder.name)
     return built

@@ -54,6 +54,28 @@ BRAKE_HOLD_S = 2.0
 CUTIN_ARMED_S = 60.0  # how long an armed cut-in waits for a small gap before giving up
 _CAR_TYPES = ("car_calm", "car_avg", "car_sloppy", "motorcycle")
 _VEHICLE_RE = re.compile(r'<vehicle id="([^"]+)" type="([^"]+)"')
+_VTYPE_RE = re.compile(r'^\s*<vType id="([^"]+)" (.*?)/>\s*$')
+
+
+def _file_vtypes(lines: Sequence[str]) -> dict[str, dict[str, str]]:
+    """The vehicle vTypes a route file declares (id -> attributes), in file order; persons' left out.
+
+    Stressed copies are made of these rather than of `demand.VTYPES`, so that the drawn driver
+    profiles (`car_avg.d3`, `car_avg.aggr`, ...) keep their own parameters under stress.
+    """
+    out: dict[str, dict[str, str]] = {}
+    for line in lines:
+        m = _VTYPE_RE.match(line)
+        if m:
+            attrs = dict(re.findall(r'(\w+)="([^"]*)"', m.group(2)))
+            if attrs.get("vClass") != "pedestrian":
+                out[m.group(1)] = attrs
+    return out
+
+
+def _base(tid: str) -> str:
+    """A driver profile's base type (`car_avg.d3` -> `car_avg`)."""
+    return tid.split(".", 1)[0]
 
 
 def parse_families(text: str) -> tuple[str, ...]:
@@ -154,28 +176,6 @@ def _cutin_attrs(sev: float) -> str:
     )
 
 
-def _walk_routes(net_file: Path, rng: np.random.Generator, n: int = 40) -> list[list[str]]:
-    """Up to n walking routes between distinct sidewalk edges, shortest paths ignoring direction."""
-    import sumolib
-
-    net = sumolib.net.readNet(str(net_file), withPedestrianConnections=True)
-    walk = sorted(
-        (e for e in net.getEdges(withInternal=False) if e.getFunction() == "" and e.allows("pedestrian")),
-        key=lambda e: e.getID(),
-    )
-    if len(walk) < 2:
-        return []
-    routes: list[list[str]] = []
-    for _ in range(n * 4):
-        a, b = rng.choice(len(walk), size=2, replace=False)
-        path, _cost = net.getShortestPath(walk[a], walk[b], vClass="pedestrian", ignoreDirection=True)
-        if path and len(path) >= 2:
-            routes.append([e.getID() for e in path if e.getFunction() == ""])
-        if len(routes) >= n:
-            break
-    return routes
-
-
 def stress_routes(
     routes_xml: str, spec: StressSpec, net_file: Path | None = None, duration_s: float = 3600.0
 ) -> tuple[str, StressPlan]:
@@ -186,12 +186,14 @@ def stress_routes(
     lines = routes_xml.splitlines()
     out: list[str] = []
     extra_types: list[str] = []
+    declared = _file_vtypes(lines)
     if "violation" in spec.families:
-        for tid in ("car_calm", "car_avg", "car_sloppy", "truck", "bus", "motorcycle"):
-            extra_types.append(_vtype(tid, "violation", _violator_attrs(sev)))
+        for tid, attrs in declared.items():
+            extra_types.append(_vtype(tid, attrs, "violation", _violator_attrs(sev)))
     if "cutin" in spec.families:
-        for tid in _CAR_TYPES:
-            extra_types.append(_vtype(tid, "cutin", _cutin_attrs(sev)))
+        for tid, attrs in declared.items():
+            if _base(tid) in _CAR_TYPES:
+                extra_types.append(_vtype(tid, attrs, "cutin", _cutin_attrs(sev)))
     vtypes_done = False
     for line in lines:
         m = _VEHICLE_RE.search(line)
@@ -205,7 +207,7 @@ def stress_routes(
             if "violation" in spec.families and draws[0] < freq:
                 new_tid = f"{tid}__violation"
                 plan.retyped[vid] = "violation"
-            elif "cutin" in spec.families and draws[1] < freq and tid in _CAR_TYPES:
+            elif "cutin" in spec.families and draws[1] < freq and _base(tid) in _CAR_TYPES:
                 new_tid = f"{tid}__cutin"
                 plan.retyped[vid] = "cutin"
                 plan.cutins.append(
@@ -235,7 +237,9 @@ def stress_routes(
 
 def _persons(net_file: Path, spec: StressSpec, duration_s: float, plan: StressPlan) -> list[str]:
     rng = np.random.default_rng([spec.seed, 17])
-    routes = _walk_routes(net_file, rng)
+    from sim_client.demand import walk_routes, walk_xml
+
+    routes = walk_routes(net_file, rng)
     if not routes:
         return []
     sev = spec.severity
@@ -252,7 +256,7 @@ def _persons(net_file: Path, spec: StressSpec, duration_s: float, plan: StressPl
         if bad:
             plan.retyped[pid] = "pedestrian"
         ptype = "ped__violation" if bad else "ped"
-        lines.append(f'  <person id="{pid}" type="{ptype}" depart="{t:.1f}"><walk edges="{" ".join(r)}"/></person>')
+        lines.append(f'  <person id="{pid}" type="{ptype}" depart="{t:.1f}">{walk_xml(r)}</person>')
         i += 1
         t += float(rng.exponential(3600.0 / PEDESTRIANS_PER_HOUR))
     plan.persons = i
@@ -270,11 +274,9 @@ def _sort_departures(text: str) -> str:
     return "\n".join([*head, *movers, *tail]) + "\n"
 
 
-def _vtype(tid: str, suffix: str, extra: str) -> str:
-    """A copy of a demand vType with the stress attributes overriding its own."""
-    from sim_client.demand import VTYPES
-
-    attrs = dict(VTYPES[tid])
+def _vtype(tid: str, declared: dict[str, str], suffix: str, extra: str) -> str:
+    """A copy of a declared vType with the stress attributes overriding its own."""
+    attrs = dict(declared)
     attrs.update(re.findall(r'(\w+)="([^"]*)"', extra))
     body = " ".join(f'{k}="{v}"' for k, v in attrs.items())
     return f'  <vType id="{tid}__{suffix}" {body}/>'

@@ -9,6 +9,7 @@ position during the window is a track; timesteps 0-49 observed, 50-109 future.
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import numpy as np
@@ -176,9 +177,16 @@ class WindowBuffer:
 
 
 def cut_sample(
-    w: Window, focal_slot: int, scenario_id: str, city: str, radius_m: float = 100.0, start_timestamp_ns: float = 0.0
+    w: Window,
+    focal_slot: int,
+    scenario_id: str,
+    city: str,
+    radius_m: float = 100.0,
+    start_timestamp_ns: float = 0.0,
+    focal_types: Collection[str] | None = None,
 ) -> ScenarioTracks:
-    """The window around one focal vehicle (present at every step) as an Argoverse 2 scenario."""
+    """The window around one focal vehicle (present at every step) as an Argoverse 2 scenario.
+    With `focal_types`, only a participant of those SPEC types can be the focal track."""
     cx, cy = w.x[T0_ROW, focal_slot], w.y[T0_ROW, focal_slot]
     d2 = (w.x - cx) ** 2 + (w.y - cy) ** 2
     near = (w.present & (d2 <= radius_m * radius_m)).any(axis=0)
@@ -187,7 +195,11 @@ def cut_sample(
     full = np.asarray(w.present[:, slots].all(axis=0), dtype=bool)
     # focal track: the nearest other vehicle present throughout
     d_t0 = d2[T0_ROW, slots]
-    cands = [(d_t0[i], s) for i, s in enumerate(slots) if full[i] and s != focal_slot]
+    cands = [
+        (d_t0[i], s)
+        for i, s in enumerate(slots)
+        if full[i] and s != focal_slot and (focal_types is None or w.types[s] in focal_types)
+    ]
     focal_other = min(cands)[1] if cands else None
     tracks = []
     steps = np.arange(WINDOW_STEPS, dtype=np.int64)

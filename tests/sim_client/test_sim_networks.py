@@ -32,7 +32,8 @@ def test_network_simulates_every_level(catalogue: dict[str, Scenario], name: str
                 if st.ids:
                     assert np.isfinite(st.xy).all() and np.isfinite(st.speed).all()
                     assert (np.abs(st.heading) <= np.pi + 1e-9).all()
-                    assert set(st.types) <= {"vehicle", "truck", "bus", "motorcyclist"}
+                    # bicycles ride in the urban demand; persons are not asked for here
+                    assert set(st.types) <= {"vehicle", "truck", "bus", "motorcyclist", "cyclist"}
         assert len(seen) > 0, f"{name}/{level}: no vehicle entered the network"
 
 
@@ -50,5 +51,5 @@ def test_catalogue_is_reproducible_from_the_seed(catalogue: dict[str, Scenario],
 def test_vehicle_mix_has_every_class(catalogue: dict[str, Scenario]) -> None:
     text = catalogue["gen-highway-3lane"].route_file("congested").read_text()
     for vtype in ("car_calm", "car_sloppy", "truck", "bus", "motorcycle"):
-        assert f'type="{vtype}"' in text
+        assert f'type="{vtype}.' in text  # a driver profile of each base type
     assert 'sigma="0.8"' in text  # driver imperfection
