@@ -53,13 +53,18 @@ def _scenarios(args: argparse.Namespace) -> int:
 
         stress_catalogue(built, StressSpec(args.stress, args.severity, args.frequency, args.seed))
         print(f"stressed: {','.join(args.stress)} at severity {args.severity}, frequency {args.frequency}")
-    print(f"{'scenario':34} {'kind':8} {'low':>6} {'free':>6} {'cong.':>6} {'lanes':>6} {'tls':>4}")
+    print(
+        f"{'scenario':34} {'kind':8} {'low':>6} {'free':>6} {'cong.':>6} {'lanes':>6} {'tls':>4} "
+        f"{'bikes':>6} {'walks':>6}"
+    )
     for s in built:
         lv = s.meta["levels"]
         net = s.meta["network"]
+        # bicycles and persons at the free level (older catalogues have neither key)
         print(
             f"{s.name:34} {s.kind:8} {lv['low']['vehicles']:6d} {lv['free']['vehicles']:6d} "
-            f"{lv['congested']['vehicles']:6d} {net['lanes']:6d} {net['traffic_lights']:4d}"
+            f"{lv['congested']['vehicles']:6d} {net['lanes']:6d} {net['traffic_lights']:4d} "
+            f"{lv['free'].get('bicycles', 0):6d} {lv['free'].get('persons', 0):6d}"
         )
     print(f"{len(built)} scenarios in {args.out}" + (" (HOLDOUT: evaluation only)" if args.holdout else ""))
     return 0

@@ -130,7 +130,8 @@ def test_sumo2argo_converts_fcd(
     scene, heat, _mask = load_sample(out / index["samples"][-1]["id"])
     assert scene.ego_id == "AV" and heat.shape == (6, 192, 192)
     lengths = {p.length_m for p in scene.participants}
-    assert lengths <= {4.5, 4.6, 4.4, 10.0, 12.0, 2.2}  # the route file's vTypes
+    # the route file's vTypes: cars, truck, bus, motorcycle, bicycle, walker
+    assert lengths <= {4.5, 4.6, 4.4, 10.0, 12.0, 2.2, 1.8, 0.6}
     # a 1 s FCD period is refused with the reason
     coarse = tmp_path / "coarse.xml"
     subprocess.run(

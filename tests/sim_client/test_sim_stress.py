@@ -71,7 +71,10 @@ def test_abrupt_braking_collides_only_when_severe(catalogue: dict[str, Scenario]
 
 def test_priority_violations_collide_at_junctions(catalogue: dict[str, Scenario], tmp_path: Path) -> None:
     res = run_episode(_episode(catalogue["gen-priority-4way"], "violation", 1.0, 0.5), tmp_path, 300.0)
-    assert res.collisions and all(c.kind == "junction" for c in res.collisions)
+    # between vehicles at the junction; the demand's walkers (ids w...) are hit on its crossings
+    between_vehicles = [c for c in res.collisions if not c.victim.startswith("w")]
+    assert between_vehicles and all(c.kind == "junction" for c in between_vehicles)
+    assert all(c.kind == "crossing" for c in res.collisions if c.victim.startswith("w"))
 
 
 @pytest.fixture(scope="module")
