@@ -103,7 +103,10 @@ def _dataset(args: argparse.Namespace) -> int:
     )
     short = [j for j in manifest["jobs"] if j["shortfall"]]
     for j in short:
-        print(f"  note: {j['key']} produced {j['produced']} (short by {j['shortfall']}: the demand ran out)")
+        print(
+            f"  note: {j['key']} produced {j['produced']} "
+            f"(short by {j['shortfall']}: its demand, or its chunk's slice of it, ran out)"
+        )
     return 0
 
 
