@@ -53,13 +53,18 @@ def _scenarios(args: argparse.Namespace) -> int:
 
         stress_catalogue(built, StressSpec(args.stress, args.severity, args.frequency, args.seed))
         print(f"stressed: {','.join(args.stress)} at severity {args.severity}, frequency {args.frequency}")
-    print(f"{'scenario':34} {'kind':8} {'low':>6} {'free':>6} {'cong.':>6} {'lanes':>6} {'tls':>4}")
+    print(
+        f"{'scenario':34} {'kind':8} {'low':>6} {'free':>6} {'cong.':>6} {'lanes':>6} {'tls':>4} "
+        f"{'bikes':>6} {'walks':>6}"
+    )
     for s in built:
         lv = s.meta["levels"]
         net = s.meta["network"]
+        # bicycles and persons at the free level (older catalogues have neither key)
         print(
             f"{s.name:34} {s.kind:8} {lv['low']['vehicles']:6d} {lv['free']['vehicles']:6d} "
-            f"{lv['congested']['vehicles']:6d} {net['lanes']:6d} {net['traffic_lights']:4d}"
+            f"{lv['congested']['vehicles']:6d} {net['lanes']:6d} {net['traffic_lights']:4d} "
+            f"{lv['free'].get('bicycles', 0):6d} {lv['free'].get('persons', 0):6d}"
         )
     print(f"{len(built)} scenarios in {args.out}" + (" (HOLDOUT: evaluation only)" if args.holdout else ""))
     return 0
@@ -87,6 +92,7 @@ def _dataset(args: argparse.Namespace) -> int:
         stride_s=args.stride,
         focal_per_window=args.focal_per_window,
         max_sim_s=args.max_sim,
+        chunk_samples=args.chunk,
     )
     manifest = build_dataset(
         scenarios, Path(args.out), cfg, progress_bar=not args.quiet, executor=args.executor, address=args.address
@@ -97,7 +103,10 @@ def _dataset(args: argparse.Namespace) -> int:
     )
     short = [j for j in manifest["jobs"] if j["shortfall"]]
     for j in short:
-        print(f"  note: {j['key']} produced {j['produced']} (short by {j['shortfall']}: the demand ran out)")
+        print(
+            f"  note: {j['key']} produced {j['produced']} "
+            f"(short by {j['shortfall']}: its demand, or its chunk's slice of it, ran out)"
+        )
     return 0
 
 
@@ -228,6 +237,13 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--focal-per-window", type=positive_int, default=3, help="focal vehicles per window (default 3)")
     p.add_argument("--max-sim", type=positive_float, default=3600.0, help="simulated seconds per job at most")
+    p.add_argument(
+        "--chunk",
+        type=positive_int,
+        default=400,
+        help="samples per job at most: a larger share of a (scenario, level) is split over slices of its "
+        "demand, each a resumable job (default 400)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--executor",
