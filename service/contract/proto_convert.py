@@ -14,6 +14,7 @@ message's bytes and written from the arrays' bytes, never a Python object per st
 from __future__ import annotations
 
 import base64
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar, get_args
@@ -25,6 +26,7 @@ from pydantic import BaseModel
 
 from service.contract import schemas as s
 from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.state_columns import CHECKED, CandidateColumns, StateColumns, TrackColumns
 
 __all__ = [
     "columns_from_proto",
@@ -108,17 +110,31 @@ def columns_from_proto(msg: Message) -> dict[str, np.ndarray]:
     Serialising re-encodes packed (proto3's rule for repeated doubles) whatever the sender used.
     """
     raw = msg.SerializeToString()
+    # One uint8 view over the bytes, sliced and re-viewed per column: a slice costs a fraction of a
+    # `frombuffer` call, and a request has ~600 columns. Tags are one byte (field numbers under 16) and
+    # lengths one or two (a column under 2 KiB) on the common path, read inline for the same reason.
+    buf = np.frombuffer(raw, dtype=np.uint8)
     out: dict[str, np.ndarray] = {}
-    pos = 0
-    while pos < len(raw):
-        key, pos = _varint(raw, pos)
+    pos, end = 0, len(raw)
+    while pos < end:
+        key = raw[pos]
+        if key & 0x80:
+            key, pos = _varint(raw, pos)
+        else:
+            pos += 1
         number, wire = key >> 3, key & 7
         if wire != 2:  # not length-delimited: only an unknown field could be; the schema has none
             raise ValueError(f"StateColumns: field {number} is not a packed column")
-        size, pos = _varint(raw, pos)
+        size = raw[pos]
+        if size & 0x80:
+            size, pos = _varint(raw, pos)
+        else:
+            pos += 1
         name = _COLUMN_NAMES.get(number)
         if name is not None:
-            out[name] = np.frombuffer(raw, dtype="<f8", count=size // 8, offset=pos)
+            if size % 8:
+                raise ValueError(f"StateColumns: column {name!r} has {size} bytes, not a whole number of doubles")
+            out[name] = buf[pos : pos + size].view("<f8")
         pos += size
     return out
 
@@ -136,6 +152,29 @@ def columns_to_proto(columns: dict[str, Any], target: Message) -> None:
         parts.append(length_delimited(number, data))
     target.SetInParent()
     target.MergeFromString(b"".join(parts))
+
+
+_DIRECT: dict[str, bool] = {}
+
+
+def _direct(desc: Descriptor) -> bool:
+    """Whether the JSON shape of `desc` is exactly the message's (no polylines, columns or heatmaps inside)."""
+    known = _DIRECT.get(desc.full_name)
+    if known is None:
+        _DIRECT[desc.full_name] = False  # a recursive type is taken the slow, general way
+        known = all(
+            f.message_type is None
+            or f.message_type.GetOptions().map_entry
+            or (
+                not f.message_type.full_name.endswith(".Point")
+                and f.message_type.full_name != _COLUMNS
+                and f.message_type.full_name != "pora.v1.HeatmapSet"
+                and _direct(f.message_type)
+            )
+            for f in desc.fields
+        )
+        _DIRECT[desc.full_name] = known
+    return known
 
 
 def _is_leaf(desc: Descriptor) -> bool:
@@ -286,7 +325,48 @@ def request_from_proto(msg: Message, model: type[M]) -> M:
         body["heatmaps"]["encoding"] = "base64-f32"
     if "metrics" in body and not body["metrics"]:
         del body["metrics"]  # empty repeated field: the JSON default (all metrics)
+    if _construct_columns(body):
+        return model.model_validate(body, context={CHECKED: True})
     return model.model_validate(body)
+
+
+def _construct_columns(body: dict[str, Any]) -> bool:
+    """Every set of packed columns in `body` as its column model, checked all at once; or left as it was.
+
+    Validating a planner request's ~100 column sets one model at a time cost more than everything
+    else in its conversion. The checks a column set's validation makes (non-empty, equal lengths,
+    required columns finite, no infinity in an optional one) are made here over all of them with a
+    few numpy calls, and the models built without validation (`StateColumns.trusted`), which pydantic then takes as they
+    are. Where any check fails nothing is replaced: the full validation finds the fault and names
+    its field. Increasing timestamps are still checked by the owning model's validator. True when
+    every set was replaced (and validation may skip the sets' own checks).
+    """
+    found: list[tuple[dict[str, Any], str, type[StateColumns]]] = []
+    scene = body.get("scene")
+    if isinstance(scene, dict):
+        found += [(p, "track", TrackColumns) for p in scene.get("participants", ()) if isinstance(p.get("track"), dict)]
+    found += [(c, "states", CandidateColumns) for c in body.get("candidates", ()) if isinstance(c.get("states"), dict)]
+    if not found:
+        return False
+    required: list[np.ndarray] = []
+    optional: list[np.ndarray] = []
+    for owner, key, cls in found:
+        cols = owner[key]
+        t = cols.get("t_s")
+        if t is None or not len(t) or cols.keys() - cls.model_fields.keys():
+            return False
+        n = len(t)
+        for name, col in cols.items():
+            if len(col) != n:
+                return False
+            (optional if name in cls.OPTIONAL else required).append(col)
+    if not math.isfinite(float(np.add.reduce(np.concatenate(required) * 0.0))):
+        return False  # inf * 0 and NaN * 0 are NaN: some required value is not finite
+    if optional and np.isinf(np.concatenate(optional)).any():
+        return False
+    for owner, key, cls in found:
+        owner[key] = cls.trusted(owner[key])
+    return True
 
 
 def to_proto(body: BaseModel, message: type[P]) -> P:
@@ -298,6 +378,10 @@ def to_proto(body: BaseModel, message: type[P]) -> P:
     # Python mode (the same dict as JSON mode for this contract) with the columns kept as arrays.
     d = body.model_dump(exclude_none=True, exclude=exclude, context={"arrays": True})
     d.pop("encoding", None)  # HeatmapsRequest.encoding: gRPC always sends packed floats
+    if _direct(message.DESCRIPTOR):
+        # The JSON shape is the message's own: its constructor builds the whole tree in C, nested dicts,
+        # lists and maps included (a PoraResponse of 64 results: about a third of `_fill`'s time).
+        return message(**d)
     out = message()
     _fill(out, d)
     if isinstance(heatmaps, s.HeatmapSet):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import math
+import operator
 from typing import Annotated, Any, Literal, NotRequired, Self
 
 import numpy as np
@@ -117,8 +118,8 @@ class _Model(BaseModel):
 
 
 def _strictly_increasing(times: list[float], what: str) -> None:
-    # Sorted and distinct, checked in C (a request carries thousands of states); the loop only names the pair.
-    if times == sorted(times) and len(set(times)) == len(times):
+    # Each pair compared in C (a request carries thousands of states); the loop only names the pair.
+    if all(map(operator.lt, times, times[1:])):
         return
     for i in range(1, len(times)):
         if not times[i] > times[i - 1]:

@@ -22,13 +22,32 @@ from itertools import chain, repeat
 from typing import Annotated, Any, ClassVar, Self, SupportsIndex
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, GetCoreSchemaHandler, PrivateAttr, SerializationInfo, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    GetCoreSchemaHandler,
+    SerializationInfo,
+    ValidationInfo,
+    model_validator,
+)
 from pydantic_core import core_schema as cs
 
-__all__ = ["CandidateColumns", "Column", "StateColumns", "TrackColumns", "is_columns", "stack", "states_form"]
+__all__ = [
+    "CHECKED",
+    "CandidateColumns",
+    "Column",
+    "StateColumns",
+    "TrackColumns",
+    "is_columns",
+    "stack",
+    "states_form",
+]
 
 
 Column = list[float | None] | np.ndarray
+# A validation context key: every column set in the body is already a checked model (proto_convert builds
+# them so, for all sets at once), so their own validators need not check them again one by one.
+CHECKED = "pora.columns_checked"
 
 
 def _python_column(v: Any, handler: cs.ValidatorFunctionWrapHandler) -> Column:
@@ -123,33 +142,69 @@ class StateColumns(BaseModel):
     COLUMNS: ClassVar[tuple[str, ...]] = ()
     OPTIONAL: ClassVar[frozenset[str]] = frozenset()
 
-    _matrix: np.ndarray | None = PrivateAttr(default=None)
+    # No private attributes (a cached matrix was one): pydantic initialises them per instance, a cost paid
+    # by each of a planner request's ~100 column sets (docs/server.md, Measurements).
 
     @model_validator(mode="after")
-    def _check(self) -> Self:
-        n = len(self.t_s)  # type: ignore[attr-defined]
+    def _check(self, info: ValidationInfo) -> Self:
+        if isinstance(info.context, dict) and info.context.get(CHECKED):
+            return self  # built by `model_construct` after these very checks, made over all sets at once
+        d = self.__dict__
+        n = len(d["t_s"])
+        arrays = False
         for name in self.COLUMNS:
-            col = getattr(self, name)
-            if col is not None and len(col) != n:
+            col = d[name]
+            if col is None:
+                continue
+            if len(col) != n:
                 # "name: reason": the error reporting folds the column into the field's path.
                 raise ValueError(f"{name}: {len(col)} values where t_s has {n}; columns must have equal lengths")
+            arrays = arrays or isinstance(col, np.ndarray)
         # Lists passed the schema's finite-number check item by item; arrays are checked here, whole.
-        arrays = [(name, col) for name in self.COLUMNS if isinstance(col := getattr(self, name), np.ndarray)]
-        if arrays and not np.isfinite(np.concatenate([c for _, c in arrays])).all():
-            for name, col in arrays:
+        if arrays:
+            self._check_finite()
+        return self
+
+    def _check_finite(self) -> None:
+        d = self.__dict__
+        # One reduction over the required columns (inf - inf and NaN stay NaN) and one test per optional
+        # column (NaN is "absent" there, only an infinity is wrong): a column set costs a few numpy calls.
+        required = [d[c] for c in self.COLUMNS if c not in self.OPTIONAL and isinstance(d[c], np.ndarray)]
+        optional = [d[c] for c in self.COLUMNS if c in self.OPTIONAL and isinstance(d[c], np.ndarray)]
+        if (required and not math.isfinite(float(np.add.reduce(np.concatenate(required) * 0.0)))) or any(
+            np.isinf(c).any() for c in optional
+        ):
+            for name in self.COLUMNS:
+                col = d[name]
+                if not isinstance(col, np.ndarray):
+                    continue
                 bad = ~np.isfinite(col)
                 if name in self.OPTIONAL:
                     bad &= ~np.isnan(col)  # NaN in an optional column: absent at that state
                 if bad.any():
                     i = int(np.argmax(bad))
                     raise ValueError(f"{name}: [{i}] {col[i]} is not a finite number")
-        return self
+
+    @classmethod
+    def trusted(cls, columns: dict[str, np.ndarray]) -> Self:
+        """An instance of columns already checked (float64 arrays, `_check`'s rules), built without validation.
+
+        What `model_construct` builds (tests/contract/test_proto_convert.py compares the two), for a
+        fraction of its cost: it resolves each field's default through pydantic's machinery, which at
+        ~100 column sets a request was a sizeable share of the gRPC conversion.
+        """
+        values: dict[str, Any] = dict.fromkeys(cls.COLUMNS)  # the optional columns' default: None
+        values.update(columns)
+        m = cls.__new__(cls)
+        object.__setattr__(m, "__dict__", values)
+        object.__setattr__(m, "__pydantic_fields_set__", set(columns))
+        object.__setattr__(m, "__pydantic_extra__", None)
+        object.__setattr__(m, "__pydantic_private__", None)
+        return m
 
     def matrix(self) -> np.ndarray:
-        """[n, len(COLUMNS)] float64 in `COLUMNS` order; NaN where an optional value is absent (computed once)."""
-        if self._matrix is None:
-            self._matrix = stack([self], self.COLUMNS)
-        return self._matrix
+        """[n, len(COLUMNS)] float64 in `COLUMNS` order; NaN where an optional value is absent."""
+        return stack([self], self.COLUMNS)
 
     def times(self) -> list[float]:
         t = self.t_s  # type: ignore[attr-defined]

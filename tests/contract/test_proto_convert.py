@@ -80,3 +80,47 @@ def test_responses_match_json_format_both_ways() -> None:
         reference = json_format.ParseDict(json.loads(resp.model_dump_json(exclude_none=True)), message())
         assert ours == reference
         assert from_proto(ours, model) == resp
+
+
+def test_packed_columns_checked_at_once_build_what_validation_builds() -> None:
+    """The gRPC path checks every column set at once and builds the models unvalidated (`trusted`):
+    the same instances model_construct makes, the same body full validation makes."""
+    from service.contract.state_columns import CandidateColumns, TrackColumns
+    from tests.api.test_columns import as_columns
+
+    body = as_columns(pora_body(3), every=True)
+    parsed = PoraRequest.model_validate(body)
+    back = request_from_proto(to_proto(parsed, pb.PoraRequest), PoraRequest)
+    assert back.model_dump_json() == parsed.model_dump_json()  # arrays there, lists here: compare the JSON
+    assert back.scene is not None and isinstance(back.scene.participants[0].track, TrackColumns)
+    cols = {"t_s": np.array([0.0, 0.5]), "x": np.array([1.0, 2.0]), "y": np.zeros(2)}
+    cols |= {"vx": np.ones(2), "vy": np.zeros(2)}
+    ours, theirs = CandidateColumns.trusted(cols), CandidateColumns.model_construct(**cols)
+    assert ours.__dict__.keys() == theirs.__dict__.keys() and ours.model_fields_set == theirs.model_fields_set
+    assert ours.__pydantic_extra__ == theirs.__pydantic_extra__
+    assert ours.__pydantic_private__ == theirs.__pydantic_private__
+    assert ours.model_dump_json() == theirs.model_dump_json() == CandidateColumns.model_validate(cols).model_dump_json()
+
+
+@pytest.mark.parametrize(
+    ("where", "column", "value", "field"),
+    [
+        ("track", "heading", float("inf"), "scene.participants[1].track.heading"),  # optional: NaN absent, inf not
+        ("track", "x", float("nan"), "scene.participants[1].track.x"),
+        ("states", "t_s", 0.0, "candidates[0].states"),  # timestamps no longer increasing
+    ],
+)
+def test_packed_columns_that_fail_a_check_are_named_by_full_validation(
+    where: str, column: str, value: float, field: str
+) -> None:
+    from pydantic import ValidationError
+
+    from service.contract.errors import field_errors
+    from tests.api.test_columns import as_columns
+
+    msg = to_proto(PoraRequest.model_validate(as_columns(pora_body(2), every=True)), pb.PoraRequest)
+    target = msg.scene.participants[1].track_columns if where == "track" else msg.candidates[0].states_columns
+    getattr(target, column)[-1] = value
+    with pytest.raises(ValidationError) as err:
+        request_from_proto(msg, PoraRequest)
+    assert any(e["field"].startswith(field) for e in field_errors(err.value.errors()))
