@@ -41,12 +41,14 @@ import grpc
 import httpx
 from pydantic import BaseModel
 
+from service.contract import binary
 from service.contract.grpc_stubs import pora_pb2 as pb
 from service.contract.grpc_stubs import pora_pb2_grpc as pb_grpc
 from service.contract.proto_convert import from_proto, to_proto
 from service.contract.schemas import (
     EncodeRequest,
     EncodeResponse,
+    HeatmapSet,
     HeatmapsRequest,
     HeatmapsResponse,
     PoraRequest,
@@ -139,6 +141,26 @@ def _error(status: int, content: bytes) -> PoraError:
     return PoraError(status, message, body)
 
 
+def _body(req: BaseModel) -> tuple[bytes, dict[str, str]]:
+    """A request's REST body and content type, in its fast form: heatmaps as raw bytes (the binary form).
+
+    A `HeatmapsRequest` that leaves `encoding` unset asks for raw float32 (the answer in the binary form:
+    one frombuffer, no base64); its answer's `array()` is the same, its `data` is None.
+    """
+    if isinstance(getattr(req, "heatmaps", None), HeatmapSet):
+        return binary.raw_request(req)
+    if isinstance(req, HeatmapsRequest) and "encoding" not in req.model_fields_set:
+        req = req.model_copy(update={"encoding": "raw-f32"})
+    return req.model_dump_json(exclude_none=True).encode(), {"content-type": "application/json"}
+
+
+def _answer(model: type[M], content: bytes, content_type: str | None, header_length: str | None) -> M:
+    """An answer body -> its model: JSON, or the binary form (a JSON header, then raw heatmap bytes)."""
+    if binary.is_binary(content_type, header_length):
+        return binary.parse(model, content, header_length)
+    return model.model_validate_json(content)
+
+
 _CONNECTION_ERRORS = (httpx.ConnectError, httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError)
 # What a stdlib connection raises when the server is gone, restarting or closed an idle keep-alive.
 _RAW_ERRORS = (OSError, http.client.HTTPException)
@@ -184,9 +206,11 @@ class PendingCall(Generic[M]):
         body: bytes,
         model: type[M],
         conn: http.client.HTTPConnection | None,
+        headers: dict[str, str] | None = None,
     ):
         self._client, self._endpoint, self._conn = client, endpoint, conn
         self._path, self._body, self._model = path, body, model
+        self._headers = headers or {}  # beyond the JSON ones (the binary form's)
 
     def result(self) -> M:
         conn, self._conn = self._conn, None
@@ -199,13 +223,18 @@ class PendingCall(Generic[M]):
             else:
                 if resp.status < 400:
                     self._endpoint.idle.append(conn)
-                    return self._model.model_validate_json(content)
+                    return _answer(
+                        self._model, content, resp.getheader("content-type"), resp.getheader(binary.HEADER_LENGTH)
+                    )
                 conn.close()
                 if resp.status not in _RETRY_STATUS:
                     raise _error(resp.status, content)
         # The first attempt failed or was refused for now: the retrying path takes over.
-        resp2 = self._client._request("POST", self._path, content=self._body, headers=self._client._json())
-        return self._model.model_validate_json(resp2.content)
+        headers = {**self._client._json(), **self._headers}
+        resp2 = self._client._request("POST", self._path, content=self._body, headers=headers)
+        return _answer(
+            self._model, resp2.content, resp2.headers.get("content-type"), resp2.headers.get(binary.HEADER_LENGTH)
+        )
 
 
 # ----------------------------------------------------------------------------- REST, sync
@@ -240,18 +269,28 @@ class PoraClient:
         """Keep-alive connections of `start_json` waiting for the next call, over all the servers."""
         return sum(len(ep.idle) for ep in self._endpoints.items)
 
-    def start_json(self, path: str, body: bytes, model: type[M]) -> PendingCall[M]:
-        """POST an already serialised JSON body and return at once; collect with `.result()`."""
+    def start_json(
+        self, path: str, body: bytes, model: type[M], headers: dict[str, str] | None = None
+    ) -> PendingCall[M]:
+        """POST an already serialised JSON body and return at once; collect with `.result()`.
+
+        The answer may be JSON or the binary form (a `/heatmaps` request asking for a raw encoding).
+        """
         ep = self._endpoints.next()
         conn: http.client.HTTPConnection | None = None
         try:
             conn = ep.connection()
-            conn.request("POST", ep.prefix + path, body=body, headers=self._raw_headers)
+            conn.request("POST", ep.prefix + path, body=body, headers={**self._raw_headers, **(headers or {})})
         except _RAW_ERRORS:
             if conn is not None:
                 conn.close()
             conn = None  # collected through the retrying path
-        return PendingCall(self, ep, path, body, model, conn)
+        return PendingCall(self, ep, path, body, model, conn, headers)
+
+    def start_binary(self, path: str, header: bytes, payload: bytes, model: type[M]) -> PendingCall[M]:
+        """As `start_json`, in the binary form: a JSON header (its heatmaps with a raw encoding), then their bytes."""
+        body, headers = binary.pack(header, payload)
+        return self.start_json(path, body, model, headers)
 
     def post_json(self, path: str, body: bytes, model: type[M]) -> M:
         """POST an already serialised JSON body and wait for the answer."""
@@ -278,8 +317,9 @@ class PoraClient:
         raise AssertionError("unreachable")
 
     def _post(self, path: str, body: BaseModel, model: type[M]) -> M:
-        resp = self._request("POST", path, content=body.model_dump_json(exclude_none=True), headers=self._json())
-        return model.model_validate_json(resp.content)
+        content, headers = _body(body)
+        resp = self._request("POST", path, content=content, headers={**self._json(), **headers})
+        return _answer(model, resp.content, resp.headers.get("content-type"), resp.headers.get(binary.HEADER_LENGTH))
 
     def _json(self) -> dict[str, str]:
         return {"content-type": "application/json", "x-request-timeout-ms": str(self.timeout_s * 1e3)}
@@ -377,8 +417,9 @@ class AsyncPoraClient:
         raise AssertionError("unreachable")
 
     async def _post(self, path: str, body: BaseModel, model: type[M]) -> M:
-        resp = await self._request("POST", path, content=body.model_dump_json(exclude_none=True), headers=self._json())
-        return model.model_validate_json(resp.content)
+        content, headers = _body(body)
+        resp = await self._request("POST", path, content=content, headers={**self._json(), **headers})
+        return _answer(model, resp.content, resp.headers.get("content-type"), resp.headers.get(binary.HEADER_LENGTH))
 
     def _json(self) -> dict[str, str]:
         return {"content-type": "application/json", "x-request-timeout-ms": str(self.timeout_s * 1e3)}
@@ -507,6 +548,8 @@ class PoraGrpcClient:
         return from_proto(msg, SurrogatesResponse)
 
     def heatmaps(self, req: HeatmapsRequest) -> HeatmapsResponse:
+        if "encoding" not in req.model_fields_set:  # the fast form: the answer's values as raw bytes
+            req = req.model_copy(update={"encoding": "raw-f32"})
         msg = self._call("PredictHeatmaps", to_proto(req, pb.HeatmapsRequest))
         return from_proto(msg, HeatmapsResponse)
 

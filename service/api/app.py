@@ -29,9 +29,11 @@ from service.api.inference import DeadlineExceeded, QueueFull, ShuttingDown
 from service.api.model_loader import ModelsResponse
 from service.api.runtime import Runtime
 from service.api.wait_bound import WaitBound
+from service.contract import binary
 from service.contract.errors import EncoderUnavailable, LimitExceeded, RequestError
 from service.contract.grpc_stubs import pora_pb2  # noqa: F401  (generated at import: a fresh clone builds here)
 from service.contract.schemas import (
+    RAW_ENCODINGS,
     EncodeRequest,
     EncodeResponse,
     HeatmapsRequest,
@@ -52,7 +54,8 @@ ROUTES = {"/pora", "/surrogates", "/heatmaps", "/encode", "/healthz", "/readyz",
 _ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorBody, "description": what}
     for code, what in {
-        400: "a bad `x-request-timeout-ms` header (not a number of at least 1 ms); `errors` names it",
+        400: "a bad `x-request-timeout-ms` header (not a number of at least 1 ms), or a binary body whose "
+        "`inference-header-content-length` is missing or wrong; `errors` names the header",
         401: "missing or wrong API key (only when the server has keys configured)",
         409: "the loaded predictor has no encoder",
         413: "body over the size limit",
@@ -284,7 +287,13 @@ def _body(model: type[B]) -> Callable[[Request], Awaitable[B]]:
     async def parse(request: Request) -> B:
         raw = await request.body()
         rt: Runtime = request.app.state.runtime
-        body = await rt.convert(_parse, len(raw), model, raw)
+        headers = request.headers
+        header_length = headers.get(binary.HEADER_LENGTH)
+        if binary.is_binary(headers.get("content-type"), header_length):
+            # The binary form: a JSON header, then the heatmaps' raw bytes (service/contract/binary.py).
+            body = await rt.convert(binary.parse, len(raw), model, raw, header_length)
+        else:
+            body = await rt.convert(_parse, len(raw), model, raw)
         request.scope.get(KEEP_KEY, []).append(body)  # see RequestMetrics
         return body
 
@@ -351,6 +360,12 @@ def _json(model: Any) -> bytes:
     return data
 
 
+def _binary(resp: HeatmapsResponse) -> tuple[bytes, dict[str, str]]:
+    body, headers = binary.pack(resp.model_dump_json(exclude_none=True).encode(), resp.raw_bytes())
+    del headers["content-type"]  # the Response's media type
+    return body, headers
+
+
 def _wants_png(accept: str | None) -> bool:
     return accept is not None and "image/png" in accept and "application/json" not in accept
 
@@ -383,7 +398,7 @@ def create_app(rt: Runtime) -> FastAPI:
 
     async def _fault(request: Request, exc: Exception) -> JSONResponse:
         fault = fault_for(exc)
-        if isinstance(exc, BadHeader):
+        if isinstance(exc, BadHeader | binary.BinaryFormError):
             fault = replace(fault, http_status=400)
         headers = {"Retry-After": WaitBound.retry_after_header(exc)} if fault.http_status in (429, 503) else None
         return JSONResponse(fault.body.model_dump(), status_code=fault.http_status, headers=headers)
@@ -394,7 +409,12 @@ def create_app(rt: Runtime) -> FastAPI:
 
     @app.post("/pora", response_model=PoraResponse, responses=_ERRORS)
     async def pora(rt: RuntimeDep, timeout: Guarded, body: PoraBody) -> Response:
-        """Score candidate trajectories with PORA (scene or precomputed heatmaps)."""
+        """Score candidate trajectories with PORA (scene or precomputed heatmaps).
+
+        Precomputed heatmaps may also come in the binary form: Content-Type application/octet-stream, a
+        JSON header of `Inference-Header-Content-Length` bytes (this body, its heatmaps with `encoding`
+        raw-f32 or raw-f16 and no `data`), then the values as raw little-endian bytes, row-major.
+        """
         return Response(await rt.execute(body, _json, timeout), media_type="application/json")
 
     @app.post("/surrogates", response_model=SurrogatesResponse, responses=_ERRORS)
@@ -407,14 +427,22 @@ def create_app(rt: Runtime) -> FastAPI:
         response_model=HeatmapsResponse,
         responses={
             **_ERRORS,
-            200: {"content": {"image/png": {}}, "description": "JSON, or a PNG with Accept: image/png"},
+            200: {
+                "content": {"image/png": {}, binary.CONTENT_TYPE: {}},
+                "description": "JSON; with `encoding` raw-f32 or raw-f16 the binary form (a JSON header of "
+                "`Inference-Header-Content-Length` bytes, then the raw little-endian values); a PNG with "
+                "Accept: image/png",
+            },
         },
     )
     async def heatmaps(
         rt: RuntimeDep, timeout: Guarded, body: HeatmapsBody, accept: Annotated[str | None, Header()] = None
     ) -> Response:
-        """Predict the K occupancy heatmaps of a scene (JSON heatmap set, or a picture)."""
+        """Predict the K occupancy heatmaps of a scene (JSON heatmap set, the binary form, or a picture)."""
         if not _wants_png(accept):
+            if body.encoding in RAW_ENCODINGS:
+                content, headers = await rt.execute(body, _binary, timeout)
+                return Response(content, headers=headers, media_type=binary.CONTENT_TYPE)
             return Response(await rt.execute(body, _json, timeout), media_type="application/json")
 
         def picture(resp: HeatmapsResponse) -> bytes:

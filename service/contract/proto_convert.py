@@ -6,7 +6,8 @@ bodies, so one walk per direction, planned once per message type from its descri
 what json_format would (the tests check against json_format) at a fraction of its cost on
 a planner request's thousands of states. The shapes that differ: polylines (`[[x, y], ...]`
 vs `repeated Point`) and heatmap data (base64 or nested JSON vs packed floats, copied as
-numpy arrays, never as Python lists), and states as columns (JSON `"track": {"t_s": [...]}`,
+numpy arrays, never as Python lists, or raw little-endian bytes in `raw_data`: float32 or float16,
+read with one frombuffer), and states as columns (JSON `"track": {"t_s": [...]}`,
 proto `StateColumns` in `track_columns`): packed doubles, read as `numpy.frombuffer` views over the
 message's bytes and written from the arrays' bytes, never a Python object per state.
 """
@@ -312,22 +313,32 @@ def _f32_base64(values: Any) -> str:
 
 def request_from_proto(msg: Message, model: type[M]) -> M:
     """A request message -> its pydantic body (raises pydantic.ValidationError like REST does)."""
+    context: dict[str, Any] = {}
     data_msg = None
     if msg.DESCRIPTOR.fields_by_name.get("heatmaps") is not None and msg.HasField("heatmaps"):
         data_msg = msg.heatmaps
         light = type(msg)()
         light.CopyFrom(msg)
         light.heatmaps.ClearField("data")
+        light.heatmaps.ClearField("raw_data")
         msg = light
     body = _message_to_dict(msg)
     if data_msg is not None:
-        body["heatmaps"]["data"] = _f32_base64(data_msg.data)
-        body["heatmaps"]["encoding"] = "base64-f32"
+        hm = body["heatmaps"]
+        hm.pop("raw_data", None)
+        hm.pop("data", None)  # an empty repeated field; the values are set below
+        if data_msg.raw_data:
+            # The fast form: the bytes as they came, read with one frombuffer at validation.
+            hm["encoding"] = data_msg.encoding if data_msg.HasField("encoding") else "raw-f32"
+            context[s.RAW_DATA] = data_msg.raw_data
+        else:
+            hm["data"] = _f32_base64(data_msg.data)
+            hm["encoding"] = "base64-f32"
     if "metrics" in body and not body["metrics"]:
         del body["metrics"]  # empty repeated field: the JSON default (all metrics)
     if _construct_columns(body):
-        return model.model_validate(body, context={CHECKED: True})
-    return model.model_validate(body)
+        context[CHECKED] = True
+    return model.model_validate(body, context=context or None)
 
 
 def _construct_columns(body: dict[str, Any]) -> bool:
@@ -377,7 +388,8 @@ def to_proto(body: BaseModel, message: type[P]) -> P:
     exclude = {"heatmaps": {"data", "encoding"}} if isinstance(heatmaps, s.HeatmapSet) else None
     # Python mode (the same dict as JSON mode for this contract) with the columns kept as arrays.
     d = body.model_dump(exclude_none=True, exclude=exclude, context={"arrays": True})
-    d.pop("encoding", None)  # HeatmapsRequest.encoding: gRPC always sends packed floats
+    if d.get("encoding") not in s.RAW_ENCODINGS:
+        d.pop("encoding", None)  # HeatmapsRequest.encoding: base64 or nested mean packed floats on gRPC
     if _direct(message.DESCRIPTOR):
         # The JSON shape is the message's own: its constructor builds the whole tree in C, nested dicts,
         # lists and maps included (a PoraResponse of 64 results: about a third of `_fill`'s time).
@@ -385,7 +397,10 @@ def to_proto(body: BaseModel, message: type[P]) -> P:
     out = message()
     _fill(out, d)
     if isinstance(heatmaps, s.HeatmapSet):
-        out.heatmaps.data.extend(heatmaps.array().ravel())
+        # Always the fast form: raw bytes (float16 when the set is float16), never a float at a time.
+        raw = heatmaps.as_raw()
+        out.heatmaps.raw_data = raw.raw_bytes()
+        out.heatmaps.encoding = raw.encoding
     return out
 
 
@@ -423,7 +438,11 @@ def heatmaps_response_to_proto(resp: s.HeatmapsResponse) -> pb.HeatmapsResponse:
     d = resp.model_dump(mode="json", exclude_none=True, exclude={"data", "encoding"})
     out = pb.HeatmapsResponse()
     _fill(out, d)
-    out.data.extend(resp.array().ravel())
+    if resp.encoding in s.RAW_ENCODINGS:  # asked for: the raw bytes
+        out.raw_data = resp.raw_bytes()
+        out.encoding = resp.encoding
+    else:
+        out.data.extend(resp.array().ravel())
     return out
 
 
@@ -431,7 +450,13 @@ def heatmaps_response_from_proto(msg: pb.HeatmapsResponse) -> s.HeatmapsResponse
     light = pb.HeatmapsResponse()
     light.CopyFrom(msg)
     light.ClearField("data")
+    light.ClearField("raw_data")
     d = _message_to_dict(light)
+    d.pop("raw_data", None)
+    d.pop("data", None)  # an empty repeated field; the values are set below
+    if msg.raw_data:
+        d["encoding"] = msg.encoding if msg.HasField("encoding") else "raw-f32"
+        return s.HeatmapsResponse.model_validate(d, context={s.RAW_DATA: msg.raw_data})
     d["data"] = _f32_base64(msg.data)
     d["encoding"] = "base64-f32"
     return s.HeatmapsResponse.model_validate(d)

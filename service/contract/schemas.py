@@ -22,6 +22,7 @@ from pydantic import (
     Field,
     PrivateAttr,
     Tag,
+    ValidationInfo,
     field_validator,
     model_validator,
     with_config,
@@ -32,6 +33,8 @@ from service.contract.state_columns import CandidateColumns, TrackColumns, is_co
 
 __all__ = [
     "DEFAULT_FOOTPRINTS",
+    "RAW_DATA",
+    "RAW_ENCODINGS",
     "WEIGHTING_NAMES",
     "AVDimensions",
     "CalibrationEpisode",
@@ -95,7 +98,11 @@ Steps = Annotated[int, Field(gt=0, le=50), BeforeValidator(_integral)]
 Point = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 
 ParticipantType = Literal["vehicle", "bus", "truck", "motorcyclist", "cyclist", "pedestrian", "unknown"]
-HeatmapEncoding = Literal["base64-f32", "base64-f16", "nested"]
+HeatmapEncoding = Literal["base64-f32", "base64-f16", "nested", "raw-f32", "raw-f16"]
+# The values as raw little-endian bytes beside the JSON, not in it: REST's binary form (a JSON header, then
+# the bytes: service/contract/binary.py), gRPC's `raw_data`. A validation context under RAW_DATA carries them.
+RAW_ENCODINGS: tuple[str, ...] = ("raw-f32", "raw-f16")
+RAW_DATA = "pora.raw_data"
 SurrogateMetric = Literal["ttc1", "ttc2", "density"]
 ALL_SURROGATES: tuple[SurrogateMetric, ...] = ("ttc1", "ttc2", "density")
 TTCStatus = Literal["finite", "none", "overlapping", "undefined"]
@@ -269,7 +276,8 @@ class HeatmapSet(_Model):
     y_min: Finite
     times_s: list[Finite] = Field(min_length=1)
     encoding: HeatmapEncoding = "base64-f32"
-    data: str | list[Any]
+    # base64 text, or a nested array; absent with a raw encoding (the bytes travel beside the JSON).
+    data: str | list[Any] | None = None
 
     _array: np.ndarray | None = PrivateAttr(default=None)
 
@@ -280,14 +288,30 @@ class HeatmapSet(_Model):
         return v
 
     @model_validator(mode="after")
-    def _decode_and_check(self) -> Self:
-        self._array = _decode_heatmaps(self)
+    def _decode_and_check(self, info: ValidationInfo) -> Self:
+        raw = info.context.get(RAW_DATA) if isinstance(info.context, dict) else None
+        self._array = _decode_heatmaps(self, raw)
         return self
 
     def array(self) -> np.ndarray:
         """The heatmaps as a float32 array [K, rows, cols] (decoded once, at validation)."""
         assert self._array is not None
         return self._array
+
+    def raw_bytes(self) -> bytes:
+        """The values as raw little-endian bytes, row-major [k][row][col]: float16 for `raw-f16`, else float32."""
+        dtype = "<f2" if self.encoding in ("raw-f16", "base64-f16") else "<f4"
+        return self.array().astype(dtype, copy=False).tobytes()
+
+    def as_raw(self, encoding: HeatmapEncoding | None = None) -> Self:
+        """The same set with a raw encoding (float16 if it was base64-f16, else float32) and no `data`."""
+        enc = encoding or ("raw-f16" if self.encoding in ("base64-f16", "raw-f16") else "raw-f32")
+        if enc not in RAW_ENCODINGS:
+            raise ValueError(f"{enc!r} is not a raw encoding: {RAW_ENCODINGS}")
+        out = self.model_copy(update={"encoding": enc, "data": None})
+        if enc == "raw-f16" and self.encoding not in ("base64-f16", "raw-f16"):
+            out._array = self.array().astype("<f2").astype(np.float32)  # what the receiver will decode
+        return out
 
     @classmethod
     def from_array(
@@ -306,7 +330,14 @@ class HeatmapSet(_Model):
         if arr.ndim != 3:
             raise ValueError(f"heatmap array must be [K, rows, cols], got shape {arr.shape}")
         _, rows, cols = arr.shape
-        data: str | list[Any]
+        data: str | list[Any] | None = None
+        if encoding in RAW_ENCODINGS:
+            # No text at all: the array is checked as it is (`_decode_heatmaps`) and kept for `raw_bytes`.
+            if encoding == "raw-f16":
+                arr = arr.astype("<f2").astype(np.float32)  # what a receiver of the bytes decodes
+            fields = {"frame": frame or Frame(), "resolution_m": resolution_m, "rows": rows, "cols": cols}
+            fields |= {"x_min": x_min, "y_min": y_min, "times_s": list(times_s), "encoding": encoding, **extra}
+            return cls.model_validate(fields, context={RAW_DATA: arr})
         if encoding == "nested":
             data = arr.tolist()
         elif encoding == "base64-f16":
@@ -328,10 +359,34 @@ class HeatmapSet(_Model):
         return obj
 
 
-def _decode_heatmaps(h: HeatmapSet) -> np.ndarray:
+def _decode_heatmaps(h: HeatmapSet, raw_data: bytes | np.ndarray | None = None) -> np.ndarray:
     k = len(h.times_s)
     expected = k * h.rows * h.cols
-    if h.encoding == "nested":
+    if h.encoding in RAW_ENCODINGS:
+        if h.data is not None:
+            raise ValueError(
+                f"data: encoding {h.encoding!r} carries the values as raw bytes beside the JSON, not in it"
+            )
+        if raw_data is None:
+            raise ValueError(
+                f"data: encoding {h.encoding!r} needs the values as raw bytes after a JSON header "
+                "(REST: Content-Type application/octet-stream with Inference-Header-Content-Length; gRPC: raw_data)"
+            )
+        if isinstance(raw_data, np.ndarray):  # from_array: the array itself, nothing to decode
+            arr = np.asarray(raw_data, dtype=np.float32)
+            if arr.shape != (k, h.rows, h.cols):
+                raise ValueError(f"data: shape {list(arr.shape)} does not match [{k}, {h.rows}, {h.cols}]")
+        else:
+            width = 4 if h.encoding == "raw-f32" else 2
+            if len(raw_data) != expected * width:
+                raise ValueError(
+                    f"data: {len(raw_data)} bytes of binary data, expected K x rows x cols x {width} = "
+                    f"{k} x {h.rows} x {h.cols} x {width} = {expected * width}"
+                )
+            dtype = "<f4" if width == 4 else "<f2"
+            # A copy (astype): the bytes may be a read-only view of the request, and torch wants to own its input.
+            arr = np.frombuffer(raw_data, dtype=dtype).astype(np.float32).reshape(k, h.rows, h.cols)
+    elif h.encoding == "nested":
         if not isinstance(h.data, list):
             raise ValueError("data: encoding 'nested' needs a [K][rows][cols] JSON array")
         try:

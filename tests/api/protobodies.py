@@ -33,15 +33,22 @@ def _quoted_non_finite(node: Any) -> Any:
     return node
 
 
-def to_message(body: dict[str, Any], message: type[P]) -> P:
+def to_message(body: dict[str, Any], message: type[P], raw_heatmaps: bool = False) -> P:
+    """`raw_heatmaps`: the heatmaps' values as raw float32 bytes (`raw_data`), else as packed floats (`data`)."""
     d = _points(body)
     hm = d.get("heatmaps")
     if isinstance(hm, dict):
         enc = hm.pop("encoding", "base64-f32")
         if enc == "nested":
-            hm["data"] = np.asarray(hm["data"], dtype=np.float32).ravel().tolist()
+            values = np.asarray(hm["data"], dtype=np.float32).ravel()
         else:
             raw = base64.b64decode(hm["data"])
-            hm["data"] = np.frombuffer(raw[: len(raw) // 4 * 4], dtype="<f4").tolist()
+            values = np.frombuffer(raw[: len(raw) // 4 * 4], dtype="<f4")
+        if raw_heatmaps:  # json_format takes bytes as base64
+            del hm["data"]
+            hm["raw_data"] = base64.b64encode(values.astype("<f4").tobytes()).decode("ascii")
+            hm["encoding"] = "raw-f32"
+        else:
+            hm["data"] = values.tolist()
     d.pop("encoding", None)
     return json_format.ParseDict(_quoted_non_finite(d), message())

@@ -48,10 +48,19 @@ CASES: list[tuple[str, dict, type[BaseModel], type]] = [
 def test_requests_match_json_format_both_ways(name: str, body: dict, model: type[BaseModel], message: type) -> None:
     parsed = model.model_validate(body)
     ours = to_proto(parsed, message)
-    reference = to_message(json.loads(parsed.model_dump_json(exclude_none=True)), message)
+    # Heatmaps go as raw float32 bytes (the fast form); the packed floats they replace are read too.
+    reference = to_message(json.loads(parsed.model_dump_json(exclude_none=True)), message, raw_heatmaps=True)
     assert ours == reference
-    # Compared as JSON: a heatmap set's decoded array (a private numpy attribute) defeats ==.
-    assert request_from_proto(reference, model).model_dump_json() == parsed.model_dump_json()
+    # Compared as JSON: a heatmap set's decoded array (a private numpy attribute) defeats ==; the raw form's
+    # set says raw-f32 and has no text, so its values are compared as arrays.
+    packed = to_message(json.loads(parsed.model_dump_json(exclude_none=True)), message)
+    assert request_from_proto(packed, model).model_dump_json() == parsed.model_dump_json()
+    back = request_from_proto(reference, model)
+    text = {"heatmaps": {"data", "encoding"}}
+    assert back.model_dump_json(exclude=text) == parsed.model_dump_json(exclude=text)
+    if isinstance(parsed, PoraRequest) and parsed.heatmaps is not None:
+        assert isinstance(back, PoraRequest) and back.heatmaps is not None
+        assert back.heatmaps.encoding == "raw-f32" and np.array_equal(back.heatmaps.array(), parsed.heatmaps.array())
 
 
 def test_absent_optional_state_fields_stay_absent() -> None:
