@@ -156,7 +156,7 @@ def _draw(args: argparse.Namespace, run: Any, cfg: Any) -> None:
     tr = PlannerTransport(cfg.grpc_target, cfg.api_key)
     try:
         scene = pb.Scene.FromString(scene_bytes(run.decisions[index].scene_json))
-        hm = tr.heatmaps(pb.HeatmapsRequest(scene=scene), timeout=30.0)
+        hm = tr.heatmaps(pb.HeatmapsRequest(scene=scene, encoding="raw-f32"), timeout=30.0)
     finally:
         tr.close()
     from sim_client.sumo_map import NetMap

@@ -90,7 +90,12 @@ def plot_episode(
     d: Decision = run.decisions[index]
     scene = json.loads(d.scene_json)
     k = len(heatmaps.times_s)
-    frames = np.asarray(heatmaps.data, dtype=np.float32).reshape(k, heatmaps.rows, heatmaps.cols)
+    if heatmaps.raw_data:  # asked for as raw bytes (the fast form); packed floats otherwise
+        dtype = "<f2" if heatmaps.encoding == "raw-f16" else "<f4"
+        values = np.frombuffer(heatmaps.raw_data, dtype=dtype).astype(np.float32)
+    else:
+        values = np.asarray(heatmaps.data, dtype=np.float32)
+    frames = values.reshape(k, heatmaps.rows, heatmaps.cols)
     ego = next(p for p in scene["participants"] if p["id"] == AV_ID)["track"][-1]
     cx, cy = ego["x"], ego["y"]
 

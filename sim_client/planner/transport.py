@@ -37,17 +37,13 @@ def scene_bytes(scene_json: bytes) -> bytes:
 
 
 def candidates_pb(ids: list[str], states: np.ndarray) -> list[Any]:
-    """Candidate messages from states [C, T, 6] (t, x, y, vx, vy, heading), built the obvious
-    way (the reference `wire.candidates_field` is tested against; the picture uses it too)."""
+    """Candidate messages from states [C, T, 6] (t, x, y, vx, vy, heading), built the obvious way,
+    as packed columns (the reference `wire.candidates_field` is tested against; the picture uses it too)."""
     out = []
-    rows = states.tolist()
-    for cid, traj in zip(ids, rows, strict=True):
-        out.append(
-            pb.Candidate(
-                id=cid,
-                states=[pb.CandidateState(t_s=s[0], x=s[1], y=s[2], vx=s[3], vy=s[4], heading=s[5]) for s in traj],
-            )
-        )
+    for cid, traj in zip(ids, states, strict=True):
+        t, x, y, vx, vy, heading = (traj[:, k].tolist() for k in range(6))
+        cols = pb.StateColumns(t_s=t, x=x, y=y, heading=heading, vx=vx, vy=vy)
+        out.append(pb.Candidate(id=cid, states_columns=cols))
     return out
 
 

@@ -1,8 +1,9 @@
 """Protobuf wire bytes of the planner's requests, written straight from the lattice's arrays.
 
 A lattice is ~60 candidates of 30 states; building them as message objects one state at a time
-took a fifth of the 100 ms cycle. Every state is the same six doubles, so its wire
-form is a fixed 56-byte record that numpy writes for all states at once; a request is then its
+took a fifth of the 100 ms cycle. The candidates go as packed columns (`states_columns`, the form
+the server reads with no Python object per state): each column is a tag, a length and the raw
+doubles, written by numpy for all candidates at once; a request is then its
 fields' bytes concatenated (the wire format allows fields in any order and a message is the
 concatenation of its fields). Tests parse these bytes with the generated classes and compare
 them with messages built the obvious way.
@@ -18,25 +19,30 @@ from service.contract.proto_convert import encode_varint, length_delimited
 
 __all__ = ["candidates_field", "frame_bytes", "pora_request", "surrogates_request"]
 
-# CandidateState: t_s=1, x=2, y=3, vx=4, vy=5, heading=6, all double (wire type 1).
-_STATE = np.dtype(
-    [("tag", "u1"), ("len", "u1")] + [item for k in range(1, 7) for item in ((f"k{k}", "u1"), (f"v{k}", "<f8"))]
-)
-_STATE_LEN = 6 * 9  # the CandidateState message's own length
+# Candidate: id = 1, states_columns = 3 (a StateColumns: t_s=1, x=2, y=3, heading=4, vx=5, vy=6, each a
+# packed repeated double). The planner's states are (t, x, y, vx, vy, heading): their column fields.
+_COLUMN_FIELDS = (1, 2, 3, 5, 6, 4)
 
 
 def candidates_field(field: int, ids: list[str], states: np.ndarray) -> bytes:
-    """The repeated Candidate field `field` of a request, for states [C, T, 6]."""
+    """The repeated Candidate field `field` of a request, for states [C, T, 6], as packed columns.
+
+    A packed column is its tag and byte length, then the raw little-endian doubles: for T states
+    the same header for every candidate, so one structured array holds every candidate's six
+    columns and numpy writes all of them at once (the server reads each as a frombuffer view).
+    """
     c, t, _ = states.shape
-    rec = np.empty((c, t), dtype=_STATE)
-    rec["tag"] = (2 << 3) | 2  # Candidate.states = 2, length-delimited
-    rec["len"] = _STATE_LEN
-    for k in range(6):
-        rec[f"k{k + 1}"] = ((k + 1) << 3) | 1
-        rec[f"v{k + 1}"] = states[..., k]
+    layout = []
+    for k, number in enumerate(_COLUMN_FIELDS):
+        head = encode_varint((number << 3) | 2) + encode_varint(8 * t)
+        layout += [(f"h{k}", "u1", (len(head),)), (f"v{k}", "<f8", (t,))]
+    rec = np.empty(c, dtype=np.dtype(layout))
+    for k, number in enumerate(_COLUMN_FIELDS):
+        rec[f"h{k}"] = np.frombuffer(encode_varint((number << 3) | 2) + encode_varint(8 * t), dtype=np.uint8)
+        rec[f"v{k}"] = states[..., k]
     out = []
     for i, cid in enumerate(ids):
-        body = length_delimited(1, cid.encode()) + rec[i].tobytes()
+        body = length_delimited(1, cid.encode()) + length_delimited(3, rec[i].tobytes())
         out.append(length_delimited(field, body))
     return b"".join(out)
 

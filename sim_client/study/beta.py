@@ -50,9 +50,12 @@ def beta_sweep(
     for i, (lab, scene_json) in enumerate(
         tqdm(frame_scenes(corpus, labels), total=len(labels), desc="beta sweep", unit="frame", disable=not progress)
     ):
-        body = '{"scene":' + scene_json + ',"encoding":"base64-f16"}'
+        # Heatmaps fetched once and sent back with every (beta, weighting) as raw float16 bytes (the binary
+        # form): no base64 to encode, send and decode per call, and float16's values either way.
+        body = '{"scene":' + scene_json + ',"encoding":"raw-f16"}'
         hm = client.post_json("/heatmaps", body.encode(), HeatmapsResponse)
-        heat = hm.model_dump_json(exclude={"request_id", "model"})
+        heat = hm.model_dump_json(exclude={"request_id", "model"}, exclude_none=True)
+        payload = hm.raw_bytes()
         av, parts = _dims(scene_json)
         fut = lab["future"]
         states = [
@@ -70,8 +73,11 @@ def beta_sweep(
             + json.dumps([{"id": "actual", "states": states}])
         )
         calls = [
-            client.start_json(
-                "/pora", (head + ',"params":' + json.dumps({"beta": b, "weighting": w}) + "}").encode(), PoraResponse
+            client.start_binary(
+                "/pora",
+                (head + ',"params":' + json.dumps({"beta": b, "weighting": w}) + "}").encode(),
+                payload,
+                PoraResponse,
             )
             for b, w in combos
         ]

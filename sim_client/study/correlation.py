@@ -100,7 +100,7 @@ def frame_pairs(
     ):
         pora_body = request_bodies(scene_json, lab)[0]
         hm_call = client.start_json(
-            "/heatmaps", ('{"scene":' + scene_json + ',"encoding":"base64-f16"}').encode(), HeatmapsResponse
+            "/heatmaps", ('{"scene":' + scene_json + ',"encoding":"raw-f16"}').encode(), HeatmapsResponse
         )
         res = client.start_json("/pora", pora_body, PoraResponse).result().results[0]
         hm = hm_call.result()

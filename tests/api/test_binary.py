@@ -146,3 +146,24 @@ def test_bad_binary_bodies_are_refused_naming_what_is_wrong(http: httpx.Client, 
         stub.ScorePora(msg, timeout=30)
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "heatmaps.data" in (err.value.details() or "")
     assert http.post("/pora", json=pora_body(1)).status_code == 200  # and the server goes on serving
+
+
+def test_the_clients_raw_calls_send_and_read_the_binary_form(http: httpx.Client, server: BackgroundServer) -> None:
+    """`start_json` reads a binary answer, `start_binary` sends a binary body: the studies' path (sim_client/study)."""
+    assert server.ports is not None
+    scene = json.dumps(heatmaps_body()["scene"])
+    with PoraClient(server.ports.http_url) as c:
+        hm = c.post_json("/heatmaps", ('{"scene":' + scene + ',"encoding":"raw-f16"}').encode(), HeatmapsResponse)
+        assert hm.encoding == "raw-f16" and hm.data is None
+        assert np.array_equal(hm.array(), _heatmaps(http, "base64-f16").array())
+        body = _on_heatmaps(http, "base64-f16")
+        ref = _scores(PoraResponse.model_validate_json(http.post("/pora", json=body).content))
+        del body["heatmaps"]
+        head = (
+            json.dumps(body)[:-1]
+            + ',"heatmaps":'
+            + hm.model_dump_json(exclude={"request_id", "model"}, exclude_none=True)
+            + "}"
+        )
+        calls = [c.start_binary("/pora", head.encode(), hm.raw_bytes(), PoraResponse) for _ in range(3)]
+        assert [_scores(call.result()) for call in calls] == [ref] * 3
