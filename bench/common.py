@@ -162,12 +162,14 @@ def _free_port() -> int:
 
 
 def start_server(model: str) -> tuple[subprocess.Popen[bytes], int, int]:
-    """`pora serve --model MODEL --threads 1` on free loopback ports, once ready: (process, http, grpc)."""
+    """`pora serve --model MODEL --threads 1 --queue-wait-factor 0` on free loopback ports, once ready."""
     import httpx
 
     http, grpc = _free_port(), _free_port()
     cmd = [sys.executable, "-m", "service.cli.main", "serve", "--model", model, "--http-port", str(http)]
-    cmd += ["--grpc-port", str(grpc), "--threads", "1"]
+    # Batch clients (RL environments in lockstep, studies) queue on purpose: the length bound alone, no
+    # refusals by expected wait, which are for a planner's latency (docs/server.md).
+    cmd += ["--grpc-port", str(grpc), "--threads", "1", "--queue-wait-factor", "0"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ})
     for _ in range(600):
         try:

@@ -52,7 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-batch", type=int, default=8)
     p.add_argument("--max-wait-ms", type=float, default=2.0)
     p.add_argument("--queue-size", type=int, default=32)
-    p.add_argument("--queue-wait-factor", type=float, default=0.0, help="as pora serve (0: the length bound only)")
+    p.add_argument(
+        "--queue-wait-factor", type=float, default=None, help="as pora serve (default: the server's, 2; 0: off)"
+    )
     p.add_argument("--model", default="production", help="as pora serve --model")
     p.add_argument("--stream-seconds", type=float, default=10.0, help="length of the 20 Hz planner stream")
     p.add_argument("--stream-hz", type=float, default=20.0)
@@ -92,6 +94,23 @@ def _columnar(body: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _on_heatmaps(engine: Any, req: Any) -> Any:
+    """`req`'s candidates on the heatmaps the engine predicts for its scene, given instead of the scene."""
+    from service.contract.schemas import HeatmapsRequest, PoraRequest
+
+    hm = engine.heatmaps(HeatmapsRequest(scene=req.scene))
+    body = req.model_dump(exclude={"scene"}, exclude_none=True)
+    ego = req.scene.ego
+    others = req.scene.others
+    body["heatmaps"] = hm.model_dump(mode="json", exclude={"request_id", "model"}, exclude_none=True)
+    body["av"] = {"length_m": ego.footprint[0], "width_m": ego.footprint[1]}
+    body["participants"] = {
+        "max_length_m": max(p.footprint[0] for p in others),
+        "min_width_m": min(p.footprint[1] for p in others),
+    }
+    return PoraRequest.model_validate(body)
+
+
 def _stats(samples_ms: list[float], elapsed_s: float, codes: dict[str, int]) -> dict[str, Any]:
     a = np.asarray(samples_ms) if samples_ms else np.asarray([np.nan])
     ok = codes.get("200", 0) + codes.get("OK", 0)
@@ -113,7 +132,8 @@ class _Server:
         cmd = [sys.executable, "-m", "service.cli.main", "serve", "--http-port", "0", "--grpc-port", "0"]
         cmd += ["--model", args.model, "--max-batch", str(args.max_batch), "--max-wait-ms", str(args.max_wait_ms)]
         cmd += ["--queue-size", str(args.queue_size), "--workers", str(args.workers), "--log-level", "info"]
-        cmd += ["--queue-wait-factor", str(args.queue_wait_factor)]
+        if args.queue_wait_factor is not None:
+            cmd += ["--queue-wait-factor", str(args.queue_wait_factor)]
         if args.threads:
             cmd += ["--threads", str(args.threads)]
         self.proc = subprocess.Popen(
@@ -357,6 +377,7 @@ def _paired_c1(
 
     from service.api.collector import CollectorGate
     from service.api.model_loader import load_model
+    from service.contract import binary
     from service.contract.grpc_stubs import pora_pb2 as pb
     from service.contract.grpc_stubs import pora_pb2_grpc
     from service.contract.proto_convert import request_from_proto, to_proto
@@ -374,6 +395,18 @@ def _paired_c1(
     same = [r.model_dump() for r in engine.pora(req).results] == [r.model_dump() for r in engine.pora(col_req).results]
     if not same:
         raise AssertionError("the columnar request does not give the object form's numbers")
+    # The same candidates scored on precomputed heatmaps (the scene's own), the heatmaps in each form: base64
+    # JSON and REST's binary form (a JSON header, then the raw float32 bytes); gRPC's packed floats and raw bytes.
+    hm_req = _on_heatmaps(engine, col_req)
+    hm_raw = hm_req.model_dump_json(exclude_none=True).encode()
+    hm_bin, hm_bin_headers = binary.raw_request(hm_req)
+    hm_raw_msg = to_proto(hm_req, pb.PoraRequest)
+    hm_packed_msg = pb.PoraRequest()
+    hm_packed_msg.CopyFrom(hm_raw_msg)
+    hm_packed_msg.heatmaps.ClearField("raw_data")
+    hm_packed_msg.heatmaps.ClearField("encoding")
+    assert hm_req.heatmaps is not None
+    hm_packed_msg.heatmaps.data.extend(hm_req.heatmaps.array().ravel())  # the form before raw bytes
     http = httpx.Client(base_url=server.url, timeout=60)
     channel = grpc.insecure_channel(server.target)
     stub = pora_pb2_grpc.PoraServiceStub(channel)
@@ -414,6 +447,11 @@ def _paired_c1(
         "in-process+proto-packed": lambda: via_proto(col_wire),
         "rest-columnar": rest_columnar,
         "grpc-packed": lambda: stub.ScorePora(col_msg, timeout=60),
+        "in-process (heatmaps given)": lambda: engine.pora(hm_req),
+        "rest heatmaps base64": lambda: http.post("/pora", content=hm_raw, headers=headers).raise_for_status(),
+        "rest heatmaps binary": lambda: http.post("/pora", content=hm_bin, headers=hm_bin_headers).raise_for_status(),
+        "grpc heatmaps packed floats": lambda: stub.ScorePora(hm_packed_msg, timeout=60),
+        "grpc heatmaps raw bytes": lambda: stub.ScorePora(hm_raw_msg, timeout=60),
     }
     samples: dict[str, list[float]] = {name: [] for name in cases}
     rng = np.random.default_rng(args.seed)
@@ -437,6 +475,8 @@ def _paired_c1(
         channel.close()
     rows = []
     sizes = {"rest": len(raw), "grpc": len(wire), "rest-columnar": len(col_raw), "grpc-packed": len(col_wire)}
+    sizes |= {"rest heatmaps base64": len(hm_raw), "rest heatmaps binary": len(hm_bin)}
+    sizes |= {"grpc heatmaps packed floats": hm_packed_msg.ByteSize(), "grpc heatmaps raw bytes": hm_raw_msg.ByteSize()}
     for name, xs in samples.items():
         row = _stats(xs, sum(xs) / 1e3, {"OK": len(xs)})  # closed loop at c=1: throughput is 1 / latency
         if name in sizes:
@@ -548,6 +588,21 @@ def main(args: argparse.Namespace) -> int:
                 "overhead_beyond_conversion_p50_ms": same["p50_ms"] - level(conv, 1, "paired")["p50_ms"],
                 "wire_bytes": same["wire_bytes"],
             }
+    if paired:
+        given = level("in-process (heatmaps given)", 1, "paired")
+        for t in (
+            "rest heatmaps base64",
+            "rest heatmaps binary",
+            "grpc heatmaps packed floats",
+            "grpc heatmaps raw bytes",
+        ):
+            same = level(t, 1, "paired")
+            summary[t] = {
+                "overhead_p50_ms": same["p50_ms"] - given["p50_ms"],
+                "overhead_ratio_p50": same["p50_ms"] / given["p50_ms"],
+                "reference": "in-process (heatmaps given)",
+                "wire_bytes": same["wire_bytes"],
+            }
     machine_info: dict[str, Any] = {
         **machine(),
         "server_torch_threads": server_threads,
@@ -581,6 +636,12 @@ def main(args: argparse.Namespace) -> int:
     )
     print()
     for t, s in summary.items():
+        if "reference" in s:  # the heatmap forms: over the in-process call on the same parsed request
+            print(
+                f"{t}: overhead p50 {s['overhead_p50_ms']:.2f} ms (paired, over {s['reference']}; "
+                f"{s['wire_bytes'] / 1024:.0f} KiB)"
+            )
+            continue
         if f"p50_c{c_lo}_alone_ms" not in s:  # the column forms: measured paired only
             print(
                 f"{t}: overhead p50 {s['overhead_p50_ms']:.2f} ms (paired, x{s['overhead_ratio_p50']:.2f} of "

@@ -121,6 +121,7 @@ async def serve(
         gc.freeze()
         await grpc_srv.set_serving(True)
         rt.set_ready(True)
+        log.info("admission: %s", rt.wait.describe(rt.max_in_flight))
         log.info("ready: REST on %s, gRPC on %s (model %s)", ports.http_url, ports.grpc_target, rt.engine.model_info())
         if on_ready is not None:
             on_ready(rt, ports)

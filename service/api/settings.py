@@ -25,7 +25,9 @@ class ServerSettings(BaseSettings):
     queue_size: int = Field(default=32, ge=1)  # with workers*max_batch running: ~40 in flight bounds latency
     # Admission by expected wait (service/api/wait_bound.py); 0 turns each off. With both, the smaller wins.
     max_queue_wait_ms: float = Field(default=0.0, ge=0)
-    queue_wait_factor: float = Field(default=0.0, ge=0)  # in measured service times
+    # In measured service times. 2: an accepted request waits about two and is answered within about three,
+    # whatever a service time is on this machine and model (the "accepted p99 <= 3 x the one-client p50").
+    queue_wait_factor: float = Field(default=2.0, ge=0)
     workers: int = Field(default=1, ge=1)  # inference threads; each runs torch with `threads` threads
     threads: int | None = Field(default=None, ge=1)  # torch threads; None: the CPUs this process may run on
     request_timeout_s: float = Field(default=30.0, gt=0)  # default per-request deadline

@@ -56,6 +56,25 @@ class WaitBound:
             limits.append(self.factor * self.service_s)
         return min(limits) if limits else None
 
+    def describe(self, max_in_flight: int) -> str:
+        """The bound in force, for the start-up log: the factor, the service time measured so far, the limit."""
+        length = f"at most {max_in_flight} in flight"
+        if not self.enabled:
+            return f"{length}; no wait bound (--queue-wait-factor 0, --max-queue-wait-ms 0)"
+        parts = []
+        if self.factor > 0:
+            measured = "not yet measured" if self.service_s is None else f"{self.service_s * 1e3:.1f} ms"
+            parts.append(
+                f"{self.factor:g} x the service time (measured by the warm-up: {measured}; updated as it runs)"
+            )
+        if self.max_wait_s > 0:
+            parts.append(f"{self.max_wait_s * 1e3:g} ms")
+        limit = self.limit_s()
+        now = "" if limit is None else f" = {limit * 1e3:.0f} ms now"
+        return (
+            f"{length}; refusing at once what would wait over {' or '.join(parts)}{now}, with {self.workers} worker(s)"
+        )
+
     def expected_wait_s(self, in_flight: int) -> float:
         return in_flight * (self.service_s or 0.0) / self.workers
 

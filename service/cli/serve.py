@@ -42,7 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--queue-wait-factor",
         type=float,
-        help="the same bound in measured service times, e.g. 2 (default 0: off); with both, the smaller wins",
+        help="the same bound in service times, measured as the server runs (default 2: an accepted request is "
+        "answered within about three; 0: off, only the length bound); with both, the smaller wins",
     )
     p.add_argument("--workers", type=int, help="inference threads (default 1)")
     p.add_argument("--threads", type=int, help="torch threads (default: the CPUs this process may run on)")

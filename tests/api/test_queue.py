@@ -31,7 +31,7 @@ async def _burst(url: str, n: int, body: dict, headers: dict | None = None) -> l
 
 
 def test_full_queue_answers_429_at_once_and_accepted_ones_complete(make_server) -> None:
-    srv = make_server(queue_size=2, max_batch=1)
+    srv = make_server(queue_size=2, max_batch=1, queue_wait_factor=0)  # the length bound alone
     body = slow_pora_body()
     results = asyncio.run(_burst(srv.ports.http_url, 20, body))
     codes = [c for c, _ in results]
@@ -67,7 +67,7 @@ async def _until(cond, timeout_s: float = 10.0) -> None:
 
 
 def test_deadlines_504_and_deadline_exceeded(make_server) -> None:
-    srv = make_server(max_batch=1)
+    srv = make_server(max_batch=1, queue_wait_factor=0)  # queued past their deadline: the wait bound off
     slow = slow_pora_body()
 
     async def go() -> list[int]:
@@ -103,7 +103,7 @@ def _batch_sizes(url: str) -> tuple[float, float]:
 
 
 def test_concurrent_requests_are_batched(make_server) -> None:
-    srv = make_server(max_batch=8, max_wait_ms=20)
+    srv = make_server(max_batch=8, max_wait_ms=20, queue_wait_factor=0)  # all in flight at once to batch
     results = asyncio.run(_burst(srv.ports.http_url, 16, pora_body(2)))
     assert all(c == 200 for c, _ in results)
     # Some batch held more than one job: the +Inf bucket exceeds the "le=1" bucket.
@@ -112,7 +112,7 @@ def test_concurrent_requests_are_batched(make_server) -> None:
 
 
 def test_concurrent_encodes_are_batched_and_give_each_scene_its_own_latent(make_server) -> None:
-    srv = make_server(model="production", max_batch=8, max_wait_ms=20)
+    srv = make_server(model="production", max_batch=8, max_wait_ms=20, queue_wait_factor=0)
     url = srv.ports.http_url
     scenes = [small_scene(n_others=k) for k in (1, 2, 3, 4)]
     alone = [httpx.post(f"{url}/encode", json={"scene": sc}, timeout=60).json()["latent"] for sc in scenes]

@@ -25,6 +25,7 @@ READY = re.compile(r"ready: REST on (http://\S+), gRPC on (\S+) ")
 def _start() -> tuple[subprocess.Popen[str], str, str]:
     cmd = [sys.executable, "-m", "service.cli.main", "serve", "--http-port", "0", "--grpc-port", "0"]
     cmd += ["--model", "kinematic", "--threads", "1", "--max-batch", "1", "--drain-s", "0.5"]
+    cmd += ["--queue-wait-factor", "0"]  # all eight in flight at SIGTERM (the wait bound would refuse some)
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     assert proc.stderr is not None
     deadline = time.monotonic() + 60

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 
 import grpc
@@ -83,3 +84,33 @@ def test_a_server_refuses_what_would_wait_over_two_service_times(make_server) ->
                 refused.append(dict(exc.trailing_metadata() or ()))
     assert len(refused) >= 5 and all(int(md["retry-after"]) >= 1 for md in refused), refused
     assert httpx.post(f"{srv.ports.http_url}/pora", json=pora_body(1)).status_code == 200  # and it serves on
+
+
+def test_the_wait_bound_is_on_by_default_and_loses_nothing_it_accepts(make_server, caplog) -> None:
+    """Default settings: the bound is two measured service times (the warm-up's first), said at start-up;
+    a burst far over it is partly refused at once (429 + Retry-After, RESOURCE_EXHAUSTED + retry-after) and
+    every request it accepts is answered."""
+    caplog.set_level(logging.INFO, logger="pora.server")
+    srv = make_server()
+    assert srv.runtime.wait.factor == 2.0 and srv.runtime.wait.service_s is not None
+    said = [r.getMessage() for r in caplog.records if r.getMessage().startswith("admission:")]
+    assert said and "2 x the service time" in said[0] and "ms now" in said[0], said
+    results = asyncio.run(_burst(srv.ports.http_url, 16))
+    codes = [c for c, _, _ in results]
+    assert set(codes) <= {200, 429} and codes.count(429) >= 4 and codes.count(200) >= 2, codes
+    assert all(int(ra) >= 1 for c, _, ra in results if c == 429 and ra is not None)
+    assert all(ra is not None for c, _, ra in results if c == 429)
+    msg = to_message(slow_pora_body(), pb.PoraRequest)
+    with grpc.insecure_channel(srv.ports.grpc_target) as ch:
+        stub = pora_pb2_grpc.PoraServiceStub(ch)
+        futures = [stub.ScorePora.future(msg, timeout=120) for _ in range(12)]
+        answered, refused = 0, 0
+        for f in futures:
+            try:
+                assert len(f.result().results) == len(slow_pora_body()["candidates"])
+                answered += 1
+            except grpc.RpcError as exc:
+                assert exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, exc
+                assert int(dict(exc.trailing_metadata() or ())["retry-after"]) >= 1
+                refused += 1
+    assert answered >= 2 and refused >= 4, (answered, refused)

@@ -45,6 +45,9 @@ class Server:
             str(self.grpc_port),
             "--threads",
             "1",
+            # RL environments step in lockstep and queue on purpose: the length bound alone, as bench/common.py.
+            "--queue-wait-factor",
+            "0",
         ]
         self.proc = subprocess.Popen(
             cmd,
