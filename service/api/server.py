@@ -111,6 +111,11 @@ async def serve(
     ports = Ports(settings.host, rt.http_port, rt.grpc_port)
     try:
         await rt.execute(warmup_request(), lambda r: r)
+        # Twice, and the wait bound measures the second only: the first call of a process pays torch's
+        # one-off set-up (seconds on a loaded machine, against tens of ms), which would make the bound
+        # admit everything until the average forgot it.
+        rt.wait.forget()
+        await rt.execute(warmup_request(), lambda r: r)
         while not http.started and not http_task.done():
             await asyncio.sleep(0.01)
         if http_task.done():

@@ -34,7 +34,7 @@ class WaitBound:
         self.max_wait_s = max_wait_ms / 1e3
         self.factor = factor
         self.smoothing = smoothing
-        self.service_s: float | None = None  # None until the first request (the warm-up) was measured
+        self.service_s: float | None = None  # None until a request (the second warm-up) was measured
         self._lock = threading.Lock()  # the workers observe, the event loop reads
 
     @property
@@ -46,6 +46,11 @@ class WaitBound:
         with self._lock:
             prev = self.service_s
             self.service_s = seconds if prev is None else prev + self.smoothing * (seconds - prev)
+
+    def forget(self) -> None:
+        """Drop what was measured (the next request's time starts the average again)."""
+        with self._lock:
+            self.service_s = None
 
     def limit_s(self) -> float | None:
         """The longest wait a request is admitted to: the fixed limit, the factor's, or the smaller of both."""
