@@ -34,7 +34,7 @@ class WaitBound:
         self.max_wait_s = max_wait_ms / 1e3
         self.factor = factor
         self.smoothing = smoothing
-        self.service_s: float | None = None  # None until the first request (the warm-up) was measured
+        self.service_s: float | None = None  # None until a request (the second warm-up) was measured
         self._lock = threading.Lock()  # the workers observe, the event loop reads
 
     @property
@@ -47,6 +47,11 @@ class WaitBound:
             prev = self.service_s
             self.service_s = seconds if prev is None else prev + self.smoothing * (seconds - prev)
 
+    def forget(self) -> None:
+        """Drop what was measured (the next request's time starts the average again)."""
+        with self._lock:
+            self.service_s = None
+
     def limit_s(self) -> float | None:
         """The longest wait a request is admitted to: the fixed limit, the factor's, or the smaller of both."""
         limits = []
@@ -55,6 +60,25 @@ class WaitBound:
         if self.factor > 0 and self.service_s is not None:
             limits.append(self.factor * self.service_s)
         return min(limits) if limits else None
+
+    def describe(self, max_in_flight: int) -> str:
+        """The bound in force, for the start-up log: the factor, the service time measured so far, the limit."""
+        length = f"at most {max_in_flight} in flight"
+        if not self.enabled:
+            return f"{length}; no wait bound (--queue-wait-factor 0, --max-queue-wait-ms 0)"
+        parts = []
+        if self.factor > 0:
+            measured = "not yet measured" if self.service_s is None else f"{self.service_s * 1e3:.1f} ms"
+            parts.append(
+                f"{self.factor:g} x the service time (measured by the warm-up: {measured}; updated as it runs)"
+            )
+        if self.max_wait_s > 0:
+            parts.append(f"{self.max_wait_s * 1e3:g} ms")
+        limit = self.limit_s()
+        now = "" if limit is None else f" = {limit * 1e3:.0f} ms now"
+        return (
+            f"{length}; refusing at once what would wait over {' or '.join(parts)}{now}, with {self.workers} worker(s)"
+        )
 
     def expected_wait_s(self, in_flight: int) -> float:
         return in_flight * (self.service_s or 0.0) / self.workers

@@ -6,7 +6,8 @@ bodies, so one walk per direction, planned once per message type from its descri
 what json_format would (the tests check against json_format) at a fraction of its cost on
 a planner request's thousands of states. The shapes that differ: polylines (`[[x, y], ...]`
 vs `repeated Point`) and heatmap data (base64 or nested JSON vs packed floats, copied as
-numpy arrays, never as Python lists), and states as columns (JSON `"track": {"t_s": [...]}`,
+numpy arrays, never as Python lists, or raw little-endian bytes in `raw_data`: float32 or float16,
+read with one frombuffer), and states as columns (JSON `"track": {"t_s": [...]}`,
 proto `StateColumns` in `track_columns`): packed doubles, read as `numpy.frombuffer` views over the
 message's bytes and written from the arrays' bytes, never a Python object per state.
 """
@@ -14,6 +15,7 @@ message's bytes and written from the arrays' bytes, never a Python object per st
 from __future__ import annotations
 
 import base64
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar, get_args
@@ -25,6 +27,7 @@ from pydantic import BaseModel
 
 from service.contract import schemas as s
 from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.state_columns import CHECKED, CandidateColumns, StateColumns, TrackColumns
 
 __all__ = [
     "columns_from_proto",
@@ -108,17 +111,31 @@ def columns_from_proto(msg: Message) -> dict[str, np.ndarray]:
     Serialising re-encodes packed (proto3's rule for repeated doubles) whatever the sender used.
     """
     raw = msg.SerializeToString()
+    # One uint8 view over the bytes, sliced and re-viewed per column: a slice costs a fraction of a
+    # `frombuffer` call, and a request has ~600 columns. Tags are one byte (field numbers under 16) and
+    # lengths one or two (a column under 2 KiB) on the common path, read inline for the same reason.
+    buf = np.frombuffer(raw, dtype=np.uint8)
     out: dict[str, np.ndarray] = {}
-    pos = 0
-    while pos < len(raw):
-        key, pos = _varint(raw, pos)
+    pos, end = 0, len(raw)
+    while pos < end:
+        key = raw[pos]
+        if key & 0x80:
+            key, pos = _varint(raw, pos)
+        else:
+            pos += 1
         number, wire = key >> 3, key & 7
         if wire != 2:  # not length-delimited: only an unknown field could be; the schema has none
             raise ValueError(f"StateColumns: field {number} is not a packed column")
-        size, pos = _varint(raw, pos)
+        size = raw[pos]
+        if size & 0x80:
+            size, pos = _varint(raw, pos)
+        else:
+            pos += 1
         name = _COLUMN_NAMES.get(number)
         if name is not None:
-            out[name] = np.frombuffer(raw, dtype="<f8", count=size // 8, offset=pos)
+            if size % 8:
+                raise ValueError(f"StateColumns: column {name!r} has {size} bytes, not a whole number of doubles")
+            out[name] = buf[pos : pos + size].view("<f8")
         pos += size
     return out
 
@@ -136,6 +153,29 @@ def columns_to_proto(columns: dict[str, Any], target: Message) -> None:
         parts.append(length_delimited(number, data))
     target.SetInParent()
     target.MergeFromString(b"".join(parts))
+
+
+_DIRECT: dict[str, bool] = {}
+
+
+def _direct(desc: Descriptor) -> bool:
+    """Whether the JSON shape of `desc` is exactly the message's (no polylines, columns or heatmaps inside)."""
+    known = _DIRECT.get(desc.full_name)
+    if known is None:
+        _DIRECT[desc.full_name] = False  # a recursive type is taken the slow, general way
+        known = all(
+            f.message_type is None
+            or f.message_type.GetOptions().map_entry
+            or (
+                not f.message_type.full_name.endswith(".Point")
+                and f.message_type.full_name != _COLUMNS
+                and f.message_type.full_name != "pora.v1.HeatmapSet"
+                and _direct(f.message_type)
+            )
+            for f in desc.fields
+        )
+        _DIRECT[desc.full_name] = known
+    return known
 
 
 def _is_leaf(desc: Descriptor) -> bool:
@@ -273,20 +313,71 @@ def _f32_base64(values: Any) -> str:
 
 def request_from_proto(msg: Message, model: type[M]) -> M:
     """A request message -> its pydantic body (raises pydantic.ValidationError like REST does)."""
+    context: dict[str, Any] = {}
     data_msg = None
     if msg.DESCRIPTOR.fields_by_name.get("heatmaps") is not None and msg.HasField("heatmaps"):
         data_msg = msg.heatmaps
         light = type(msg)()
         light.CopyFrom(msg)
         light.heatmaps.ClearField("data")
+        light.heatmaps.ClearField("raw_data")
         msg = light
     body = _message_to_dict(msg)
     if data_msg is not None:
-        body["heatmaps"]["data"] = _f32_base64(data_msg.data)
-        body["heatmaps"]["encoding"] = "base64-f32"
+        hm = body["heatmaps"]
+        hm.pop("raw_data", None)
+        hm.pop("data", None)  # an empty repeated field; the values are set below
+        if data_msg.raw_data:
+            # The fast form: the bytes as they came, read with one frombuffer at validation.
+            hm["encoding"] = data_msg.encoding if data_msg.HasField("encoding") else "raw-f32"
+            context[s.RAW_DATA] = data_msg.raw_data
+        else:
+            hm["data"] = _f32_base64(data_msg.data)
+            hm["encoding"] = "base64-f32"
     if "metrics" in body and not body["metrics"]:
         del body["metrics"]  # empty repeated field: the JSON default (all metrics)
-    return model.model_validate(body)
+    if _construct_columns(body):
+        context[CHECKED] = True
+    return model.model_validate(body, context=context or None)
+
+
+def _construct_columns(body: dict[str, Any]) -> bool:
+    """Every set of packed columns in `body` as its column model, checked all at once; or left as it was.
+
+    Validating a planner request's ~100 column sets one model at a time cost more than everything
+    else in its conversion. The checks a column set's validation makes (non-empty, equal lengths,
+    required columns finite, no infinity in an optional one) are made here over all of them with a
+    few numpy calls, and the models built without validation (`StateColumns.trusted`), which pydantic then takes as they
+    are. Where any check fails nothing is replaced: the full validation finds the fault and names
+    its field. Increasing timestamps are still checked by the owning model's validator. True when
+    every set was replaced (and validation may skip the sets' own checks).
+    """
+    found: list[tuple[dict[str, Any], str, type[StateColumns]]] = []
+    scene = body.get("scene")
+    if isinstance(scene, dict):
+        found += [(p, "track", TrackColumns) for p in scene.get("participants", ()) if isinstance(p.get("track"), dict)]
+    found += [(c, "states", CandidateColumns) for c in body.get("candidates", ()) if isinstance(c.get("states"), dict)]
+    if not found:
+        return False
+    required: list[np.ndarray] = []
+    optional: list[np.ndarray] = []
+    for owner, key, cls in found:
+        cols = owner[key]
+        t = cols.get("t_s")
+        if t is None or not len(t) or cols.keys() - cls.model_fields.keys():
+            return False
+        n = len(t)
+        for name, col in cols.items():
+            if len(col) != n:
+                return False
+            (optional if name in cls.OPTIONAL else required).append(col)
+    if not math.isfinite(float(np.add.reduce(np.concatenate(required) * 0.0))):
+        return False  # inf * 0 and NaN * 0 are NaN: some required value is not finite
+    if optional and np.isinf(np.concatenate(optional)).any():
+        return False
+    for owner, key, cls in found:
+        owner[key] = cls.trusted(owner[key])
+    return True
 
 
 def to_proto(body: BaseModel, message: type[P]) -> P:
@@ -297,11 +388,19 @@ def to_proto(body: BaseModel, message: type[P]) -> P:
     exclude = {"heatmaps": {"data", "encoding"}} if isinstance(heatmaps, s.HeatmapSet) else None
     # Python mode (the same dict as JSON mode for this contract) with the columns kept as arrays.
     d = body.model_dump(exclude_none=True, exclude=exclude, context={"arrays": True})
-    d.pop("encoding", None)  # HeatmapsRequest.encoding: gRPC always sends packed floats
+    if d.get("encoding") not in s.RAW_ENCODINGS:
+        d.pop("encoding", None)  # HeatmapsRequest.encoding: base64 or nested mean packed floats on gRPC
+    if _direct(message.DESCRIPTOR):
+        # The JSON shape is the message's own: its constructor builds the whole tree in C, nested dicts,
+        # lists and maps included (a PoraResponse of 64 results: about a third of `_fill`'s time).
+        return message(**d)
     out = message()
     _fill(out, d)
     if isinstance(heatmaps, s.HeatmapSet):
-        out.heatmaps.data.extend(heatmaps.array().ravel())
+        # Always the fast form: raw bytes (float16 when the set is float16), never a float at a time.
+        raw = heatmaps.as_raw()
+        out.heatmaps.raw_data = raw.raw_bytes()
+        out.heatmaps.encoding = raw.encoding
     return out
 
 
@@ -339,7 +438,11 @@ def heatmaps_response_to_proto(resp: s.HeatmapsResponse) -> pb.HeatmapsResponse:
     d = resp.model_dump(mode="json", exclude_none=True, exclude={"data", "encoding"})
     out = pb.HeatmapsResponse()
     _fill(out, d)
-    out.data.extend(resp.array().ravel())
+    if resp.encoding in s.RAW_ENCODINGS:  # asked for: the raw bytes
+        out.raw_data = resp.raw_bytes()
+        out.encoding = resp.encoding
+    else:
+        out.data.extend(resp.array().ravel())
     return out
 
 
@@ -347,7 +450,13 @@ def heatmaps_response_from_proto(msg: pb.HeatmapsResponse) -> s.HeatmapsResponse
     light = pb.HeatmapsResponse()
     light.CopyFrom(msg)
     light.ClearField("data")
+    light.ClearField("raw_data")
     d = _message_to_dict(light)
+    d.pop("raw_data", None)
+    d.pop("data", None)  # an empty repeated field; the values are set below
+    if msg.raw_data:
+        d["encoding"] = msg.encoding if msg.HasField("encoding") else "raw-f32"
+        return s.HeatmapsResponse.model_validate(d, context={s.RAW_DATA: msg.raw_data})
     d["data"] = _f32_base64(msg.data)
     d["encoding"] = "base64-f32"
     return s.HeatmapsResponse.model_validate(d)
