@@ -35,7 +35,7 @@ import socket
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 import grpc
 import httpx
@@ -57,16 +57,19 @@ from service.contract.schemas import (
 
 __all__ = [
     "AsyncPoraClient",
+    "Pending",
     "PendingCall",
     "PoraClient",
     "PoraError",
     "PoraGrpcClient",
     "Retry",
+    "ScoringClient",
     "StreamResult",
     "addresses",
 ]
 
 M = TypeVar("M", bound=BaseModel)
+M_co = TypeVar("M_co", bound=BaseModel, covariant=True)
 E = TypeVar("E")
 _RETRY_STATUS = {429, 502, 503}
 _RETRY_CODES = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.RESOURCE_EXHAUSTED}
@@ -189,6 +192,10 @@ class PendingCall(Generic[M]):
         self._path, self._body, self._model = path, body, model
 
     def result(self) -> M:
+        return self._model.model_validate_json(self.content())
+
+    def content(self) -> bytes:
+        """The answer's body as the server sent it, unparsed (a broker forwards it as it is)."""
         conn, self._conn = self._conn, None
         if conn is not None:
             try:
@@ -199,13 +206,34 @@ class PendingCall(Generic[M]):
             else:
                 if resp.status < 400:
                     self._endpoint.idle.append(conn)
-                    return self._model.model_validate_json(content)
+                    return content
                 conn.close()
                 if resp.status not in _RETRY_STATUS:
                     raise _error(resp.status, content)
         # The first attempt failed or was refused for now: the retrying path takes over.
         resp2 = self._client._request("POST", self._path, content=self._body, headers=self._client._json())
-        return self._model.model_validate_json(resp2.content)
+        return resp2.content
+
+
+class Pending(Protocol[M_co]):
+    """A call sent and not yet collected (`PendingCall`, or a broker's)."""
+
+    def result(self) -> M_co: ...
+
+
+class ScoringClient(Protocol):
+    """What the RL environment needs of a client: `PoraClient`, or one that hands its calls to a
+    broker batching several environments' calls (`sim_client.batched_vec_env`)."""
+
+    def start_json(self, path: str, body: bytes, model: type[M]) -> Pending[M]: ...
+
+    def post_json(self, path: str, body: bytes, model: type[M]) -> M: ...
+
+    def flush(self) -> None: ...
+
+    def encode(self, req: EncodeRequest) -> EncodeResponse: ...
+
+    def close(self) -> None: ...
 
 
 # ----------------------------------------------------------------------------- REST, sync
@@ -256,6 +284,9 @@ class PoraClient:
     def post_json(self, path: str, body: bytes, model: type[M]) -> M:
         """POST an already serialised JSON body and wait for the answer."""
         return self.start_json(path, body, model).result()
+
+    def flush(self) -> None:
+        """Nothing to do: `start_json` sends at once (a broker's client holds calls until its flush)."""
 
     def __enter__(self) -> PoraClient:
         return self

@@ -57,7 +57,7 @@ from service.contract.schemas import (
     SurrogatesResponse,
     TrackState,
 )
-from sim_client.clients import PendingCall, PoraClient, PoraError, Retry
+from sim_client.clients import Pending, PoraClient, PoraError, Retry, ScoringClient
 from sim_client.runner import SessionConfig, StepStates, SumoSession, footprint_overlaps
 from sim_client.sumo_map import NetMap
 
@@ -205,7 +205,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium declares it an instance field)
 
-    def __init__(self, config: EnvConfig, client: PoraClient | None = None):
+    def __init__(self, config: EnvConfig, client: ScoringClient | None = None):
         super().__init__()
         self.cfg = config
         self.net_file = _find(config.scenario_dir, ".net.xml")
@@ -215,7 +215,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.net = sumolib.net.readNet(str(self.net_file), withInternal=False, withPrograms=True)
         self.netmap = NetMap(self.net_file)
         self._od = self._od_pairs()
-        self.client = client or PoraClient(
+        self.client: ScoringClient = client or PoraClient(
             config.server_url,
             api_key=config.api_key,
             timeout_s=config.request_timeout_s,
@@ -490,6 +490,9 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         # The reward's requests read the scene before this step's motion: send them now and let
         # the server compute while SUMO steps (same requests, same answers, collected after).
         pending = self._send_risk(self._planned(act))
+        # Out now: a broker's client (sim_client.batched_vec_env) sends them together with the
+        # other environments', in time for the server to answer while SUMO steps.
+        self.client.flush()
         collided = off_road = arrived = removed = False
         n_sub = round(self.cfg.decision_dt_s / self.cfg.sumo_step_s)
         for _ in range(n_sub):
@@ -657,9 +660,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         out: list[Metric] = [self.cfg.metric] if self.cfg.metric is not None else []
         return out + [m for m in self.cfg.log_risks if m not in out]
 
-    def _send_risk(
-        self, plan: dict[str, Any]
-    ) -> tuple[PendingCall[SurrogatesResponse], PendingCall[PoraResponse] | None]:
+    def _send_risk(self, plan: dict[str, Any]) -> tuple[Pending[SurrogatesResponse], Pending[PoraResponse] | None]:
         """Send the reward's requests for the planned trajectory: /surrogates (TTC-2 for the
         conflict, and the metrics that are surrogates) and, for PORA, /pora."""
         sc = self._scene_json()
@@ -677,7 +678,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         return sur, pora
 
     def _collect_risk(
-        self, sur_call: PendingCall[SurrogatesResponse], pora_call: PendingCall[PoraResponse] | None
+        self, sur_call: Pending[SurrogatesResponse], pora_call: Pending[PoraResponse] | None
     ) -> tuple[float, bool, dict[str, float]]:
         """(the reward's risk, the conflict, every computed metric's risk by name)."""
         res = sur_call.result().results[0]

@@ -22,6 +22,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
+from sim_client.clients import ScoringClient
 from sim_client.env import EnvConfig, Metric, PoraDrivingEnv, RewardWeights
 
 __all__ = [
@@ -44,13 +45,15 @@ DEFAULT_TRAINING_SCENARIOS: tuple[str, ...] = ("gen-signalised-4way", "gen-highw
 
 
 class MultiScenarioEnv(gym.Env[np.ndarray, np.ndarray]):
-    """Each episode in one of several scenarios (chosen by the env's own seeded RNG)."""
+    """Each episode in one of several scenarios (chosen by the env's own seeded RNG); `client`,
+    if given, makes every scenario's server calls (a broker's, in a batched vector env)."""
 
-    def __init__(self, configs: Sequence[EnvConfig]):
+    def __init__(self, configs: Sequence[EnvConfig], client: ScoringClient | None = None):
         super().__init__()
         if not configs:
             raise ValueError("no scenarios")
         self.configs = list(configs)
+        self.client = client
         self.envs: dict[int, PoraDrivingEnv] = {}
         first = self._env(0)
         self.observation_space = first.observation_space
@@ -59,7 +62,7 @@ class MultiScenarioEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _env(self, i: int) -> PoraDrivingEnv:
         if i not in self.envs:
-            self.envs[i] = PoraDrivingEnv(self.configs[i])
+            self.envs[i] = PoraDrivingEnv(self.configs[i], client=self.client)
         return self.envs[i]
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
@@ -137,13 +140,15 @@ def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
     return best
 
 
-def make_env(configs: list[EnvConfig], seed: int) -> Callable[[], gym.Env]:
-    """A picklable thunk building a monitored multi-scenario env, seeded, for any vector env."""
+def make_env(configs: list[EnvConfig], seed: int) -> Callable[..., gym.Env]:
+    """A picklable thunk building a monitored multi-scenario env, seeded, for any vector env:
+    called with no argument (SB3's, Ray's) it makes its own server connections; called with a
+    client (BatchedVecEnv's broker) it makes its calls through that one."""
 
-    def thunk() -> gym.Env:
+    def thunk(client: ScoringClient | None = None) -> gym.Env:
         from stable_baselines3.common.monitor import Monitor
 
-        env = Monitor(MultiScenarioEnv(configs), info_keywords=())
+        env = Monitor(MultiScenarioEnv(configs, client=client), info_keywords=())
         env.reset(seed=seed)
         return env
 
