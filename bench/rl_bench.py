@@ -1,5 +1,6 @@
 """RL loop: environment decision steps per second with the server in the loop, per metric, and
-evaluation episodes per second with 1 and 2 workers, local processes and Ray.
+evaluation episodes per second with 1 and 2 workers, local processes and Ray, and steps per
+second per core at 1 and 4 environments with per-env and batched server calls.
 
 Starts its own `pora serve` on free loopback ports (the model given by --model) and a small
 scenario catalogue in a temporary folder. A decision step is 0.5 s of simulated time (five
@@ -33,6 +34,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=200, help="decision steps timed per metric (after 5 warm-up steps)")
     p.add_argument("--episodes", type=int, default=4, help="evaluation episodes per executor configuration")
     p.add_argument("--scenario", default="gen-highway-3lane")
+    p.add_argument(
+        "--vec-steps",
+        type=int,
+        default=240,
+        help="decision steps timed per vector-env case (all environments together)",
+    )
+    p.add_argument(
+        "--vec-metrics", default="pora,ttc2", help="metrics of the 1 and 4 environment cases, comma-separated"
+    )
+    p.add_argument(
+        "--vec-observation", choices=["state", "latent"], default="latent", help="observation of the vector-env cases"
+    )
+    p.add_argument("--vec-only", action="store_true", help="only the 1 and 4 environment cases, per-env and batched")
 
 
 class _Waits:
@@ -131,6 +145,94 @@ def _vec_steps(cfg: Any, steps: int, n_envs: int = 2) -> float:
         vec.close()
 
 
+def _batch_counts(url: str) -> tuple[float, float]:
+    """(jobs, jobs in batches of one) so far, from the server's batch-size histogram (every job:
+    /surrogates ones are never batched, /pora and /encode ones are when they queue together)."""
+    import re
+
+    import httpx
+
+    text = httpx.get(f"{url}/metrics", timeout=10).text
+    jobs = float(re.search(r"pora_batch_size_sum (\S+)", text).group(1))  # type: ignore[union-attr]
+    alone = float(re.search(r'pora_batch_size_bucket\{le="1.0"\} (\S+)', text).group(1))  # type: ignore[union-attr]
+    return jobs, alone
+
+
+def _vec_rate(cfg: Any, steps: int, n_envs: int, batched: bool, server_pid: int, url: str) -> dict[str, float]:
+    """n_envs environments stepped together, the zero action, for `steps` vector steps (after 5):
+    decision steps/s (wall) and per core (steps per CPU second of every process in the loop: the
+    environments, this one (SB3's side, and the broker when batched) and the server).
+
+    Per-env: SB3's DummyVecEnv for one environment (what `pora rl train` runs), SubprocVecEnv for
+    several, each environment calling the server itself. Batched: BatchedVecEnv, the parent
+    sending every environment's calls of a wave together. Episode starts inside the window
+    (SB3 resets an ended episode inside `step`) are timed with it.
+    """
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+    from sim_client.batched_vec_env import BatchedVecEnv
+    from sim_client.rl import make_env
+
+    thunks = [make_env([cfg], i) for i in range(n_envs)]
+    vec: VecEnv
+    if batched:
+        vec = BatchedVecEnv(thunks, url)
+        pids = [p.pid for p in vec.processes]
+    elif n_envs == 1:
+        vec = DummyVecEnv(thunks)
+        pids = []
+    else:
+        vec = SubprocVecEnv(thunks, start_method="spawn")
+        pids = [p.pid for p in vec.processes]
+    try:
+        vec.seed(0)
+        vec.reset()
+        zero = np.zeros((n_envs, 2), np.float32)
+        for _ in range(5):
+            vec.step(zero)
+        jobs0, alone0 = _batch_counts(url)
+        cpu0 = time.process_time() + sum(process_cpu_s(p) for p in pids) + process_cpu_s(server_pid)
+        t = time.perf_counter()
+        for _ in range(steps):
+            vec.step(zero)
+        wall = time.perf_counter() - t
+        cpu = time.process_time() + sum(process_cpu_s(p) for p in pids) + process_cpu_s(server_pid) - cpu0
+        jobs1, alone1 = _batch_counts(url)
+    finally:
+        vec.close()
+    total = n_envs * steps
+    jobs = jobs1 - jobs0
+    return {
+        "steps_per_s": total / wall,
+        "steps_per_s_per_core": total / cpu,  # per CPU second of every process in the loop
+        "cpu_ms_per_step": 1e3 * cpu / total,
+        "server_jobs_per_step": jobs / total,
+        "share_of_jobs_batched": (jobs - (alone1 - alone0)) / jobs if jobs else 0.0,
+    }
+
+
+def _vec_table(scen: Path, url: str, server_pid: int, steps: int, metric: str, observation: str) -> dict[str, Any]:
+    """1 and 4 environments, per-env and batched calls, in one run (alternating, so that the
+    machine's drifting load falls on both alike)."""
+    from sim_client.env import EnvConfig
+
+    cfg = EnvConfig(
+        scenario_dir=scen,
+        server_url=url,
+        metric=metric,  # type: ignore[arg-type]
+        observation=observation,  # type: ignore[arg-type]
+        warmup_s=30.0,
+        max_episode_s=1e9,
+    )
+    out: dict[str, Any] = {}
+    for n in (1, 4):
+        for batched in (False, True):
+            key = f"{n}_envs_{'batched' if batched else 'per_env'}"
+            out[key] = _vec_rate(cfg, max(steps // n, 10), n, batched, server_pid, url)
+            out[key]["load_avg_1"] = os.getloadavg()[0]
+    return out
+
+
 def main(args: argparse.Namespace) -> int:
     from sim_client.env import METRICS, EnvConfig
     from sim_client.rl import EpisodeTask, evaluate_episodes
@@ -139,12 +241,12 @@ def main(args: argparse.Namespace) -> int:
     proc, http_port, _ = start_server(args.model)
     url = f"http://127.0.0.1:{http_port}"
     rows: list[dict[str, Any]] = []
-    results: dict[str, Any] = {"decision_steps": {}, "episodes": {}}
+    results: dict[str, Any] = {"decision_steps": {}, "episodes": {}, "vec_envs": {}}
     started = machine()
     try:
         with tempfile.TemporaryDirectory() as tmp:
             scen = build_catalogue(Path(tmp), seed=7, only=[args.scenario], duration_s=600.0)[0].path
-            for metric in METRICS:
+            for metric in () if args.vec_only else METRICS:
 
                 def cfg(observation: str, metric: str = metric) -> EnvConfig:
                     return EnvConfig(
@@ -197,7 +299,27 @@ def main(args: argparse.Namespace) -> int:
                 )
                 for i in range(args.episodes)
             ]
-            for executor, workers in (("local", 1), ("local", 2), ("ray", 1), ("ray", 2)):
+            for metric in [m for m in args.vec_metrics.split(",") if m]:
+                table = _vec_table(scen, url, proc.pid, args.vec_steps, metric, args.vec_observation)
+                results["vec_envs"][metric] = table
+                for key, r in table.items():
+                    rows.append(
+                        {
+                            "case": f"{metric}, {args.vec_observation}, {key.replace('_', ' ')}: steps/s per core",
+                            "value": r["steps_per_s_per_core"],
+                        }
+                    )
+                    rows.append({"case": "    steps/s (wall)", "value": r["steps_per_s"]})
+                    rows.append({"case": "    share of server jobs batched", "value": r["share_of_jobs_batched"]})
+                for n in (1, 4):
+                    rows.append(
+                        {
+                            "case": f"{metric}: batched / per-env per core, {n} env(s)",
+                            "value": table[f"{n}_envs_batched"]["steps_per_s_per_core"]
+                            / table[f"{n}_envs_per_env"]["steps_per_s_per_core"],
+                        }
+                    )
+            for executor, workers in () if args.vec_only else (("local", 1), ("local", 2), ("ray", 1), ("ray", 2)):
                 t = time.perf_counter()
                 evaluate_episodes(tasks, executor, workers)  # type: ignore[arg-type]
                 rate = len(tasks) / (time.perf_counter() - t)
@@ -205,8 +327,9 @@ def main(args: argparse.Namespace) -> int:
                 rows.append({"case": f"eval episodes/s, {executor}, {workers} worker(s)", "value": rate})
     finally:
         proc.kill()
-    ratio = results["episodes"]["local-2"]["episodes_per_s"] / results["episodes"]["local-1"]["episodes_per_s"]
-    rows.append({"case": "eval speed-up, 2 vs 1 local workers", "value": ratio})
+    if not args.vec_only:
+        ratio = results["episodes"]["local-2"]["episodes_per_s"] / results["episodes"]["local-1"]["episodes_per_s"]
+        rows.append({"case": "eval speed-up, 2 vs 1 local workers", "value": ratio})
     payload = {
         "benchmark": "rl",
         "machine": started,
@@ -220,9 +343,13 @@ def main(args: argparse.Namespace) -> int:
         "wait_ms the time it blocked on answers after its SUMO substeps, server_ms the server's timing_ms totals, "
         "server_cpu_ms the server process's CPU (from /proc, 10 ms ticks summed over the steps); "
         "steps_per_s_per_core_bound = 1000 / (client_cpu_ms + server_cpu_ms), the most one core could do. "
-        "Episodes: 10 s of the cruise policy; Ray timings include starting a local cluster.",
+        "Episodes: 10 s of the cruise policy; Ray timings include starting a local cluster. "
+        "vec_envs: 1 and 4 environments stepped together (zero action), per-env calls (DummyVecEnv / SubprocVecEnv) "
+        "against BatchedVecEnv (the parent sends every environment's calls of a wave together); steps_per_s_per_core "
+        "= decision steps per CPU second of every process in the loop (environments, parent, server); "
+        "share_of_jobs_batched: the server's jobs that shared a model batch (its /surrogates jobs never do).",
     }
-    path = write_results("rl", payload)
+    path = write_results("rl_vec" if args.vec_only else "rl", payload)
     print_table(rows, ["case", "value", "target", "meets"])
     print(f"machine: {payload['machine']['cpu']}, {payload['machine']['cores']} cores; results: {path}")
     return 0

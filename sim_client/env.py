@@ -32,6 +32,7 @@ episode's totals, route completion and mean speed come in info["pora_episode"] a
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import random
@@ -69,6 +70,10 @@ AV_ID = "av"
 NEIGHBOURS = 8  # vehicles described by the "state" observation
 # The reward's named pieces (info["reward_terms"]), each already weighted: they sum to the reward.
 REWARD_TERMS = ("progress", "time", "conflict", "risk", "collision", "route_left")
+# Routes of up to this many segments are projected on in plain floats, longer ones over numpy
+# arrays (the same numbers either way; which is faster depends on the length).
+SHORT_ROUTE_SEGMENTS = 24
+_TIE = 1.0 + 1e-9  # squared distances this close may order differently from np.hypot's
 OVERLAP_SHRINK_M = 0.05  # bumpers that touch are not a collision (SUMO: a gap below 0 is, with mingap-factor 0)
 
 
@@ -234,6 +239,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._scene_cache: tuple[tuple[object, ...], bytes] | None = None
         self._state_json: dict[int, tuple[StepStates, dict[str, str]]] = {}  # id(state) -> its track entries
         self._watch_m = 0.0  # the range SUMO reports vehicles in around the AV (sumo_states="around_av")
+        self._seg_rows: list[tuple[float, float, float, float, float]] | None = None  # set per episode
 
     # ------------------------------------------------------------------ set-up
 
@@ -329,6 +335,20 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._seg_len2 = np.maximum(self._seg_dx * self._seg_dx + self._seg_dy * self._seg_dy, 1e-9)
         self._route_x, self._route_y = self.route[:, 0].copy(), self.route[:, 1].copy()
         self._route_end = float(self.route_s[-1])
+        # The same numbers as plain floats for short routes (_route_progress, _route_point).
+        short = len(seg) <= SHORT_ROUTE_SEGMENTS
+        self._seg_rows = (
+            list(
+                zip(
+                    *(v.tolist() for v in (self._seg_ax, self._seg_ay, self._seg_dx, self._seg_dy, self._seg_len2)),
+                    strict=True,
+                )
+            )
+            if short
+            else None
+        )
+        self._route_s_list = self.route_s.tolist()
+        self._route_x_list, self._route_y_list = self._route_x.tolist(), self._route_y.tolist()
         self._scene_cache = None
         self.t_start = self.session.time
         self.steps = 0
@@ -431,6 +451,38 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _route_progress(self, x: float, y: float) -> tuple[float, float, float]:
         """(arc length s, signed lateral offset (left +), route direction) of the nearest route point."""
+        if self._seg_rows is None:
+            return self._route_progress_arrays(x, y)
+        # A short route (the catalogue's have 3 to 10 segments): the same float64 operations per
+        # segment as the array form below, in plain floats. It runs about 40 times a decision step,
+        # and numpy's per-call cost on arrays this short (a dozen ufuncs) was most of it.
+        best_d2 = math.inf
+        near: list[tuple[float, int, float, float, float]] = []  # (d2, segment, t, px, py), the nearest few
+        for k, (ax, ay, dx, dy, len2) in enumerate(self._seg_rows):
+            t = min(max(((x - ax) * dx + (y - ay) * dy) / len2, 0.0), 1.0)
+            px, py = ax + dx * t, ay + dy * t
+            ex, ey = px - x, py - y
+            d2 = ex * ex + ey * ey
+            if d2 <= best_d2 * _TIE:
+                if d2 < best_d2:
+                    best_d2 = d2
+                    near = [c for c in near if c[0] <= d2 * _TIE]
+                near.append((d2, k, t, px, py))
+        # The array form picks the first least np.hypot; squared sums order the segments the same
+        # except where two lie within rounding of each other (a point beside a bend's vertex, which
+        # both segments end at): those few are settled by np.hypot itself, first one first.
+        i, t, px, py, dist = -1, 0.0, 0.0, 0.0, math.inf
+        for _d2, k, tk, pxk, pyk in near:
+            h = float(np.hypot(pxk - x, pyk - y))
+            if h < dist:
+                i, t, px, py, dist = k, tk, pxk, pyk, h
+        _ax, _ay, dxi, dyi, len2 = self._seg_rows[i]
+        direction = math.atan2(dyi, dxi)
+        side = math.copysign(1.0, dxi * (y - py) - dyi * (x - px))
+        return self._route_s_list[i] + t * math.sqrt(len2), side * dist, direction
+
+    def _route_progress_arrays(self, x: float, y: float) -> tuple[float, float, float]:
+        """`_route_progress` on a long route, over whole columns."""
         # Per segment [a, a + d]: the projection parameter t, the projection and its distance;
         # the same float64 operations in the same order as on [N, 2] arrays, column by column.
         ax, ay, dx, dy, seg_len2 = self._seg_ax, self._seg_ay, self._seg_dx, self._seg_dy, self._seg_len2
@@ -449,7 +501,22 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _route_point(self, s: float) -> tuple[float, float]:
         s = min(max(s, 0.0), self._route_end)
-        return float(np.interp(s, self.route_s, self._route_x)), float(np.interp(s, self.route_s, self._route_y))
+        if self._seg_rows is None:
+            return float(np.interp(s, self.route_s, self._route_x)), float(np.interp(s, self.route_s, self._route_y))
+        # np.interp's own arithmetic for one point (numpy/_core/src/multiarray/compiled_base.c):
+        # xp[j] <= s < xp[j+1], fp[j] exactly at a knot and at the end, else
+        # slope * (s - xp[j]) + fp[j]; in plain floats, as for _route_progress.
+        xs, rx, ry = self._route_s_list, self._route_x_list, self._route_y_list
+        j = bisect.bisect_right(xs, s) - 1
+        if j >= len(xs) - 1:
+            return rx[-1], ry[-1]
+        if j < 0:
+            return rx[0], ry[0]
+        x0 = xs[j]
+        if x0 == s:
+            return rx[j], ry[j]
+        h = xs[j + 1] - x0
+        return (rx[j + 1] - rx[j]) / h * (s - x0) + rx[j], (ry[j + 1] - ry[j]) / h * (s - x0) + ry[j]
 
     def _bicycle(
         self, state: tuple[float, float, float, float], action: tuple[float, float], dt: float

@@ -95,7 +95,10 @@ class TrainConfig:
     out_dir: Path = Path("runs/rl")
     observation: Literal["latent", "state"] = "latent"
     n_envs: int = 1  # parallel environments (subprocesses: libsumo runs one simulation per process)
-    executor: Literal["local", "ray"] = "local"  # where the environments run: subprocesses or Ray actors
+    # Where the environments run: subprocesses each calling the server ("local"), subprocesses whose
+    # calls the parent sends together, one wave for every environment ("batched", BatchedVecEnv),
+    # or Ray actors ("ray").
+    executor: Literal["local", "batched", "ray"] = "local"
     ray_address: str | None = None  # an existing Ray cluster (default: start a local one)
     n_steps: int = 256  # rollout length per env before each update
     batch_size: int = 64
@@ -177,6 +180,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
         from sim_client.ray_vec_env import RayVecEnv
 
         vec = RayVecEnv(thunks, address=cfg.ray_address)
+    elif cfg.executor == "batched":
+        from sim_client.batched_vec_env import BatchedVecEnv
+
+        vec = BatchedVecEnv(thunks, cfg.server_url, api_key=cfg.api_key)
     elif cfg.n_envs > 1:
         vec = SubprocVecEnv(thunks, start_method="spawn")
     else:

@@ -59,9 +59,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--n-envs", type=int, default=1, help="parallel environments")
     t.add_argument(
         "--executor",
-        choices=["local", "ray"],
+        choices=["local", "batched", "ray"],
         default="local",
-        help="environments as local subprocesses (default) or as Ray actors",
+        help="environments as local subprocesses (default), as subprocesses whose server calls the parent "
+        "sends together (batched), or as Ray actors",
     )
     t.add_argument("--address", default=None, help="with --executor ray: an existing cluster (default: start one)")
     t.add_argument("--n-steps", type=int, default=256, help="rollout length per environment")
