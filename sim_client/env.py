@@ -240,6 +240,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._state_json: dict[int, tuple[StepStates, dict[str, str]]] = {}  # id(state) -> its track entries
         self._watch_m = 0.0  # the range SUMO reports vehicles in around the AV (sumo_states="around_av")
         self._seg_rows: list[tuple[float, float, float, float, float]] | None = None  # set per episode
+        self._heads: dict[str, str] = {}  # per vehicle: its scene entry up to its track, per episode
 
     # ------------------------------------------------------------------ set-up
 
@@ -350,6 +351,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._route_s_list = self.route_s.tolist()
         self._route_x_list, self._route_y_list = self._route_x.tolist(), self._route_y.tolist()
         self._scene_cache = None
+        self._heads = {}
         self.t_start = self.session.time
         self.steps = 0
         self.episode_return = 0.0
@@ -680,7 +682,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         dist = np.hypot(last.xy[:, 0] - cx, last.xy[:, 1] - cy)
         near = {vid for vid, d in zip(last.ids, dist.tolist(), strict=True) if vid == AV_ID or d <= self.cfg.radius_m}
         tracks: dict[str, list[str]] = {}
-        meta: dict[str, tuple[str, float, float]] = {}
+        heads = self._heads
         live: dict[int, tuple[StepStates, dict[str, str]]] = {}
         for st in hist:
             # A state's track entries are written once and reused by the next scenes that hold it
@@ -690,28 +692,34 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 entry = (st, {})
             live[id(st)] = entry
             written = entry[1]
-            idx = [i for i, vid in enumerate(st.ids) if vid in near]
-            new = [i for i in idx if st.ids[i] not in written]
+            ids = st.ids
+            idx = [i for i, vid in enumerate(ids) if vid in near]
+            new = [i for i in idx if ids[i] not in written]
             if new:
                 t = round(st.time_s, 3)
                 vel = st.velocity[new].tolist()
                 xy = st.xy[new].tolist()
                 heading = st.heading[new].tolist()
                 for k, i in enumerate(new):
-                    written[st.ids[i]] = (
+                    written[ids[i]] = (
                         f'{{"t_s":{t!r},"x":{xy[k][0]!r},"y":{xy[k][1]!r},"heading":{heading[k]!r},'
                         f'"vx":{vel[k][0]!r},"vy":{vel[k][1]!r}}}'
                     )
             for i in idx:
-                vid = st.ids[i]
-                tracks.setdefault(vid, []).append(written[vid])
-                meta[vid] = (st.types[i], float(st.length[i]), float(st.width[i]))
+                vid = ids[i]
+                tr = tracks.get(vid)
+                if tr is None:
+                    tracks[vid] = tr = []
+                    if vid not in heads:
+                        # A vehicle's id, type and footprint are SUMO's static ones (SumoSession
+                        # reads them at departure): written once an episode, not once a scene.
+                        heads[vid] = (
+                            f'{{"id":{json.dumps(vid)},"type":{json.dumps(st.types[i])},'
+                            f'"length_m":{float(st.length[i])!r},"width_m":{float(st.width[i])!r},"track":['
+                        )
+                tr.append(written[vid])
         self._state_json = live
-        parts = ",".join(
-            f'{{"id":{json.dumps(vid)},"type":{json.dumps(meta[vid][0])},"length_m":{meta[vid][1]!r},'
-            f'"width_m":{meta[vid][2]!r},"track":[{",".join(tr)}]}}'
-            for vid, tr in tracks.items()
-        )
+        parts = ",".join(f"{heads[vid]}{','.join(tr)}]}}" for vid, tr in tracks.items())
         r = self.cfg.radius_m
         bbox = np.array([cx - r, cy - r, cx + r, cy + r])
         scene_id = json.dumps(f"{self.cfg.scenario_dir.name}@{last.time_s:.1f}")
