@@ -46,6 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--vec-observation", choices=["state", "latent"], default="latent", help="observation of the vector-env cases"
     )
+    p.add_argument("--vec-rounds", type=int, default=2, help="rounds of the four vector-env cases (medians)")
     p.add_argument("--vec-only", action="store_true", help="only the 1 and 4 environment cases, per-env and batched")
 
 
@@ -202,18 +203,24 @@ def _vec_rate(cfg: Any, steps: int, n_envs: int, batched: bool, server_pid: int,
         vec.close()
     total = n_envs * steps
     jobs = jobs1 - jobs0
+    # Every decision step makes one /surrogates job, which the server never batches: the rest
+    # (/pora, /encode) could share a model pass.
+    model_jobs = jobs - total
     return {
         "steps_per_s": total / wall,
         "steps_per_s_per_core": total / cpu,  # per CPU second of every process in the loop
         "cpu_ms_per_step": 1e3 * cpu / total,
         "server_jobs_per_step": jobs / total,
-        "share_of_jobs_batched": (jobs - (alone1 - alone0)) / jobs if jobs else 0.0,
+        "share_of_model_jobs_batched": (jobs - (alone1 - alone0)) / model_jobs if model_jobs > 0 else 0.0,
     }
 
 
-def _vec_table(scen: Path, url: str, server_pid: int, steps: int, metric: str, observation: str) -> dict[str, Any]:
-    """1 and 4 environments, per-env and batched calls, in one run (alternating, so that the
-    machine's drifting load falls on both alike)."""
+def _vec_table(
+    scen: Path, url: str, server_pid: int, steps: int, metric: str, observation: str, rounds: int
+) -> dict[str, Any]:
+    """1 and 4 environments, per-env and batched calls, in one run: `rounds` rounds of the four
+    cases one after another, so that the machine's drifting load falls on all alike; the median
+    of each figure over the rounds, and every round's."""
     from sim_client.env import EnvConfig
 
     cfg = EnvConfig(
@@ -224,12 +231,18 @@ def _vec_table(scen: Path, url: str, server_pid: int, steps: int, metric: str, o
         warmup_s=30.0,
         max_episode_s=1e9,
     )
+    runs: dict[str, list[dict[str, float]]] = {}
+    for _ in range(rounds):
+        for n in (1, 4):
+            for batched in (False, True):
+                key = f"{n}_envs_{'batched' if batched else 'per_env'}"
+                r = _vec_rate(cfg, max(steps // n, 10), n, batched, server_pid, url)
+                r["load_avg_1"] = os.getloadavg()[0]
+                runs.setdefault(key, []).append(r)
     out: dict[str, Any] = {}
-    for n in (1, 4):
-        for batched in (False, True):
-            key = f"{n}_envs_{'batched' if batched else 'per_env'}"
-            out[key] = _vec_rate(cfg, max(steps // n, 10), n, batched, server_pid, url)
-            out[key]["load_avg_1"] = os.getloadavg()[0]
+    for key, rs in runs.items():
+        out[key] = {k: float(np.median([r[k] for r in rs])) for k in rs[0]}
+        out[key]["rounds"] = rs
     return out
 
 
@@ -300,7 +313,7 @@ def main(args: argparse.Namespace) -> int:
                 for i in range(args.episodes)
             ]
             for metric in [m for m in args.vec_metrics.split(",") if m]:
-                table = _vec_table(scen, url, proc.pid, args.vec_steps, metric, args.vec_observation)
+                table = _vec_table(scen, url, proc.pid, args.vec_steps, metric, args.vec_observation, args.vec_rounds)
                 results["vec_envs"][metric] = table
                 for key, r in table.items():
                     rows.append(
@@ -310,7 +323,10 @@ def main(args: argparse.Namespace) -> int:
                         }
                     )
                     rows.append({"case": "    steps/s (wall)", "value": r["steps_per_s"]})
-                    rows.append({"case": "    share of server jobs batched", "value": r["share_of_jobs_batched"]})
+                    rows.append(
+                        {"case": "    share of /pora, /encode jobs batched", "value": r["share_of_model_jobs_batched"]}
+                    )
+                    rows.append({"case": "    load (1 min)", "value": r["load_avg_1"]})
                 for n in (1, 4):
                     rows.append(
                         {
@@ -347,7 +363,8 @@ def main(args: argparse.Namespace) -> int:
         "vec_envs: 1 and 4 environments stepped together (zero action), per-env calls (DummyVecEnv / SubprocVecEnv) "
         "against BatchedVecEnv (the parent sends every environment's calls of a wave together); steps_per_s_per_core "
         "= decision steps per CPU second of every process in the loop (environments, parent, server); "
-        "share_of_jobs_batched: the server's jobs that shared a model batch (its /surrogates jobs never do).",
+        "share_of_model_jobs_batched: the /pora and /encode jobs that shared a model batch (/surrogates never do); "
+        "medians over vec_rounds rounds, every round kept.",
     }
     path = write_results("rl_vec" if args.vec_only else "rl", payload)
     print_table(rows, ["case", "value", "target", "meets"])
