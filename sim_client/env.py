@@ -32,6 +32,7 @@ episode's totals, route completion and mean speed come in info["pora_episode"] a
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import json
 import math
@@ -58,7 +59,7 @@ from service.contract.schemas import (
     SurrogatesResponse,
     TrackState,
 )
-from sim_client.clients import PendingCall, PoraClient, PoraError, Retry
+from sim_client.clients import Pending, PoraClient, PoraError, Retry, ScoringClient
 from sim_client.runner import SessionConfig, StepStates, SumoSession, footprint_overlaps
 from sim_client.stress import ROUTE_ERRORS, StressRuntime, StressSpec, write_stressed_level
 from sim_client.sumo_map import NetMap
@@ -71,6 +72,10 @@ AV_ID = "av"
 NEIGHBOURS = 8  # vehicles described by the "state" observation
 # The reward's named pieces (info["reward_terms"]), each already weighted: they sum to the reward.
 REWARD_TERMS = ("progress", "time", "conflict", "risk", "collision", "route_left")
+# Routes of up to this many segments are projected on in plain floats, longer ones over numpy
+# arrays (the same numbers either way; which is faster depends on the length).
+SHORT_ROUTE_SEGMENTS = 24
+_TIE = 1.0 + 1e-9  # squared distances this close may order differently from np.hypot's
 OVERLAP_SHRINK_M = 0.05  # bumpers that touch are not a collision (SUMO: a gap below 0 is, with mingap-factor 0)
 
 
@@ -211,7 +216,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium declares it an instance field)
 
-    def __init__(self, config: EnvConfig, client: PoraClient | None = None):
+    def __init__(self, config: EnvConfig, client: ScoringClient | None = None):
         super().__init__()
         self.cfg = config
         self.net_file = _find(config.scenario_dir, ".net.xml")
@@ -221,7 +226,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.net = sumolib.net.readNet(str(self.net_file), withInternal=False, withPrograms=True)
         self.netmap = NetMap(self.net_file)
         self._od = self._od_pairs()
-        self.client = client or PoraClient(
+        self.client: ScoringClient = client or PoraClient(
             config.server_url,
             api_key=config.api_key,
             timeout_s=config.request_timeout_s,
@@ -241,6 +246,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._scene_cache: tuple[tuple[object, ...], bytes] | None = None
         self._state_json: dict[int, tuple[StepStates, dict[str, str]]] = {}  # id(state) -> its track entries
         self._watch_m = 0.0  # the range SUMO reports vehicles in around the AV (sumo_states="around_av")
+        self._seg_rows: list[tuple[float, float, float, float, float]] | None = None  # set per episode
+        self._heads: dict[str, str] = {}  # per vehicle: its scene entry up to its track, per episode
 
     # ------------------------------------------------------------------ set-up
 
@@ -349,7 +356,22 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._seg_len2 = np.maximum(self._seg_dx * self._seg_dx + self._seg_dy * self._seg_dy, 1e-9)
         self._route_x, self._route_y = self.route[:, 0].copy(), self.route[:, 1].copy()
         self._route_end = float(self.route_s[-1])
+        # The same numbers as plain floats for short routes (_route_progress, _route_point).
+        short = len(seg) <= SHORT_ROUTE_SEGMENTS
+        self._seg_rows = (
+            list(
+                zip(
+                    *(v.tolist() for v in (self._seg_ax, self._seg_ay, self._seg_dx, self._seg_dy, self._seg_len2)),
+                    strict=True,
+                )
+            )
+            if short
+            else None
+        )
+        self._route_s_list = self.route_s.tolist()
+        self._route_x_list, self._route_y_list = self._route_x.tolist(), self._route_y.tolist()
         self._scene_cache = None
+        self._heads = {}
         self.t_start = self.session.time
         self.steps = 0
         self.episode_return = 0.0
@@ -459,6 +481,38 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _route_progress(self, x: float, y: float) -> tuple[float, float, float]:
         """(arc length s, signed lateral offset (left +), route direction) of the nearest route point."""
+        if self._seg_rows is None:
+            return self._route_progress_arrays(x, y)
+        # A short route (the catalogue's have 3 to 10 segments): the same float64 operations per
+        # segment as the array form below, in plain floats. It runs about 40 times a decision step,
+        # and numpy's per-call cost on arrays this short (a dozen ufuncs) was most of it.
+        best_d2 = math.inf
+        near: list[tuple[float, int, float, float, float]] = []  # (d2, segment, t, px, py), the nearest few
+        for k, (ax, ay, dx, dy, len2) in enumerate(self._seg_rows):
+            t = min(max(((x - ax) * dx + (y - ay) * dy) / len2, 0.0), 1.0)
+            px, py = ax + dx * t, ay + dy * t
+            ex, ey = px - x, py - y
+            d2 = ex * ex + ey * ey
+            if d2 <= best_d2 * _TIE:
+                if d2 < best_d2:
+                    best_d2 = d2
+                    near = [c for c in near if c[0] <= d2 * _TIE]
+                near.append((d2, k, t, px, py))
+        # The array form picks the first least np.hypot; squared sums order the segments the same
+        # except where two lie within rounding of each other (a point beside a bend's vertex, which
+        # both segments end at): those few are settled by np.hypot itself, first one first.
+        i, t, px, py, dist = -1, 0.0, 0.0, 0.0, math.inf
+        for _d2, k, tk, pxk, pyk in near:
+            h = float(np.hypot(pxk - x, pyk - y))
+            if h < dist:
+                i, t, px, py, dist = k, tk, pxk, pyk, h
+        _ax, _ay, dxi, dyi, len2 = self._seg_rows[i]
+        direction = math.atan2(dyi, dxi)
+        side = math.copysign(1.0, dxi * (y - py) - dyi * (x - px))
+        return self._route_s_list[i] + t * math.sqrt(len2), side * dist, direction
+
+    def _route_progress_arrays(self, x: float, y: float) -> tuple[float, float, float]:
+        """`_route_progress` on a long route, over whole columns."""
         # Per segment [a, a + d]: the projection parameter t, the projection and its distance;
         # the same float64 operations in the same order as on [N, 2] arrays, column by column.
         ax, ay, dx, dy, seg_len2 = self._seg_ax, self._seg_ay, self._seg_dx, self._seg_dy, self._seg_len2
@@ -477,7 +531,22 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _route_point(self, s: float) -> tuple[float, float]:
         s = min(max(s, 0.0), self._route_end)
-        return float(np.interp(s, self.route_s, self._route_x)), float(np.interp(s, self.route_s, self._route_y))
+        if self._seg_rows is None:
+            return float(np.interp(s, self.route_s, self._route_x)), float(np.interp(s, self.route_s, self._route_y))
+        # np.interp's own arithmetic for one point (numpy/_core/src/multiarray/compiled_base.c):
+        # xp[j] <= s < xp[j+1], fp[j] exactly at a knot and at the end, else
+        # slope * (s - xp[j]) + fp[j]; in plain floats, as for _route_progress.
+        xs, rx, ry = self._route_s_list, self._route_x_list, self._route_y_list
+        j = bisect.bisect_right(xs, s) - 1
+        if j >= len(xs) - 1:
+            return rx[-1], ry[-1]
+        if j < 0:
+            return rx[0], ry[0]
+        x0 = xs[j]
+        if x0 == s:
+            return rx[j], ry[j]
+        h = xs[j + 1] - x0
+        return (rx[j + 1] - rx[j]) / h * (s - x0) + rx[j], (ry[j + 1] - ry[j]) / h * (s - x0) + ry[j]
 
     def _bicycle(
         self, state: tuple[float, float, float, float], action: tuple[float, float], dt: float
@@ -518,6 +587,9 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         # The reward's requests read the scene before this step's motion: send them now and let
         # the server compute while SUMO steps (same requests, same answers, collected after).
         pending = self._send_risk(self._planned(act))
+        # Out now: a broker's client (sim_client.batched_vec_env) sends them together with the
+        # other environments', in time for the server to answer while SUMO steps.
+        self.client.flush()
         collided = off_road = arrived = removed = False
         n_sub = round(self.cfg.decision_dt_s / self.cfg.sumo_step_s)
         for _ in range(n_sub):
@@ -638,7 +710,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         dist = np.hypot(last.xy[:, 0] - cx, last.xy[:, 1] - cy)
         near = {vid for vid, d in zip(last.ids, dist.tolist(), strict=True) if vid == AV_ID or d <= self.cfg.radius_m}
         tracks: dict[str, list[str]] = {}
-        meta: dict[str, tuple[str, float, float]] = {}
+        heads = self._heads
         live: dict[int, tuple[StepStates, dict[str, str]]] = {}
         for st in hist:
             # A state's track entries are written once and reused by the next scenes that hold it
@@ -648,28 +720,34 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 entry = (st, {})
             live[id(st)] = entry
             written = entry[1]
-            idx = [i for i, vid in enumerate(st.ids) if vid in near]
-            new = [i for i in idx if st.ids[i] not in written]
+            ids = st.ids
+            idx = [i for i, vid in enumerate(ids) if vid in near]
+            new = [i for i in idx if ids[i] not in written]
             if new:
                 t = round(st.time_s, 3)
                 vel = st.velocity[new].tolist()
                 xy = st.xy[new].tolist()
                 heading = st.heading[new].tolist()
                 for k, i in enumerate(new):
-                    written[st.ids[i]] = (
+                    written[ids[i]] = (
                         f'{{"t_s":{t!r},"x":{xy[k][0]!r},"y":{xy[k][1]!r},"heading":{heading[k]!r},'
                         f'"vx":{vel[k][0]!r},"vy":{vel[k][1]!r}}}'
                     )
             for i in idx:
-                vid = st.ids[i]
-                tracks.setdefault(vid, []).append(written[vid])
-                meta[vid] = (st.types[i], float(st.length[i]), float(st.width[i]))
+                vid = ids[i]
+                tr = tracks.get(vid)
+                if tr is None:
+                    tracks[vid] = tr = []
+                    if vid not in heads:
+                        # A vehicle's id, type and footprint are SUMO's static ones (SumoSession
+                        # reads them at departure): written once an episode, not once a scene.
+                        heads[vid] = (
+                            f'{{"id":{json.dumps(vid)},"type":{json.dumps(st.types[i])},'
+                            f'"length_m":{float(st.length[i])!r},"width_m":{float(st.width[i])!r},"track":['
+                        )
+                tr.append(written[vid])
         self._state_json = live
-        parts = ",".join(
-            f'{{"id":{json.dumps(vid)},"type":{json.dumps(meta[vid][0])},"length_m":{meta[vid][1]!r},'
-            f'"width_m":{meta[vid][2]!r},"track":[{",".join(tr)}]}}'
-            for vid, tr in tracks.items()
-        )
+        parts = ",".join(f"{heads[vid]}{','.join(tr)}]}}" for vid, tr in tracks.items())
         r = self.cfg.radius_m
         bbox = np.array([cx - r, cy - r, cx + r, cy + r])
         scene_id = json.dumps(f"{self.cfg.scenario_dir.name}@{last.time_s:.1f}")
@@ -685,9 +763,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         out: list[Metric] = [self.cfg.metric] if self.cfg.metric is not None else []
         return out + [m for m in self.cfg.log_risks if m not in out]
 
-    def _send_risk(
-        self, plan: dict[str, Any]
-    ) -> tuple[PendingCall[SurrogatesResponse], PendingCall[PoraResponse] | None]:
+    def _send_risk(self, plan: dict[str, Any]) -> tuple[Pending[SurrogatesResponse], Pending[PoraResponse] | None]:
         """Send the reward's requests for the planned trajectory: /surrogates (TTC-2 for the
         conflict, and the metrics that are surrogates) and, for PORA, /pora."""
         sc = self._scene_json()
@@ -705,7 +781,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         return sur, pora
 
     def _collect_risk(
-        self, sur_call: PendingCall[SurrogatesResponse], pora_call: PendingCall[PoraResponse] | None
+        self, sur_call: Pending[SurrogatesResponse], pora_call: Pending[PoraResponse] | None
     ) -> tuple[float, bool, dict[str, float]]:
         """(the reward's risk, the conflict, every computed metric's risk by name)."""
         res = sur_call.result().results[0]
