@@ -221,16 +221,7 @@ def _vec_table(
     """1 and 4 environments, per-env and batched calls, in one run: `rounds` rounds of the four
     cases one after another, so that the machine's drifting load falls on all alike; the median
     of each figure over the rounds, and every round's."""
-    from sim_client.env import EnvConfig
-
-    cfg = EnvConfig(
-        scenario_dir=scen,
-        server_url=url,
-        metric=metric,  # type: ignore[arg-type]
-        observation=observation,  # type: ignore[arg-type]
-        warmup_s=30.0,
-        max_episode_s=1e9,
-    )
+    cfg = _bench_config(scen, url, metric, observation)
     runs: dict[str, list[dict[str, float]]] = {}
     for _ in range(rounds):
         for n in (1, 4):
@@ -244,6 +235,20 @@ def _vec_table(
         out[key] = {k: float(np.median([r[k] for r in rs])) for k in rs[0]}
         out[key]["rounds"] = rs
     return out
+
+
+def _bench_config(scen: Path, url: str, metric: str, observation: str) -> Any:
+    """The environment every rl bench row steps: 30 s of warm-up, no time limit (steps are counted)."""
+    from sim_client.env import EnvConfig
+
+    return EnvConfig(
+        scenario_dir=scen,
+        server_url=url,
+        metric=metric,  # type: ignore[arg-type]
+        observation=observation,  # type: ignore[arg-type]
+        warmup_s=30.0,
+        max_episode_s=1e9,
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -262,14 +267,7 @@ def main(args: argparse.Namespace) -> int:
             for metric in () if args.vec_only else METRICS:
 
                 def cfg(observation: str, metric: str = metric) -> EnvConfig:
-                    return EnvConfig(
-                        scenario_dir=scen,
-                        server_url=url,
-                        metric=metric,  # type: ignore[arg-type]
-                        observation=observation,  # type: ignore[arg-type]
-                        warmup_s=30.0,
-                        max_episode_s=1e9,
-                    )
+                    return _bench_config(scen, url, metric, observation)
 
                 one = _env_steps(cfg(args.observation), args.steps, proc.pid)
                 other = "latent" if args.observation == "state" else "state"
