@@ -162,9 +162,39 @@ def write_tables(records: Sequence[EpisodeRecord], out_dir: Path, title: str = "
                 f" | {row['collisions_per_100']:.1f} | {row['route_completion_mean']:.2f} "
                 f"| {row['mean_speed_mps']:.1f} |"
             )
+    lines += _stress_table(records)
     path = out_dir / "results.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _stress_table(records: Sequence[EpisodeRecord]) -> list[str]:
+    """Collisions per 100 episodes (Wilson 95 %) and conflicts per controller, stress family and
+    severity, when any episode ran under a family (the paper's stress-family table)."""
+    cells = sorted({(r.family, r.severity) for r in records if r.family != "none"})
+    if not cells:
+        return []
+    out = [
+        "## stress families",
+        "",
+        "| controller | family | severity | episodes | collisions / 100 | conflicts / episode | route completion |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for c in sorted({r.controller for r in records}):
+        for fam, sev in cells:
+            sel = [r for r in records if r.controller == c and r.family == fam and r.severity == sev]
+            if not sel:
+                continue
+            k = sum(r.collision for r in sel)
+            lo, hi = wilson(k, len(sel))
+            conf, conf_h = mean_ci([float(r.conflicts) for r in sel])
+            comp, comp_h = mean_ci([r.route_completion for r in sel])
+            out.append(
+                f"| {c} | {fam} | {sev:g} | {len(sel)} | {100 * k / len(sel):.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | "
+                f"{_fmt(conf, conf_h)} | {_fmt(comp, comp_h)} |"
+            )
+    out.append("")
+    return out
 
 
 def learning_curves_png(curves: dict[str, Path], out: Path) -> Path:

@@ -24,6 +24,7 @@ import numpy as np
 
 from sim_client.clients import ScoringClient
 from sim_client.env import EnvConfig, Metric, PoraDrivingEnv, RewardWeights
+from sim_client.stress import StressSpec
 
 __all__ = [
     "DEFAULT_TRAINING_SCENARIOS",
@@ -300,6 +301,11 @@ class EpisodeTask:
     api_key: str | None = None
     warmup_s: float = 60.0
     max_episode_s: float | None = None  # None: 2 x SUMO's driver's expected time for the route
+    # A stress family acted out in the episode's traffic ("none": the plain demand), with its
+    # severity and frequency in [0, 1] (sim_client.stress; the draws come from the episode's seed).
+    family: str = "none"
+    severity: float = 0.8
+    frequency: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -319,6 +325,8 @@ class EpisodeRecord:
     mean_speed_mps: float  # m/s, distance driven / episode time
     route_m: float  # m, the episode's route from where the AV entered
     time_s: float  # s, the episode's length
+    family: str = "none"  # the stress family of the episode's traffic
+    severity: float = 0.0  # its severity (0 for the plain demand)
 
 
 def run_episode(task: EpisodeTask) -> EpisodeRecord:
@@ -338,6 +346,7 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
         observation=obs_kind,
         warmup_s=task.warmup_s,
         max_episode_s=task.max_episode_s,
+        stress=None if task.family == "none" else StressSpec((task.family,), task.severity, task.frequency),
     )
     env = PoraDrivingEnv(cfg)
     model = None
@@ -372,6 +381,8 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
             float(ep["mean_speed_mps"]),
             float(ep["route_m"]),
             float(ep["time_s"]),
+            task.family,
+            task.severity if task.family != "none" else 0.0,
         )
     finally:
         env.close()

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from service.contract.errors import BadInput
-from sim_client.cli_common import add_episode_limit
+from sim_client.cli_common import add_episode_limit, unit
 
 __all__ = ["evaluate", "register"]
 
@@ -100,6 +100,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--warmup-s", type=float, default=60.0)
+    e.add_argument(
+        "--stress",
+        default="none",
+        help="comma list of traffic to evaluate in: none (the plain demand), braking, cutin, violation, "
+        "pedestrian (docs/sim_platform.md, Stress families); results.md adds a stress-family table",
+    )
+    e.add_argument("--severity", type=unit("--severity"), nargs="+", default=[0.8], help="stress severities in [0, 1]")
+    e.add_argument(
+        "--frequency", type=unit("--frequency"), default=0.1, help="share of vehicles acting out a family, in [0, 1]"
+    )
     add_episode_limit(e)
     e.set_defaults(func=evaluate)
 
@@ -194,10 +204,16 @@ def evaluate(args: argparse.Namespace) -> int:
 
     from sim_client.evaluation import write_tables
     from sim_client.rl import EpisodeTask, evaluate_episodes
+    from sim_client.stress import FAMILIES
 
     controllers = _parse_controllers(args.controllers)
     scen = scenario_dirs(args.scenarios)
     levels = [lv.strip() for lv in args.levels.split(",") if lv.strip()]
+    names = [f.strip() for f in args.stress.split(",") if f.strip()]
+    bad = [f for f in names if f != "none" and f not in FAMILIES]
+    if bad or not names:
+        raise BadInput(f"--stress: {args.stress!r}: families are none, {', '.join(FAMILIES)}")
+    traffic = [(f, sev) for f in dict.fromkeys(names) for sev in ([0.0] if f == "none" else args.severity)]
     tasks = [
         EpisodeTask(
             controller=name,
@@ -210,10 +226,14 @@ def evaluate(args: argparse.Namespace) -> int:
             api_key=args.api_key,
             warmup_s=args.warmup_s,
             max_episode_s=args.max_episode_s,
+            family=fam,
+            severity=sev,
+            frequency=args.frequency,
         )
         for name, policy in controllers
         for s in scen
         for lv in levels
+        for fam, sev in traffic
         for i in range(args.episodes)
     ]
     bar = tqdm(total=len(tasks), desc="episodes", unit="ep")

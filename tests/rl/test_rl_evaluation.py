@@ -85,6 +85,23 @@ def test_two_episode_evaluation_writes_the_table_and_the_plots(server, catalogue
     assert png.stat().st_size > 5000
 
 
+def test_evaluation_under_stress_families_adds_their_table(server, catalogue, tmp_path) -> None:
+    out = tmp_path / "stressed"
+    args = ["rl", "evaluate", "--controllers", "sumo=sumo", "--scenarios", str(catalogue["gen-highway-3lane"])]
+    args += ["--episodes", "1", "--server", server.url, "--observation", "state", "--out", str(out)]
+    args += ["--warmup-s", "20", "--max-episode-s", "4", "--stress", "none,braking", "--severity", "0.5", "1"]
+    assert main([*args, "--frequency", "0.5"]) == 0
+    rows = list(csv.DictReader((out / "episodes.csv").open()))
+    assert sorted((r["family"], float(r["severity"])) for r in rows) == [
+        ("braking", 0.5),
+        ("braking", 1.0),
+        ("none", 0.0),
+    ]
+    md = (out / "results.md").read_text()
+    assert "## stress families" in md and "| sumo | braking | 0.5 | 1 |" in md and "| sumo | braking | 1 | 1 |" in md
+    assert main([*args[:-5], "--stress", "brakes"]) == 2
+
+
 def test_a_server_restart_mid_evaluation_loses_no_episode(catalogue) -> None:
     srv = make_server().start()
     tasks = _tasks(srv.url, catalogue["gen-highway-3lane"], 3)
