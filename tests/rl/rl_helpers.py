@@ -12,6 +12,7 @@ from pathlib import Path
 
 import httpx
 
+START_LIMIT_S = 300.0  # s a test server may take to load, warm up and answer /readyz
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -56,7 +57,9 @@ class Server:
             stderr=subprocess.PIPE,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
-        deadline = time.monotonic() + 120
+        # A limit on a hung start, not a speed check: the warm-ups took over 120 s on this 2-core
+        # machine at load 15 (two helpers' reports, 17 Dec), so a loaded CI machine gets 300 s.
+        deadline = time.monotonic() + START_LIMIT_S
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"pora serve exited: {self.proc.stderr.read().decode() if self.proc.stderr else ''}")
@@ -66,7 +69,7 @@ class Server:
             except httpx.HTTPError:
                 pass
             time.sleep(0.2)
-        raise RuntimeError("pora serve did not become ready in 120 s")
+        raise RuntimeError(f"pora serve did not become ready in {START_LIMIT_S:.0f} s")
 
     def kill(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
