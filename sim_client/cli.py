@@ -304,5 +304,8 @@ def register(subparsers: Any) -> None:
     e.add_argument("--address", default=None)
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--warmup-s", type=float, default=60.0)
+    from sim_client.rl_cli import add_evaluation_stress
+
+    add_evaluation_stress(e)
     add_episode_limit(e)
     e.set_defaults(func=_evaluate_fixed_policy)

@@ -13,7 +13,21 @@ from typing import Any
 from service.contract.errors import BadInput
 from sim_client.cli_common import add_episode_limit, unit
 
-__all__ = ["evaluate", "register"]
+__all__ = ["add_evaluation_stress", "evaluate", "register"]
+
+
+def add_evaluation_stress(e: argparse.ArgumentParser) -> None:
+    """--stress, --severity, --frequency of an evaluation (`pora rl evaluate`, `pora sim evaluate`)."""
+    e.add_argument(
+        "--stress",
+        default="none",
+        help="comma list of traffic to evaluate in: none (the plain demand), braking, cutin, violation, "
+        "pedestrian (docs/sim_platform.md, Stress families); results.md adds a stress-family table",
+    )
+    e.add_argument("--severity", type=unit("--severity"), nargs="+", default=[0.8], help="stress severities in [0, 1]")
+    e.add_argument(
+        "--frequency", type=unit("--frequency"), default=0.1, help="share of vehicles acting out a family, in [0, 1]"
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -100,16 +114,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--warmup-s", type=float, default=60.0)
-    e.add_argument(
-        "--stress",
-        default="none",
-        help="comma list of traffic to evaluate in: none (the plain demand), braking, cutin, violation, "
-        "pedestrian (docs/sim_platform.md, Stress families); results.md adds a stress-family table",
-    )
-    e.add_argument("--severity", type=unit("--severity"), nargs="+", default=[0.8], help="stress severities in [0, 1]")
-    e.add_argument(
-        "--frequency", type=unit("--frequency"), default=0.1, help="share of vehicles acting out a family, in [0, 1]"
-    )
+    add_evaluation_stress(e)
     add_episode_limit(e)
     e.set_defaults(func=evaluate)
 
