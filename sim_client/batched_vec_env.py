@@ -158,7 +158,7 @@ def _worker(remote: Connection, parent_remote: Connection, make: CloudpickleWrap
                 remote.close()
                 break
             else:
-                raise NotImplementedError(f"{cmd!r} is not a command of the batched vector env's worker")
+                raise ValueError(f"{cmd!r} is not a command of the batched vector env's worker")
             remote.send(("done", out))
         except Exception:
             remote.send(("fail", traceback.format_exc()))

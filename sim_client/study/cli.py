@@ -434,6 +434,17 @@ def _beta_loop_plot(res: dict[str, Any], path: Path) -> None:
 # ----------------------------------------------------------------------------- parser
 
 
+def add_frame_selection(p: argparse.ArgumentParser) -> None:
+    """--frame-stride and --max-windows-per-episode: which corpus frames a study scores (read_labels)."""
+    p.add_argument("--frame-stride", type=positive_int, default=1, help="score every n-th frame (default 1: all)")
+    p.add_argument(
+        "--max-windows-per-episode",
+        type=positive_int,
+        default=None,
+        help="score at most this many crash and this many safe windows of each episode (a seeded draw; default all)",
+    )
+
+
 def add_stress_args(p: argparse.ArgumentParser, many: bool = False) -> None:
     p.add_argument(
         "--stress",
@@ -496,13 +507,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--server", help="the server's REST base URL, e.g. http://127.0.0.1:8000")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--api-key", help="API key, when the server asks for one")
-    p.add_argument("--frame-stride", type=positive_int, default=1, help="score every n-th frame (default 1: all)")
-    p.add_argument(
-        "--max-windows-per-episode",
-        type=positive_int,
-        default=None,
-        help="score at most this many crash and this many safe windows of each episode (a seeded draw; default all)",
-    )
+    add_frame_selection(p)
     p.add_argument("--bootstrap", type=positive_int, default=500, help="bootstrap resamples (default 500)")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     p.add_argument("--test-networks", nargs="+", metavar="NAME", help="the networks of the test split")
@@ -524,13 +529,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--weightings", nargs="+", default=["linear", "quadratic", "cosine", "uniform"], help="weightings f to try"
     )
-    p.add_argument("--frame-stride", type=positive_int, default=1, help="use every n-th frame (default 1)")
-    p.add_argument(
-        "--max-windows-per-episode",
-        type=positive_int,
-        default=None,
-        help="score at most this many crash and this many safe windows of each episode (a seeded draw; default all)",
-    )
+    add_frame_selection(p)
     p.add_argument("--bootstrap", type=positive_int, default=500, help="bootstrap resamples (default 500)")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     p.add_argument("--test-networks", nargs="+", metavar="NAME", help="the networks of the test split")
@@ -583,13 +582,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--corpus", required=True, help="a folder from `pora study corpus`")
     p.add_argument("--server", required=True, help="the server's REST base URL")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--frame-stride", type=positive_int, default=1, help="use every n-th frame (default 1)")
-    p.add_argument(
-        "--max-windows-per-episode",
-        type=positive_int,
-        default=None,
-        help="score at most this many crash and this many safe windows of each episode (a seeded draw; default all)",
-    )
+    add_frame_selection(p)
     p.add_argument("--api-key", help="API key, when the server asks for one")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=guard(_correlation))
