@@ -5,7 +5,8 @@ the table in the paper's layout (mixed, urban, highway).
 Resumable: each finished episode is appended to episodes.csv at once, and a rerun of the same
 command skips the episodes already there (the key: metric, scenario, level, family, seed, w_risk).
 The rows are rewritten in task order at the end, so a local and a Ray run of the same command
-write the same file (with lockstep timing, where an episode depends on its seed only).
+write the same file (with lockstep timing, where an episode depends on its seed only); rows of
+episodes outside this plan (another phase's, a larger run's) are kept after them, never dropped.
 """
 
 from __future__ import annotations
@@ -175,10 +176,14 @@ def evaluate(
             for i, t in enumerate(todo):
                 record(i, _episode_row(t))
     rows = [done[task_key(t)] for t in tasks]
-    with path.open("w", newline="") as f:  # task order, whatever order they finished in
+    planned = {task_key(t) for t in tasks}
+    others = [r for k, r in done.items() if k not in planned]
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:  # task order, whatever order they finished in
         writer = csv.DictWriter(f, fieldnames=FIELDS)
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows(rows + others)
+    tmp.replace(path)  # a run killed while rewriting keeps the appended file
     return rows
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 from pathlib import Path
 
@@ -81,6 +82,12 @@ def test_evaluate_resumes_and_ray_writes_the_same_rows(road: Path, server: Serve
     assert seen[0] == (4, 6) and seen[-1] == (6, 6) and len(seen) == 3
     assert _strip(again) == _strip(local)
     assert _strip(read_rows(path)) == _strip(local)
+    # Rows outside the plan (the other phase's) survive the rewrite, after the plan's own.
+    other = {**local[0], "seed": 99}
+    with path.open("a", newline="") as f:
+        csv.DictWriter(f, fieldnames=list(other)).writerow(other)
+    assert _strip(evaluate(plan, tmp_path / "local")) == _strip(local)
+    assert _strip(read_rows(path)) == _strip([*local, other])
     # Ray: the same rows (lockstep timing: an episode depends on its seed only).
     on_ray = evaluate(plan, tmp_path / "ray", executor="ray", workers=2)
     assert _strip(on_ray) == _strip(local)
