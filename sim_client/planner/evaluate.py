@@ -120,7 +120,7 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
                 if t == "int":
                     row[k] = int(v)
                 elif t == "float":
-                    row[k] = float(v)
+                    row[k] = float(v) if v not in ("", None) else math.nan  # a column added later
                 elif t == "bool":
                     row[k] = v == "True"
                 else:
@@ -229,6 +229,49 @@ def best_w_risk(rows: Sequence[dict[str, Any]], metric: str, seeds: set[int]) ->
     return min(scored)[3]
 
 
+def _who_hit_whom(test_rows: Sequence[dict[str, Any]], chosen: Mapping[str, float]) -> list[str]:
+    """Each driver's collisions on the test seeds (every family) by the AV's role, the other's
+    side in the AV's frame and its type, with the AV's speed at the moment."""
+    drivers = [(m, w) for m, w in chosen.items()] + [("sumo", None)]
+    out = [
+        "## who hit whom (test seeds, every family)",
+        "",
+        "The AV's role as SUMO reported it (collider: the AV ran into the other; victim: the other into "
+        "the AV; overlap: footprints overlapped and SUMO reported nothing), where the other was in the "
+        "AV's frame (front / rear / left / right, 90 deg sectors), and its type; rows written before "
+        "these columns existed count as unattributed.",
+        "",
+        "| driver | collisions | collider / victim / overlap | front / rear / left / right | other's type "
+        "| AV speed at impact (m/s) | unattributed |",
+        "| --- | ---: | --- | --- | --- | ---: | ---: |",
+    ]
+    for m, w in drivers:
+        hits = [
+            r
+            for r in test_rows
+            if r["metric"] == m and (w is None or float(r["w_risk"]) == w) and int(r["collisions"]) > 0
+        ]
+        if not hits:
+            continue
+        known = [r for r in hits if str(r.get("collision_av_role", "") or "")]
+        roles = " / ".join(_count(known, "collision_av_role", ("collider", "victim", "overlap")))
+        sides = " / ".join(_count(known, "collision_side", ("front", "rear", "left", "right")))
+        types: dict[str, int] = {}
+        for r in known:
+            t = str(r["collision_party"]) or "gone"
+            types[t] = types.get(t, 0) + 1
+        speeds = [v for r in known if math.isfinite(v := float(r["collision_av_speed_mps"]))]
+        speed = _fmt(*mean_ci(speeds), 1) if speeds else "-"
+        kinds = ", ".join(f"{t} {n}" for t, n in sorted(types.items())) or "-"
+        out.append(f"| {m} | {len(hits)} | {roles} | {sides} | {kinds} | {speed} | {len(hits) - len(known)} |")
+    out.append("")
+    return out
+
+
+def _count(rows: Sequence[dict[str, Any]], column: str, values: Sequence[str]) -> list[str]:
+    return [str(sum(r[column] == v for r in rows)) for v in values]
+
+
 def _fmt(m: float, half: float, digits: int = 2) -> str:
     if not math.isfinite(m):
         return "-"
@@ -301,6 +344,7 @@ def write_table(
         if sumo:
             lines.append(line("sumo", "-", sumo, "test", kind))
         lines.append("")
+    lines += _who_hit_whom(test_rows, chosen)
     # The sweep on the calibration seeds (where every weight ran), or on every seed without a split.
     swept = [r for r in rows if int(r["seed"]) in calibration_seeds] or list(rows)
     where = "calibration seeds" if calibration_seeds else "every seed"

@@ -32,10 +32,11 @@ import libsumo
 import numpy as np
 
 from sim_client.env import AV_ID, OVERLAP_SHRINK_M, EnvConfig, PoraDrivingEnv
+from sim_client.planner.collision import NO_COLLISION, CollisionFacts, describe, first_collision
 from sim_client.planner.cost import CostWeights, off_road, total_cost
 from sim_client.planner.lattice import FrenetState, Lattice, LatticeConfig, build_lattice, reference_line, to_frenet
 from sim_client.planner.transport import PlannerTransport, scene_bytes
-from sim_client.runner import footprint_overlaps
+from sim_client.runner import Collision, footprint_overlaps
 from sim_client.stress import StressSpec
 
 __all__ = ["DRIVERS", "Decision", "EpisodeResult", "EpisodeRun", "PlannerConfig", "as_driver", "run_episode"]
@@ -124,6 +125,12 @@ class EpisodeResult:
     seed: int
     w_risk: float
     collisions: int  # 0 or 1: the episode ends at the first
+    # Who hit whom (sim_client.planner.collision; "" and nan without a collision):
+    collision_party: str  # the other participant's SPEC type
+    collision_side: str  # front | rear | left | right: where it was in the AV's frame
+    collision_av_role: str  # collider | victim (SUMO's report) | overlap (footprints only)
+    collision_av_speed_mps: float
+    collision_other_speed_mps: float
     off_road: bool
     conflicts: int  # TTC-2 < conflict_ttc_s events on the followed plan
     conflict_s: float  # s spent in conflict
@@ -254,6 +261,7 @@ def _drive(ep: _Episode) -> EpisodeRun:
     misses = frame = conflicts = overruns = 0
     conflict_steps = 0
     in_conflict = collided = off = arrived = removed = False
+    facts = NO_COLLISION
     trace: list[tuple[float, float, float, float]] = []
 
     while True:
@@ -310,7 +318,9 @@ def _drive(ep: _Episode) -> EpisodeRun:
                 assert plan_states is not None
                 _place(env, plan_states[idx], cfg.av_length_m)
                 idx += 1
-            collided, off, arrived, removed = _sumo_step(env)
+            hit, off, arrived, removed = _sumo_step(env)
+            collided = hit is not None
+            facts = hit or facts
             last = env._history[-1]
             if AV_ID in last.ids:
                 i = last.ids.index(AV_ID)
@@ -340,6 +350,11 @@ def _drive(ep: _Episode) -> EpisodeRun:
             seed=cfg.seed,
             w_risk=w.w_risk,
             collisions=int(collided),
+            collision_party=facts.party,
+            collision_side=facts.side,
+            collision_av_role=facts.av_role,
+            collision_av_speed_mps=facts.av_speed_mps,
+            collision_other_speed_mps=facts.other_speed_mps,
             off_road=off,
             conflicts=conflicts,
             conflict_s=conflict_steps * cfg.decision_dt_s,
@@ -380,8 +395,9 @@ def _place(env: PoraDrivingEnv, state: np.ndarray, av_length_m: float) -> None:
     libsumo.vehicle.setSpeed(AV_ID, env.speed)
 
 
-def _sumo_step(env: PoraDrivingEnv) -> tuple[bool, bool, bool, bool]:
-    """One SUMO step with the RL environment's end checks: (collided, off road, arrived, removed)."""
+def _sumo_step(env: PoraDrivingEnv) -> tuple[CollisionFacts | None, bool, bool, bool]:
+    """One SUMO step with the RL environment's end checks: (the AV's collision or None, off road,
+    arrived, removed)."""
     session = env.session
     assert session is not None
     n_before = len(session.collisions)
@@ -393,14 +409,26 @@ def _sumo_step(env: PoraDrivingEnv) -> tuple[bool, bool, bool, bool]:
         i = st.ids.index(AV_ID)
         env.x, env.y = float(st.xy[i, 0]), float(st.xy[i, 1])
         env.heading, env.speed = float(st.heading[i]), float(st.speed[i])
-    collided = any(AV_ID in (c.collider, c.victim) for c in session.collisions[n_before:])
+    reported = session.collisions[n_before:]
     if AV_ID not in st.ids:
         arrived = AV_ID in libsumo.simulation.getArrivedIDList()
-        return collided, False, arrived, not arrived
-    if footprint_overlaps(st, shrink=OVERLAP_SHRINK_M, of=AV_ID):
-        collided = True
+        return _collision(env, reported, []), False, arrived, not arrived
+    hit = _collision(env, reported, footprint_overlaps(st, shrink=OVERLAP_SHRINK_M, of=AV_ID))
     s, lat, _ = env._route_progress(env.x, env.y)
     right, left = env._margins_at(s)
     off = lat < -(right + env.cfg.off_road_m) or lat > left + env.cfg.off_road_m
     arrived = s >= env.route_s[-1] - 3.0
-    return collided, off, arrived, False
+    return hit, off, arrived, False
+
+
+def _collision(
+    env: PoraDrivingEnv, reported: list[Collision], overlaps: list[tuple[str, str]]
+) -> CollisionFacts | None:
+    """The AV's collision in this step, described at the last states that hold the AV."""
+    first = first_collision(AV_ID, reported, overlaps)
+    if first is None:
+        return None
+    states = next((h for h in reversed(env._history) if AV_ID in h.ids), None)
+    if states is None:
+        return CollisionFacts("", "", first[1], math.nan, math.nan)
+    return describe(states, AV_ID, *first)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import math
 from pathlib import Path
 
 import pytest
@@ -61,7 +62,11 @@ def _plan(road: Path, server: Server) -> EvalPlan:
 
 
 def _strip(rows: list[dict]) -> list[dict]:
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+    # nan (no collision's speeds) is not equal to itself: compared as None
+    def same(v: object) -> object:
+        return None if isinstance(v, float) and math.isnan(v) else v
+
+    return [{k: same(v) for k, v in r.items() if k not in TIMING} for r in rows]
 
 
 def test_evaluate_resumes_and_ray_writes_the_same_rows(road: Path, server: Server, tmp_path: Path) -> None:

@@ -110,3 +110,13 @@ def libsumo_speed(vid: str) -> float:
     import libsumo
 
     return float(libsumo.vehicle.getSpeed(vid)) if vid in libsumo.vehicle.getIDList() else float("nan")
+
+
+def test_a_planner_that_ignores_risk_rams_the_leader_and_the_row_says_so(road: Path, server: Server) -> None:
+    # w_risk 0: progress alone, so the AV drives at the lane's speed into the 6 m/s leader.
+    run = run_episode(_cfg(road, server, driver="ttc2", timing="lockstep", weights=CostWeights(w_risk=0.0)))
+    r = run.result
+    assert r.collisions == 1
+    assert r.collision_av_role in ("collider", "overlap") and r.collision_side == "front"
+    assert r.collision_party == "vehicle"
+    assert r.collision_av_speed_mps > r.collision_other_speed_mps  # it closed on the leader
