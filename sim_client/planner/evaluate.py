@@ -125,6 +125,9 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
                     row[k] = v == "True"
                 else:
                     row[k] = v
+            for k in FIELDS:  # a column added after the file was written: empty
+                if k not in row:
+                    row[k] = math.nan if str(types[k]) == "float" else ""
             out.append(row)
     return out
 
@@ -152,6 +155,8 @@ def evaluate(
     done = {row_key(r): r for r in read_rows(path)}
     tasks = plan.tasks()
     todo = [t for t in tasks if task_key(t) not in done]
+    if done and _header(path) != FIELDS:  # written before a column was added: rewrite it first
+        _write(path, list(done.values()))
     new_file = not path.exists()
     with path.open("a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=FIELDS)
@@ -177,14 +182,23 @@ def evaluate(
                 record(i, _episode_row(t))
     rows = [done[task_key(t)] for t in tasks]
     planned = {task_key(t) for t in tasks}
-    others = [r for k, r in done.items() if k not in planned]
+    _write(path, rows + [r for k, r in done.items() if k not in planned])  # task order first
+    return rows
+
+
+def _header(path: Path) -> list[str]:
+    with path.open(newline="") as f:
+        return next(csv.reader(f), [])
+
+
+def _write(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    """episodes.csv with today's columns (a column a row lacks is left empty)."""
     tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as f:  # task order, whatever order they finished in
+    with tmp.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=FIELDS)
         writer.writeheader()
-        writer.writerows(rows + others)
+        writer.writerows(rows)
     tmp.replace(path)  # a run killed while rewriting keeps the appended file
-    return rows
 
 
 # ----------------------------------------------------------------------------- statistics

@@ -93,6 +93,16 @@ def test_evaluate_resumes_and_ray_writes_the_same_rows(road: Path, server: Serve
         csv.DictWriter(f, fieldnames=list(other)).writerow(other)
     assert _strip(evaluate(plan, tmp_path / "local")) == _strip(local)
     assert _strip(read_rows(path)) == _strip([*local, other])
+    # A file written before a column existed is rewritten with it before anything is appended.
+    with path.open(newline="") as f:
+        old = [{k: v for k, v in r.items() if k != "collision_side"} for r in csv.DictReader(f)]
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(old[0]))
+        writer.writeheader()
+        writer.writerows(old[:-2])  # two of the plan's rows to run again
+    assert _strip(evaluate(plan, tmp_path / "local")) == _strip(local)
+    with path.open(newline="") as f:
+        assert next(csv.reader(f)) == list(local[0])
     # Ray: the same rows (lockstep timing: an episode depends on its seed only).
     on_ray = evaluate(plan, tmp_path / "ray", executor="ray", workers=2)
     assert _strip(on_ray) == _strip(local)
