@@ -39,6 +39,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--w-risk", type=float, default=1.0, help="the cost's risk weight (default 1)")
     p.add_argument("--w-progress", type=float, default=1.0)
     p.add_argument("--w-comfort", type=float, default=0.1)
+    p.add_argument(
+        "--predictor",
+        default=None,
+        help="the served predictor PORA's and density's heatmaps come from, by name (GET /models lists them: "
+        "learned, kinematic, fitted-prior when the store has one); default: the server's",
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -93,6 +99,7 @@ def planner_config(args: argparse.Namespace, scenario_dir: Path, driver: str, le
         warmup_s=args.warmup_s,
         max_episode_s=args.max_episode_s,
         weights=CostWeights(w_risk=args.w_risk, w_progress=args.w_progress, w_comfort=args.w_comfort),
+        predictor=args.predictor,
     )
 
 
@@ -156,7 +163,8 @@ def _draw(args: argparse.Namespace, run: Any, cfg: Any) -> None:
     tr = PlannerTransport(cfg.grpc_target, cfg.api_key)
     try:
         scene = pb.Scene.FromString(scene_bytes(run.decisions[index].scene_json))
-        hm = tr.heatmaps(pb.HeatmapsRequest(scene=scene, encoding="raw-f32"), timeout=30.0)
+        req = pb.HeatmapsRequest(scene=scene, encoding="raw-f32", predictor=cfg.predictor)  # the planner's heatmaps
+        hm = tr.heatmaps(req, timeout=30.0)
     finally:
         tr.close()
     from sim_client.sumo_map import NetMap

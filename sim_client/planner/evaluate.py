@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from sim_client.planner.loop import EpisodeResult, PlannerConfig, as_driver, run
 from sim_client.stress import StressSpec
 
 __all__ = [
+    "ConfigMismatch",
     "EvalPlan",
     "best_w_risk",
     "evaluate",
@@ -91,6 +93,36 @@ class EvalPlan:
         return out
 
 
+# What varies from task to task (the key, the table) or does not change an episode's outcome.
+_PER_TASK = ("scenario_dir", "level", "driver", "seed", "stress", "grpc_target", "api_key", "keep_decisions")
+
+
+def shared_config(plan: EvalPlan) -> dict[str, Any]:
+    """The settings every episode of a plan shares (w_risk aside), as config.json holds them."""
+    base = {k: v for k, v in dataclasses.asdict(plan.base).items() if k not in _PER_TASK}
+    base["weights"] = {k: v for k, v in base["weights"].items() if k != "w_risk"}
+    base.update(severity=plan.severity, frequency=plan.frequency)
+    return json.loads(json.dumps(base, default=str))
+
+
+class ConfigMismatch(ValueError):
+    """OUT holds episodes run with other shared settings."""
+
+
+def check_config(out_dir: Path, plan: EvalPlan) -> None:
+    """Write OUT/config.json on the first run; later runs must share it (ValueError naming what differs)."""
+    path = out_dir / "config.json"
+    now = shared_config(plan)
+    if not path.exists():
+        path.write_text(json.dumps(now, indent=1, sort_keys=True) + "\n")
+        return
+    before = json.loads(path.read_text())
+    diff = sorted(k for k in now.keys() | before.keys() if now.get(k) != before.get(k))
+    if diff:
+        said = "; ".join(f"{k} {before.get(k)!r} then, {now.get(k)!r} now" for k in diff)
+        raise ConfigMismatch(f"{out_dir} holds episodes run with other settings ({said}): use another folder")
+
+
 def task_key(cfg: PlannerConfig) -> tuple[str, ...]:
     return (cfg.driver, cfg.scenario_dir.name, cfg.level, cfg.family, str(cfg.seed), f"{cfg.weights.w_risk:g}")
 
@@ -149,8 +181,10 @@ def evaluate(
     address: str | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Run what episodes.csv lacks; the rows of every task, in task order."""
+    """Run what episodes.csv lacks; the rows of every task, in task order. ConfigMismatch when OUT was
+    run with other shared settings (config.json): resuming would mix two experiments."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    check_config(out_dir, plan)
     path = out_dir / "episodes.csv"
     done = {row_key(r): r for r in read_rows(path)}
     tasks = plan.tasks()

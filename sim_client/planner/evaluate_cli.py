@@ -166,7 +166,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     all_scen, levels, families = scope.scenarios, scope.levels, scope.families
     from tqdm import tqdm
 
-    from sim_client.planner.evaluate import EvalPlan, evaluate, write_table
+    from sim_client.planner.evaluate import ConfigMismatch, EvalPlan, evaluate, write_table
 
     base = planner_config(args, all_scen[0], metrics[0], levels[0], args.seed)
     plan = EvalPlan(
@@ -202,11 +202,14 @@ def _evaluate(args: argparse.Namespace) -> int:
         if not rows:
             raise _fail("--out", f"no episodes.csv rows in {args.out}")
     else:
-        rows = (
-            _two_phase(plan, args, cal, bar, progress)
-            if two_phase
-            else evaluate(plan, args.out, args.executor, args.workers, args.address, progress)
-        )
+        try:
+            rows = (
+                _two_phase(plan, args, cal, bar, progress)
+                if two_phase
+                else evaluate(plan, args.out, args.executor, args.workers, args.address, progress)
+            )
+        except ConfigMismatch as exc:
+            raise _fail("--out", str(exc)) from None
     bar.close()
     wall = time.time() - t0
     notes = [

@@ -86,6 +86,9 @@ class PlannerConfig:
     # PORA's Cox coefficient sent with every request; None: the served model's calibrated default.
     # The closed-loop beta calibration (`pora study beta-loop`) varies it.
     pora_beta: float | None = None
+    # The served predictor PORA's and density's heatmaps come from, by name (GET /models lists them:
+    # learned, kinematic, fitted-prior, ...); None: the server's default.
+    predictor: str | None = None
     # A stress family acted out in the episode's traffic (sim_client.stress; one family), None: the
     # plain demand. Its draws come from the episode's seed, so every driver meets the same events.
     stress: StressSpec | None = None
@@ -214,7 +217,7 @@ class _Episode:
             stress=cfg.stress,
         )
         self.env = PoraDrivingEnv(env_cfg)
-        self.transport = PlannerTransport(cfg.grpc_target, cfg.api_key, cfg.ttc_horizon_s)
+        self.transport = PlannerTransport(cfg.grpc_target, cfg.api_key, cfg.ttc_horizon_s, cfg.predictor)
 
     def close(self) -> None:
         self.transport.close()

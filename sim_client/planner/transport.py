@@ -54,7 +54,7 @@ def _risk_of_ttc(value: Any) -> float:
 class PlannerTransport:
     """gRPC channel, stub and (for PORA) one open stream per episode."""
 
-    def __init__(self, target: str, api_key: str | None = None, horizon_s: float = 5.0):
+    def __init__(self, target: str, api_key: str | None = None, horizon_s: float = 5.0, predictor: str | None = None):
         self._channel = grpc.insecure_channel(target, options=[("grpc.max_receive_message_length", 64 << 20)])
         # Requests go as bytes written by `wire` (no serialiser); answers parse into the generated classes.
         svc = "/pora.v1.PoraService/"
@@ -71,6 +71,7 @@ class PlannerTransport:
         )
         self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
         self.horizon_s = horizon_s
+        self.predictor = predictor  # the served predictor by name; None: the server's default
         self._frames: queue.Queue[Any] | None = None
         self._replies: queue.Queue[Any] = queue.Queue()
         self._reader: threading.Thread | None = None
@@ -116,7 +117,7 @@ class PlannerTransport:
         if self._frames is None:
             self._open_stream()
         assert self._frames is not None
-        req = wire.pora_request(scene, wire.candidates_field(7, ids, states), beta)
+        req = wire.pora_request(scene, wire.candidates_field(7, ids, states), beta, self.predictor)
         self._frames.put(wire.frame_bytes(frame_id, req, latest_only=True))
         while True:
             left = deadline - time.perf_counter()
@@ -142,7 +143,9 @@ class PlannerTransport:
     def surrogates_start(
         self, scene: bytes, ids: list[str], states: np.ndarray, metrics: list[str], timeout_s: float
     ) -> Any:
-        req = wire.surrogates_request(scene, wire.candidates_field(3, ids, states), metrics, self.horizon_s)
+        req = wire.surrogates_request(
+            scene, wire.candidates_field(3, ids, states), metrics, self.horizon_s, self.predictor
+        )
         return self._surrogates.future(req, timeout=timeout_s, metadata=self._metadata)
 
     @staticmethod

@@ -47,21 +47,29 @@ def candidates_field(field: int, ids: list[str], states: np.ndarray) -> bytes:
     return b"".join(out)
 
 
-def pora_request(scene: bytes, candidates: bytes, beta: float | None = None) -> bytes:
-    """PoraRequest: scene = 2 (serialised Scene), candidates = 7 (from candidates_field(7, ...)),
-    params = 8 with PoraParams.beta = 1 (double) when `beta` is given (else the served default)."""
-    out = length_delimited(2, scene) + candidates
+def pora_request(scene: bytes, candidates: bytes, beta: float | None = None, predictor: str | None = None) -> bytes:
+    """PoraRequest: scene = 2 (serialised Scene), predictor = 3 when given (else the served default),
+    candidates = 7 (from candidates_field(7, ...)), params = 8 with PoraParams.beta = 1 (double)
+    when `beta` is given (else the served default)."""
+    out = length_delimited(2, scene)
+    if predictor is not None:
+        out += length_delimited(3, predictor.encode())
+    out += candidates
     if beta is not None:
         out += length_delimited(8, encode_varint((1 << 3) | 1) + struct.pack("<d", beta))
     return out
 
 
-def surrogates_request(scene: bytes, candidates: bytes, metrics: list[str], horizon_s: float) -> bytes:
-    """SurrogatesRequest: scene = 2, candidates = 3, metrics = 4, horizon_s = 5."""
+def surrogates_request(
+    scene: bytes, candidates: bytes, metrics: list[str], horizon_s: float, predictor: str | None = None
+) -> bytes:
+    """SurrogatesRequest: scene = 2, candidates = 3, metrics = 4, horizon_s = 5, predictor = 6 when
+    given (density's heatmaps; else the served default)."""
     out = length_delimited(2, scene) + candidates
     for m in metrics:
         out += length_delimited(4, m.encode())
-    return out + encode_varint((5 << 3) | 1) + struct.pack("<d", horizon_s)
+    out += encode_varint((5 << 3) | 1) + struct.pack("<d", horizon_s)
+    return out + (length_delimited(6, predictor.encode()) if predictor is not None else b"")
 
 
 def frame_bytes(frame_id: int, request: bytes, latest_only: bool) -> bytes:

@@ -151,6 +151,23 @@ def test_the_test_seeds_run_each_metric_at_its_chosen_weight_only(road: Path, se
     assert "## the w_risk sweep (calibration seeds, mixed)" in (out / "results.md").read_text()
 
 
+def test_resuming_with_other_settings_is_refused_naming_them(
+    road: Path, server: Server, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = [
+        "plan", "evaluate", "--scenarios", str(road.parent), "--scenario-names", road.name, "--levels", "low",
+        "--server", f"127.0.0.1:{server.grpc_port}", "--warmup-s", "5", "--max-episode-s", "2", "--timing",
+        "lockstep", "--metrics", "ttc2", "--episodes", "1", "--no-sumo", "--out", str(tmp_path / "run"),
+    ]  # fmt: skip
+    assert pora(args) == 0
+    rows = read_rows(tmp_path / "run" / "episodes.csv")
+    assert pora([*args, "--predictor", "kinematic"]) == 2  # another experiment in the same folder
+    err = capsys.readouterr().err
+    assert "--out" in err and "predictor None then, 'kinematic' now" in err
+    assert _strip(read_rows(tmp_path / "run" / "episodes.csv")) == _strip(rows)  # nothing run, nothing lost
+    assert pora(args) == 0  # the same settings resume
+
+
 def test_bad_input_exits_2_naming_the_field(road: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cat = str(road.parent)
     assert pora(["plan", "run", "--scenarios", cat, "--scenario", "nowhere", "--metric", "pora"]) == 2

@@ -169,6 +169,14 @@ def test_wire_bytes_parse_as_the_messages_built_the_obvious_way() -> None:
         scene=scene, candidates=candidates_pb(ids, states), params=pb.PoraParams(beta=2.5)
     )
     assert not pb.PoraRequest.FromString(wire.pora_request(sb, b"")).HasField("params")
+    # A predictor by name rides in both requests' predictor fields, and only when given.
+    named = pb.PoraRequest.FromString(wire.pora_request(sb, wire.candidates_field(7, ids, states), 2.5, "fitted-prior"))
+    assert named == pb.PoraRequest(
+        scene=scene, predictor="fitted-prior", candidates=candidates_pb(ids, states), params=pb.PoraParams(beta=2.5)
+    )
+    sur_named = wire.surrogates_request(sb, b"", ["density"], 5.0, "kinematic")
+    assert pb.SurrogatesRequest.FromString(sur_named).predictor == "kinematic"
+    assert not pb.SurrogatesRequest.FromString(wire.surrogates_request(sb, b"", [], 5.0)).HasField("predictor")
 
 
 @pytest.mark.parametrize("v0", [0.0, 6.1, 13.0, 25.0])

@@ -120,3 +120,13 @@ def test_a_planner_that_ignores_risk_rams_the_leader_and_the_row_says_so(road: P
     assert r.collision_av_role in ("collider", "overlap") and r.collision_side == "front"
     assert r.collision_party == "vehicle"
     assert r.collision_av_speed_mps > r.collision_other_speed_mps  # it closed on the leader
+
+
+def test_the_planner_asks_for_the_predictor_it_is_given(road: Path, server: Server) -> None:
+    # The test server's default predictor is the kinematic one: naming it gives the same episode,
+    # and a name the server does not serve is refused by the server (so the name does reach it).
+    cfg = _cfg(road, server, driver="pora", timing="lockstep", max_episode_s=2.0)
+    plain, named = run_episode(cfg), run_episode(dataclasses.replace(cfg, predictor="kinematic"))
+    np.testing.assert_array_equal(plain.trace, named.trace)
+    with pytest.raises(RuntimeError, match="no-such-predictor"):
+        run_episode(dataclasses.replace(cfg, predictor="no-such-predictor"))
