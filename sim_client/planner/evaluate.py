@@ -312,6 +312,8 @@ def _who_hit_whom(test_rows: Sequence[dict[str, Any]], chosen: Mapping[str, floa
         speed = _fmt(*mean_ci(speeds), 1) if speeds else "-"
         kinds = ", ".join(f"{t} {n}" for t, n in sorted(types.items())) or "-"
         out.append(f"| {m} | {len(hits)} | {roles} | {sides} | {kinds} | {speed} | {len(hits) - len(known)} |")
+    if out[-1].startswith("| ---"):  # nobody collided: say so rather than draw an empty table
+        out[-3:] = ["No driver collided on the test seeds."]
     out.append("")
     return out
 

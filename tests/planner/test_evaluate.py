@@ -109,6 +109,7 @@ def test_evaluate_resumes_and_ray_writes_the_same_rows(road: Path, server: Serve
     table, chosen = write_table(local, tmp_path / "results.md", {0}, "t")
     text = table.read_text()
     assert set(chosen) == {"ttc2"} and "## mixed (test seeds)" in text and "| sumo |" in text
+    assert "No driver collided on the test seeds." in text  # the who-hit-whom section, empty
 
 
 def test_stress_families_multiply_the_tasks_and_key_the_rows(road: Path, server: Server, tmp_path: Path) -> None:
