@@ -23,7 +23,10 @@ def _fail(field: str, message: str) -> BadInput:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", type=Path, required=True, help="a catalogue of `pora sim scenarios`")
     p.add_argument(
-        "--server", default="127.0.0.1:50051", help="the server's gRPC address HOST:PORT (default 127.0.0.1:50051)"
+        "--server",
+        default="127.0.0.1:50051",
+        help="the server's gRPC address HOST:PORT (default 127.0.0.1:50051), or several with commas: unary calls "
+        "go to each in turn, an episode's PORA stream to one of them (episodes rotate)",
     )
     p.add_argument("--api-key", default=None)
     p.add_argument("--decision-hz", type=float, default=10.0, help="decisions per second (default 10)")
@@ -114,8 +117,9 @@ def check_common(args: argparse.Namespace) -> int:
         raise _fail("--max-episode-s/--warmup-s", "must be positive")
     if args.w_risk < 0 or args.w_progress < 0 or args.w_comfort < 0:
         raise _fail("--w-risk/--w-progress/--w-comfort", "weights must be >= 0")
-    if ":" not in args.server:
-        raise _fail("--server", f"{args.server!r} is not HOST:PORT (the gRPC address)")
+    bad = [a for a in args.server.split(",") if ":" not in a.strip()]
+    if bad or not args.server.strip(","):
+        raise _fail("--server", f"{args.server!r} is not HOST:PORT (the gRPC address) or several with commas")
     return 0
 
 

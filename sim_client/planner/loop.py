@@ -63,7 +63,7 @@ class PlannerConfig:
     scenario_dir: Path  # one folder of `pora sim scenarios`
     level: str = "free"  # demand level: low | free | congested
     driver: Driver = "pora"  # the metric the planner's risk term uses, or "sumo" (SUMO's own driver)
-    grpc_target: str = "127.0.0.1:50051"  # the server's gRPC address
+    grpc_target: str = "127.0.0.1:50051"  # the server's gRPC address; several with commas (calls spread)
     api_key: str | None = None
     seed: int = 0  # the episode's seed (traffic, route): the same for every driver
     decision_dt_s: float = 0.1  # s between decisions (10 Hz); a multiple of the SUMO step
@@ -217,7 +217,7 @@ class _Episode:
             stress=cfg.stress,
         )
         self.env = PoraDrivingEnv(env_cfg)
-        self.transport = PlannerTransport(cfg.grpc_target, cfg.api_key, cfg.ttc_horizon_s, cfg.predictor)
+        self.transport = PlannerTransport(cfg.grpc_target, cfg.api_key, cfg.ttc_horizon_s, cfg.predictor, cfg.seed)
 
     def close(self) -> None:
         self.transport.close()

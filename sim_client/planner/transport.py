@@ -12,10 +12,11 @@ Only the contract is imported (generated stubs, the proto converter and the sche
 
 from __future__ import annotations
 
+import itertools
 import queue
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import grpc
@@ -24,6 +25,7 @@ import numpy as np
 from service.contract.grpc_stubs import pora_pb2 as pb
 from service.contract.proto_convert import to_proto
 from service.contract.schemas import Scene
+from sim_client.clients import addresses
 from sim_client.planner import wire
 
 __all__ = ["PlannerTransport", "candidates_pb", "scene_bytes"]
@@ -54,21 +56,42 @@ def _risk_of_ttc(value: Any) -> float:
 class PlannerTransport:
     """gRPC channel, stub and (for PORA) one open stream per episode."""
 
-    def __init__(self, target: str, api_key: str | None = None, horizon_s: float = 5.0, predictor: str | None = None):
-        self._channel = grpc.insecure_channel(target, options=[("grpc.max_receive_message_length", 64 << 20)])
+    def __init__(
+        self,
+        target: str | Sequence[str],
+        api_key: str | None = None,
+        horizon_s: float = 5.0,
+        predictor: str | None = None,
+        start: int = 0,
+    ):
+        # One address or several (a list or commas, as every client takes them): each unary call
+        # goes to the next server in turn and the PORA stream opens on the next one and stays
+        # there; `start` offsets the turn (an episode passes its seed, so that episodes' streams
+        # spread over the servers too).
+        self.targets = addresses(target)
+        opts = [("grpc.max_receive_message_length", 64 << 20)]
+        self._channels = [grpc.insecure_channel(t, options=opts) for t in self.targets]
         # Requests go as bytes written by `wire` (no serialiser); answers parse into the generated classes.
         svc = "/pora.v1.PoraService/"
-        self._surrogates = self._channel.unary_unary(
-            svc + "ScoreSurrogates", request_serializer=None, response_deserializer=pb.SurrogatesResponse.FromString
-        )
-        self._stream = self._channel.stream_stream(
-            svc + "StreamScores", request_serializer=None, response_deserializer=pb.StreamReply.FromString
-        )
-        self.heatmaps = self._channel.unary_unary(
-            svc + "PredictHeatmaps",
-            request_serializer=pb.HeatmapsRequest.SerializeToString,
-            response_deserializer=pb.HeatmapsResponse.FromString,
-        )
+        self._surrogates = [
+            ch.unary_unary(
+                svc + "ScoreSurrogates", request_serializer=None, response_deserializer=pb.SurrogatesResponse.FromString
+            )
+            for ch in self._channels
+        ]
+        self._streams = [
+            ch.stream_stream(svc + "StreamScores", request_serializer=None, response_deserializer=pb.StreamReply.FromString)
+            for ch in self._channels
+        ]
+        self._heatmaps = [
+            ch.unary_unary(
+                svc + "PredictHeatmaps",
+                request_serializer=pb.HeatmapsRequest.SerializeToString,
+                response_deserializer=pb.HeatmapsResponse.FromString,
+            )
+            for ch in self._channels
+        ]
+        self._turn = itertools.count(start)
         self._metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
         self.horizon_s = horizon_s
         self.predictor = predictor  # the served predictor by name; None: the server's default
@@ -77,6 +100,14 @@ class PlannerTransport:
         self._reader: threading.Thread | None = None
         self.dropped = 0  # frames the server skipped as stale (latest_only)
         self.server_ms: list[float] = []  # the server's own total per answered decision (timing_ms)
+
+    def _next(self) -> int:
+        """The index of the server the next call goes to."""
+        return next(self._turn) % len(self._channels)
+
+    def heatmaps(self, request: Any, timeout: float) -> Any:
+        """PredictHeatmaps (unary), on the next server."""
+        return self._heatmaps[self._next()](request, timeout=timeout, metadata=self._metadata)
 
     # -- PORA over the stream
 
@@ -91,7 +122,7 @@ class PlannerTransport:
                     return
                 yield item
 
-        call = self._stream(gen(), metadata=self._metadata)
+        call = self._streams[self._next()](gen(), metadata=self._metadata)
 
         def read() -> None:
             try:
@@ -146,7 +177,7 @@ class PlannerTransport:
         req = wire.surrogates_request(
             scene, wire.candidates_field(3, ids, states), metrics, self.horizon_s, self.predictor
         )
-        return self._surrogates.future(req, timeout=timeout_s, metadata=self._metadata)
+        return self._surrogates[self._next()].future(req, timeout=timeout_s, metadata=self._metadata)
 
     @staticmethod
     def surrogate_risk(fut: Any, metric: str, timeout_s: float | None = None) -> np.ndarray | None:
@@ -181,4 +212,5 @@ class PlannerTransport:
             if self._reader is not None:
                 self._reader.join(timeout=5.0)
             self._frames = None
-        self._channel.close()
+        for ch in self._channels:
+            ch.close()

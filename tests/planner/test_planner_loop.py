@@ -130,3 +130,31 @@ def test_the_planner_asks_for_the_predictor_it_is_given(road: Path, server: Serv
     np.testing.assert_array_equal(plain.trace, named.trace)
     with pytest.raises(RuntimeError, match="no-such-predictor"):
         run_episode(dataclasses.replace(cfg, predictor="no-such-predictor"))
+
+
+def _grpc_served(srv: Server, route: str) -> int:
+    import re
+
+    import httpx
+
+    text = httpx.get(f"http://127.0.0.1:{srv.http_port}/metrics").text
+    pat = rf'pora_requests_total{{route="{re.escape(route)}",status="OK",transport="grpc"}} (\S+)'
+    return sum(int(float(m)) for m in re.findall(pat, text))
+
+
+def test_several_servers_share_an_episodes_calls_and_drive_it_the_same(road: Path, server: Server) -> None:
+    from tests.rl.rl_helpers import make_server
+
+    other = make_server().start()
+    try:
+        cfg = _cfg(road, server, driver="density", timing="lockstep", max_episode_s=2.0)
+        one = run_episode(cfg)
+        before = (_grpc_served(server, "ScoreSurrogates"), _grpc_served(other, "ScoreSurrogates"))
+        two = run_episode(dataclasses.replace(cfg, grpc_target=f"127.0.0.1:{server.grpc_port},127.0.0.1:{other.grpc_port}"))
+        after = (_grpc_served(server, "ScoreSurrogates"), _grpc_served(other, "ScoreSurrogates"))
+        a, b = after[0] - before[0], after[1] - before[1]
+        # Each decision's density call and each step's conflict measurement alternate over the two.
+        assert a > 10 and b > 10 and abs(a - b) <= 1
+        np.testing.assert_array_equal(one.trace, two.trace)  # the same model on both: the same episode
+    finally:
+        other.kill()
