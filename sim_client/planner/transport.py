@@ -80,7 +80,9 @@ class PlannerTransport:
             for ch in self._channels
         ]
         self._streams = [
-            ch.stream_stream(svc + "StreamScores", request_serializer=None, response_deserializer=pb.StreamReply.FromString)
+            ch.stream_stream(
+                svc + "StreamScores", request_serializer=None, response_deserializer=pb.StreamReply.FromString
+            )
             for ch in self._channels
         ]
         self._heatmaps = [

@@ -150,7 +150,8 @@ def test_several_servers_share_an_episodes_calls_and_drive_it_the_same(road: Pat
         cfg = _cfg(road, server, driver="density", timing="lockstep", max_episode_s=2.0)
         one = run_episode(cfg)
         before = (_grpc_served(server, "ScoreSurrogates"), _grpc_served(other, "ScoreSurrogates"))
-        two = run_episode(dataclasses.replace(cfg, grpc_target=f"127.0.0.1:{server.grpc_port},127.0.0.1:{other.grpc_port}"))
+        both = f"127.0.0.1:{server.grpc_port},127.0.0.1:{other.grpc_port}"
+        two = run_episode(dataclasses.replace(cfg, grpc_target=both))
         after = (_grpc_served(server, "ScoreSurrogates"), _grpc_served(other, "ScoreSurrogates"))
         a, b = after[0] - before[0], after[1] - before[1]
         # Each decision's density call and each step's conflict measurement alternate over the two.
