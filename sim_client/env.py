@@ -42,7 +42,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import gymnasium as gym
 import libsumo
@@ -64,7 +64,15 @@ from sim_client.runner import SessionConfig, StepStates, SumoSession, footprint_
 from sim_client.stress import ROUTE_ERRORS, StressRuntime, StressSpec, write_stressed_level
 from sim_client.sumo_map import NetMap
 
-__all__ = ["METRICS", "EnvConfig", "PoraDrivingEnv", "RewardWeights", "expected_travel_time_s"]
+__all__ = [
+    "METRICS",
+    "EnvConfig",
+    "PoraDrivingEnv",
+    "RewardWeights",
+    "TrafficHook",
+    "expected_travel_time_s",
+    "neighbour_features",
+]
 
 Metric = Literal["pora", "ttc1", "ttc2", "density"]
 METRICS: tuple[Metric, ...] = ("pora", "ttc1", "ttc2", "density")
@@ -144,6 +152,48 @@ class EnvConfig:
     # per episode with the spec's severity and frequency, its seed drawn from the episode's seed, and
     # its run-time events (a leader's abrupt braking, forced cut-ins) applied every SUMO step.
     stress: StressSpec | None = None
+
+
+class TrafficHook(Protocol):
+    """Something besides the AV's controller driving vehicles of the episode's traffic (the AV
+    penetration wrapper, sim_client.penetration). The environment calls it at four points and
+    otherwise runs as without it: once the AV has entered (`on_reset`), at the start of every
+    decision step before the AV's own requests (`on_decision`), and around every SUMO substep
+    of it (`before_substep`, `after_substep` with the states SUMO reported)."""
+
+    def on_reset(self, env: PoraDrivingEnv) -> None: ...
+
+    def on_decision(self, env: PoraDrivingEnv) -> None: ...
+
+    def before_substep(self, env: PoraDrivingEnv) -> None: ...
+
+    def after_substep(self, env: PoraDrivingEnv, st: StepStates) -> None: ...
+
+
+def neighbour_features(
+    st: StepStates, ego_id: str, x: float, y: float, heading: float, speed: float, radius_m: float
+) -> np.ndarray:
+    """The `state` observation's vehicles: the NEIGHBOURS nearest others within radius_m of
+    (x, y), each (forward, left, forward speed relative to `speed`, lateral speed) in the frame
+    of `heading`, scaled to about [-1, 1], nearest first, zero rows for the missing."""
+    c, s = math.cos(heading), math.sin(heading)
+    rows = []
+    vel = st.velocity
+    for i, vid in enumerate(st.ids):
+        if vid == ego_id:
+            continue
+        dx, dy = st.xy[i, 0] - x, st.xy[i, 1] - y
+        if dx * dx + dy * dy > radius_m**2:
+            continue
+        u, v = c * dx + s * dy, -s * dx + c * dy
+        du = c * vel[i, 0] + s * vel[i, 1] - speed
+        dv = -s * vel[i, 0] + c * vel[i, 1]
+        rows.append((u * u + v * v, [u / 50.0, v / 50.0, du / 20.0, dv / 20.0]))
+    rows.sort(key=lambda r: r[0])
+    feats = np.zeros((NEIGHBOURS, 4), dtype=np.float32)
+    for k, (_d, f) in enumerate(rows[:NEIGHBOURS]):
+        feats[k] = f
+    return feats.ravel()
 
 
 def _find(folder: Path, suffix: str) -> Path:
@@ -248,6 +298,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._watch_m = 0.0  # the range SUMO reports vehicles in around the AV (sumo_states="around_av")
         self._seg_rows: list[tuple[float, float, float, float, float]] | None = None  # set per episode
         self._heads: dict[str, str] = {}  # per vehicle: its scene entry up to its track, per episode
+        # Other drivers of the traffic (sim_client.penetration); none: SUMO drives every other vehicle.
+        self.traffic_hooks: list[TrafficHook] = []
 
     # ------------------------------------------------------------------ set-up
 
@@ -395,6 +447,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         )
         self.odometer_m = 0.0
         info = {"route_m": self.route_m, "expected_travel_time_s": self.expected_s, "time_limit_s": self.time_limit_s}
+        for hook in self.traffic_hooks:
+            hook.on_reset(self)
         return self._observe(), info
 
     def _insert(self, edges: list[str]) -> bool:
@@ -584,6 +638,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         clipped = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         act = (float(clipped[0]), float(clipped[1]))
         w = self.cfg.weights
+        for hook in self.traffic_hooks:
+            hook.on_decision(self)
         # The reward's requests read the scene before this step's motion: send them now and let
         # the server compute while SUMO steps (same requests, same answers, collected after).
         pending = self._send_risk(self._planned(act))
@@ -601,11 +657,15 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 fy = self.y + 0.5 * self.cfg.av_length_m * math.sin(self.heading)
                 libsumo.vehicle.moveToXY(AV_ID, "", -1, fx, fy, 90.0 - math.degrees(self.heading), keepRoute=2)
                 libsumo.vehicle.setSpeed(AV_ID, self.speed)
+            for hook in self.traffic_hooks:
+                hook.before_substep(self)
             n_before = len(self.session.collisions)
             st = self.advance()
             if self.session.departed and self.cfg.sumo_states == "around_av":
                 st = self._watch_departures(st)
             self._history.append(st)
+            for hook in self.traffic_hooks:
+                hook.after_substep(self, st)
             if self.cfg.control == "sumo" and AV_ID in st.ids:
                 i = st.ids.index(AV_ID)
                 self.x, self.y = float(st.xy[i, 0]), float(st.xy[i, 1])
@@ -827,22 +887,4 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         return np.concatenate([z, self._own_state()]).astype(np.float32)
 
     def _neighbour_features(self) -> np.ndarray:
-        st = self._history[-1]
-        c, s = math.cos(self.heading), math.sin(self.heading)
-        rows = []
-        vel = st.velocity
-        for i, vid in enumerate(st.ids):
-            if vid == AV_ID:
-                continue
-            dx, dy = st.xy[i, 0] - self.x, st.xy[i, 1] - self.y
-            if dx * dx + dy * dy > self.cfg.radius_m**2:
-                continue
-            u, v = c * dx + s * dy, -s * dx + c * dy
-            du = c * vel[i, 0] + s * vel[i, 1] - self.speed
-            dv = -s * vel[i, 0] + c * vel[i, 1]
-            rows.append((u * u + v * v, [u / 50.0, v / 50.0, du / 20.0, dv / 20.0]))
-        rows.sort(key=lambda r: r[0])
-        feats = np.zeros((NEIGHBOURS, 4), dtype=np.float32)
-        for k, (_d, f) in enumerate(rows[:NEIGHBOURS]):
-            feats[k] = f
-        return feats.ravel()
+        return neighbour_features(self._history[-1], AV_ID, self.x, self.y, self.heading, self.speed, self.cfg.radius_m)
