@@ -160,7 +160,11 @@ def make_env(configs: list[EnvConfig], seed: int) -> Callable[..., gym.Env]:
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> Path:
-    """Train (or resume) a PPO controller; returns the final model's path."""
+    """Train (or resume) a PPO controller; returns the final model's path. Holdout scenarios
+    (scenario.json "holdout": true) are evaluation only: training on one is refused."""
+    held = [Path(s).name for s in cfg.scenarios if json.loads((Path(s) / "scenario.json").read_text()).get("holdout")]
+    if held:
+        raise ValueError(f"refusing to train on holdout scenarios (evaluation only): {', '.join(held)}")
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
     from stable_baselines3.common.logger import configure
@@ -306,6 +310,11 @@ class EpisodeTask:
     family: str = "none"
     severity: float = 0.8
     frequency: float = 0.1
+    # AV penetration (sim_client.penetration): None drives the AV alone; a share in [0, 1] has the
+    # same policy drive that share of the passenger cars too (decided when first within
+    # penetration_radius_m of the AV; None: anywhere). Needs a PPO policy (or "cruise").
+    penetration: float | None = None
+    penetration_radius_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -327,6 +336,9 @@ class EpisodeRecord:
     time_s: float  # s, the episode's length
     family: str = "none"  # the stress family of the episode's traffic
     severity: float = 0.0  # its severity (0 for the plain demand)
+    penetration: float = -1.0  # share of the cars the policy drove besides the AV (-1: the AV alone)
+    candidates: int = 0  # with penetration: passenger cars decided, and of them driven by the policy
+    controlled: int = 0
 
 
 def run_episode(task: EpisodeTask) -> EpisodeRecord:
@@ -347,13 +359,28 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
         warmup_s=task.warmup_s,
         max_episode_s=task.max_episode_s,
         stress=None if task.family == "none" else StressSpec((task.family,), task.severity, task.frequency),
+        # Controlled cars far from the AV need their own neighbours: SUMO reports every vehicle.
+        sumo_states="all" if task.penetration is not None else "around_av",
     )
-    env = PoraDrivingEnv(cfg)
     model = None
     if task.policy not in ("sumo", "cruise"):
         from stable_baselines3 import PPO
 
         model = PPO.load(task.policy, device="cpu")
+    env: gym.Env = PoraDrivingEnv(cfg)
+    if task.penetration is not None:
+        if task.policy == "sumo":
+            raise ValueError("AV penetration needs a policy to drive the cars: a PPO .zip or cruise")
+        from sim_client.penetration import PenetrationSpec, PenetrationWrapper
+
+        def fleet_policy(obs: np.ndarray) -> np.ndarray:
+            if model is None:
+                return np.zeros((len(obs), 2), dtype=np.float32)
+            return np.asarray(model.predict(obs, deterministic=True)[0])
+
+        inner = env
+        assert isinstance(inner, PoraDrivingEnv)
+        env = PenetrationWrapper(inner, fleet_policy, PenetrationSpec(task.penetration, task.penetration_radius_m))
     try:
         obs, _ = env.reset(seed=task.seed)
         info: dict[str, Any] = {}
@@ -366,6 +393,7 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
             if term or trunc:
                 break
         ep = info["pora_episode"]
+        fleet = info.get("penetration", {})
         return EpisodeRecord(
             task.controller,
             scen.name,
@@ -383,6 +411,9 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
             float(ep["time_s"]),
             task.family,
             task.severity if task.family != "none" else 0.0,
+            -1.0 if task.penetration is None else float(task.penetration),
+            int(fleet.get("candidates", 0)),
+            int(fleet.get("controlled", 0)),
         )
     finally:
         env.close()
