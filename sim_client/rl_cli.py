@@ -127,6 +127,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--out", type=Path, default=Path("learning_curves.png"))
     c.set_defaults(func=_curves)
 
+    from sim_client.rl_study_cli import add_parser as add_study
+
+    add_study(rsub)
+
 
 def scenario_dirs(paths: list[Path]) -> list[Path]:
     """Catalogue folders: each path is one (has scenario.json) or a root of several."""

@@ -1,0 +1,318 @@
+"""The RL study's tables: results.md, results.json, one CSV per table, the learning curves.
+
+Every figure comes with an interval: Student's t 95 % for means (conflicts, returns, route
+completion, speed), Wilson 95 % for collision rates, the bootstrap's 2.5-97.5 % range for a
+minimum return; a metric pools its seeds and each seed is shown as well. The tables:
+
+* reading it honestly: per metric, its check episodes' mean speed and route completion beside
+  SUMO's driver's on the same seeds, so that a stopped policy cannot pass for a safe one;
+* main: mixed, urban, highway (the paper's table, plus route completion and mean speed);
+* cross-city zero-shot: trained on the training scenarios, evaluated on the holdout cities;
+* stress families: collisions per 100 episodes per family and severity;
+* AV penetration: the same policy in a share of the cars, conflicts and returns per share.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim_client.evaluation import _bootstrap_min, learning_curves_png, mean_ci, wilson
+from sim_client.rl import EpisodeRecord
+
+__all__ = ["drives", "stats", "write_study_tables"]
+
+# A controller "drives" when its check episodes cover at least half of what SUMO's driver covers
+# on the same seeds (the issue's target) at a mean speed above a walk.
+MIN_COMPLETION_VS_SUMO = 0.5
+MIN_SPEED_MPS = 1.0
+
+
+def metric_of(controller: str) -> str:
+    """`pora/seed1` -> `pora` (SUMO's driver has no seeds)."""
+    return controller.split("/", 1)[0]
+
+
+def stats(recs: Sequence[EpisodeRecord]) -> dict[str, Any]:
+    """One table cell's figures with their intervals (nan half-widths below two episodes)."""
+    conf = np.array([r.conflicts for r in recs], dtype=float)
+    ret = np.array([r.episode_return for r in recs], dtype=float)
+    k = sum(r.collision for r in recs)
+    lo, hi = wilson(k, len(recs))
+    mlo, mhi = _bootstrap_min(ret)
+    out: dict[str, Any] = {"episodes": len(recs), "seeds": sorted({r.controller for r in recs})}
+    for name, vals in (
+        ("conflicts", conf),
+        ("return", ret),
+        ("route_completion", [r.route_completion for r in recs]),
+        ("mean_speed_mps", [r.mean_speed_mps for r in recs]),
+    ):
+        m, h = mean_ci(vals)
+        out[name] = m
+        out[name + "_ci95"] = h
+    out |= {
+        "return_min": float(ret.min()),
+        "return_min_lo": mlo,
+        "return_min_hi": mhi,
+        "collisions_per_100": 100.0 * k / len(recs),
+        "collisions_lo": 100.0 * lo,
+        "collisions_hi": 100.0 * hi,
+        "arrived_share": float(np.mean([r.arrived for r in recs])),
+    }
+    cand = sum(r.candidates for r in recs)
+    if cand:
+        out["cars_driven_share"] = sum(r.controlled for r in recs) / cand
+        out["cars_decided_per_episode"] = cand / len(recs)
+    return out
+
+
+def _finite(x: Any) -> Any:
+    """NaN (an interval of one episode) as null: results.json stays strict JSON."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
+
+
+def drives(metric_check: Mapping[str, Any], sumo_check: Mapping[str, Any] | None) -> bool:
+    ref = sumo_check["route_completion"] if sumo_check else 1.0
+    return bool(
+        metric_check["mean_speed_mps"] >= MIN_SPEED_MPS
+        and metric_check["route_completion"] >= MIN_COMPLETION_VS_SUMO * ref
+    )
+
+
+def _m(row: Mapping[str, Any], key: str, digits: int = 3) -> str:
+    m, h = row[key], row[key + "_ci95"]
+    return f"{m:.{digits}f}" if not math.isfinite(h) else f"{m:.{digits}f} ± {h:.{digits}f}"
+
+
+def _col(row: Mapping[str, Any]) -> str:
+    return f"{row['collisions_per_100']:.1f} [{row['collisions_lo']:.1f}, {row['collisions_hi']:.1f}]"
+
+
+def _min(row: Mapping[str, Any]) -> str:
+    if not math.isfinite(row["return_min_lo"]):
+        return f"{row['return_min']:.2f}"
+    return f"{row['return_min']:.2f} [{row['return_min_lo']:.2f}, {row['return_min_hi']:.2f}]"
+
+
+def _group(
+    recs: Sequence[EpisodeRecord], key: Callable[[EpisodeRecord], tuple[Any, ...]]
+) -> dict[tuple[Any, ...], list[EpisodeRecord]]:
+    out: dict[tuple[Any, ...], list[EpisodeRecord]] = {}
+    for r in recs:
+        out.setdefault(key(r), []).append(r)
+    return out
+
+
+def _order(metrics: Sequence[str]) -> Callable[[str], tuple[int, str]]:
+    rank = {m: i for i, m in enumerate([*metrics, "sumo"])}
+    return lambda c: (rank.get(metric_of(c), len(rank)), c)
+
+
+def write_study_tables(
+    sections: Mapping[str, Sequence[EpisodeRecord]],
+    cfg: Any,
+    curves: Mapping[str, Path],
+    missing: int = 0,
+) -> Path:
+    """Write every table under cfg.out; returns results.md's path."""
+    out = Path(cfg.out)
+    order = _order(list(cfg.metrics))
+    tables: dict[str, list[dict[str, Any]]] = {}
+
+    def table(
+        name: str, recs: Sequence[EpisodeRecord], key: Callable[[EpisodeRecord], tuple[Any, ...]], cols: Sequence[str]
+    ) -> list[dict[str, Any]]:
+        rows = []
+        for k, sel in _group(recs, key).items():
+            rows.append(dict(zip(cols, k, strict=True)) | stats(sel))
+        rows.sort(key=lambda r: tuple(order(str(r[c])) if c == "controller" else str(r[c]) for c in cols))
+        tables[name] = rows
+        return rows
+
+    pooled = {s: [replace(r, controller=metric_of(r.controller)) for r in recs] for s, recs in sections.items()}
+    lines = [
+        "# RL study",
+        "",
+        f"Metrics {', '.join(cfg.metrics)} x {cfg.seeds} seeds, {cfg.timesteps:,} decision steps each, "
+        f"observation `{cfg.observation}` (the server's frozen encoder for every metric), trained on "
+        f"{', '.join(cfg.scenarios)} at `{cfg.train_level}`; SUMO's driver (`sumo`) is the fixed baseline. "
+        "Means ± Student's t 95 % half-widths; collisions per 100 episodes with a Wilson 95 % interval; "
+        "minimum returns with a bootstrap 95 % range; a metric pools its seeds (each seed shown below).",
+        "",
+    ]
+    if missing:
+        lines += [f"**Incomplete: {missing} planned episodes have not run yet** (rerun `pora rl study` to resume).", ""]
+
+    # -- reading it honestly
+    check = table("check", pooled["check"], lambda r: (r.controller,), ["controller"])
+    by_c = {r["controller"]: r for r in check}
+    sumo = by_c.get("sumo")
+    lines += [
+        "## Reading it honestly: check episodes",
+        "",
+        "| controller | episodes | route completion | mean speed (m/s) | arrived | conflicts / episode | drives? |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    verdicts = []
+    for r in check:
+        ok = "baseline" if r["controller"] == "sumo" else ("yes" if drives(r, sumo) else "**no: stopped or crawling**")
+        if r["controller"] != "sumo":
+            verdicts.append(f"{r['controller']} {r['mean_speed_mps']:.1f} m/s, completion {r['route_completion']:.2f}")
+        lines.append(
+            f"| {r['controller']} | {r['episodes']} | {_m(r, 'route_completion', 2)} | {_m(r, 'mean_speed_mps', 1)} | "
+            f"{r['arrived_share']:.2f} | {_m(r, 'conflicts', 2)} | {ok} |"
+        )
+    if check:
+        ref = (
+            f"SUMO's driver {sumo['mean_speed_mps']:.1f} m/s, completion {sumo['route_completion']:.2f}" if sumo else ""
+        )
+        lines += [
+            "",
+            f"Check episodes: {'; '.join(verdicts)}{' (' + ref + ')' if ref else ''}. A controller 'drives' at "
+            f"{MIN_SPEED_MPS:g} m/s or more and at least {MIN_COMPLETION_VS_SUMO:g} x SUMO's driver's route "
+            "completion; "
+            "one that does not has its low conflict counts below from standing, not from driving safely.",
+        ]
+    lines.append("")
+
+    # -- main
+    main = table(
+        "main",
+        [*pooled["main"], *[replace(r, kind="mixed") for r in pooled["main"]]],
+        lambda r: (r.kind, r.controller),
+        ["kind", "controller"],
+    )
+    for kind in ("mixed", "urban", "highway"):
+        rows = [r for r in main if r["kind"] == kind]
+        if not rows:
+            continue
+        lines += [
+            f"## Main table: {kind}",
+            "",
+            "| controller | episodes | conflicts / episode | eval avg return | eval min return | collisions / 100 | "
+            "route completion | mean speed (m/s) |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        ]
+        for r in rows:
+            lines.append(
+                f"| {r['controller']} | {r['episodes']} | {_m(r, 'conflicts')} | {_m(r, 'return', 2)} | {_min(r)} | "
+                f"{_col(r)} | {_m(r, 'route_completion', 2)} | {_m(r, 'mean_speed_mps', 1)} |"
+            )
+        lines.append("")
+    seeds = table("main_seeds", sections["main"], lambda r: (r.controller,), ["controller"])
+    lines += [
+        "### Each seed (mixed)",
+        "",
+        "| controller | episodes | conflicts / episode | eval avg return | collisions / 100 | route completion | "
+        "mean speed (m/s) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in seeds:
+        lines.append(
+            f"| {r['controller']} | {r['episodes']} | {_m(r, 'conflicts')} | {_m(r, 'return', 2)} | {_col(r)} | "
+            f"{_m(r, 'route_completion', 2)} | {_m(r, 'mean_speed_mps', 1)} |"
+        )
+    lines.append("")
+
+    # -- zero-shot
+    zs = pooled["zero_shot"]
+    zrows = table(
+        "zero_shot",
+        [*zs, *[replace(r, scenario="all cities") for r in zs]],
+        lambda r: (r.scenario, r.controller),
+        ["scenario", "controller"],
+    )
+    lines += [
+        "## Cross-city zero-shot (holdout cities, never trained on)",
+        "",
+        "| city | controller | episodes | conflicts / episode | eval avg return | collisions / 100 | "
+        "route completion | mean speed (m/s) |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in sorted(zrows, key=lambda r: (r["scenario"] == "all cities", r["scenario"], order(r["controller"]))):
+        lines.append(
+            f"| {r['scenario']} | {r['controller']} | {r['episodes']} | {_m(r, 'conflicts')} | {_m(r, 'return', 2)} | "
+            f"{_col(r)} | {_m(r, 'route_completion', 2)} | {_m(r, 'mean_speed_mps', 1)} |"
+        )
+    lines.append("")
+
+    # -- stress
+    srows = table(
+        "stress", pooled["stress"], lambda r: (r.family, r.severity, r.controller), ["family", "severity", "controller"]
+    )
+    lines += [
+        "## Stress families",
+        "",
+        "| family | severity | controller | episodes | collisions / 100 | conflicts / episode | route completion |",
+        "| --- | ---: | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for r in srows:
+        lines.append(
+            f"| {r['family']} | {r['severity']:g} | {r['controller']} | {r['episodes']} | {_col(r)} | "
+            f"{_m(r, 'conflicts')} | {_m(r, 'route_completion', 2)} |"
+        )
+    lines.append("")
+
+    # -- penetration
+    prows = table(
+        "penetration", pooled["penetration"], lambda r: (r.controller, r.penetration), ["controller", "penetration"]
+    )
+    radius = cfg.penetration_radius_m
+    lines += [
+        "## AV penetration (the same policy in a share of the cars)",
+        "",
+        "Cars decided once, seeded, when first "
+        + (f"within {radius:g} m of the AV" if radius is not None else "seen in the network")
+        + "; the AV's own conflicts and returns. `cars driven` = controlled / decided cars.",
+        "",
+        "| controller | penetration | episodes | cars driven | conflicts / episode | eval avg return | "
+        "eval min return | collisions / 100 | route completion |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in prows:
+        driven = (
+            f"{r['cars_driven_share']:.2f} of {r['cars_decided_per_episode']:.1f}" if "cars_driven_share" in r else "0"
+        )
+        lines.append(
+            f"| {r['controller']} | {100 * r['penetration']:.0f} % | {r['episodes']} | {driven} | "
+            f"{_m(r, 'conflicts')} | {_m(r, 'return', 2)} | {_min(r)} | {_col(r)} | {_m(r, 'route_completion', 2)} |"
+        )
+    lines.append("")
+
+    # -- curves
+    png = out / "learning_curves.png"
+    present = {k: v for k, v in curves.items() if v.exists()}
+    if present:
+        learning_curves_png(present, png)
+        lines += [
+            "## Learning curves (each seed; returns and route completion per rollout)",
+            "",
+            f"![learning curves]({png.name})",
+            "",
+        ]
+
+    for name, rows in tables.items():
+        if rows:
+            with (out / f"{name}.csv").open("w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))
+                w.writeheader()
+                for row in rows:
+                    w.writerow({k: (";".join(v) if isinstance(v, list) else v) for k, v in row.items()})
+    doc = {"missing_episodes": missing, "tables": _finite(tables)}
+    (out / "results.json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+    path = out / "results.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
