@@ -85,6 +85,7 @@ class StudyConfig:
     workers: int = 1
     ray_address: str | None = None
     holdout_data: Path | None = None  # the reference-data folder for the holdout build (default ../shared/data)
+    catalogue_duration_s: float = 3600.0  # s of demand in the catalogues the study builds
 
 
 @dataclass
@@ -114,7 +115,9 @@ def prepare_catalogues(cfg: StudyConfig) -> tuple[list[Path], list[Path]]:
     cat = cfg.catalogue or cfg.out / "catalogue"
     have = {p.name for p in _built(cat)}
     if cfg.catalogue is None and not set(cfg.scenarios) <= have:
-        build_catalogue(cat, seed=0, only=[s for s in cfg.scenarios if s not in have])
+        build_catalogue(
+            cat, seed=0, only=[s for s in cfg.scenarios if s not in have], duration_s=cfg.catalogue_duration_s
+        )
     train_dirs = [cat / s for s in cfg.scenarios]
     missing = [str(p) for p in train_dirs if not (p / "scenario.json").exists()]
     if missing:
@@ -124,7 +127,7 @@ def prepare_catalogues(cfg: StudyConfig) -> tuple[list[Path], list[Path]]:
         raise ValueError(f"--scenarios: {', '.join(held)} are holdout scenarios (evaluation only): refusing to train")
     hold = cfg.holdout or cfg.out / "holdout"
     if cfg.holdout is None and not _built(hold):
-        build_holdout_catalogue(hold, seed=0, data_dir=cfg.holdout_data)
+        build_holdout_catalogue(hold, seed=0, data_dir=cfg.holdout_data, duration_s=cfg.catalogue_duration_s)
     hold_dirs = _built(hold)
     if not hold_dirs:
         raise ValueError(f"--holdout {hold}: no scenario (build it with `pora sim scenarios --holdout`)")
@@ -293,6 +296,8 @@ def run_study(
             total=len(keys), initial=report.episodes_kept, desc="study episodes", unit="ep", disable=not progress
         )
         with path.open("a") as f:
+            if path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+                f.write("\n")  # after a torn last line (a sitting killed mid-write): a line of its own
 
             def record(j: int, rec: EpisodeRecord) -> None:
                 i = ready[j]

@@ -1,0 +1,180 @@
+"""`pora rl study` end to end on real SUMO and a real `pora serve`: a tiny study (2 metrics x 1
+seed x 128 steps, one episode per cell) trains, evaluates and writes every table; killed in its
+evaluation and rerun, it keeps what was finished, skips the trainings and gives the same tables.
+Zero-shot runs only on holdout cities, and training refuses them."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from rl_helpers import ROOT, Server
+
+from service.cli.main import main
+from sim_client.rl import TrainConfig, train
+from sim_client.rl_study import StudyConfig, is_holdout, load_records, prepare_catalogues, run_study
+from sim_client.scenarios import build_holdout_catalogue, default_data_dir
+
+CITIES = {"sumo-i210-pasadena", "osm-west-oakland"}
+
+
+@pytest.fixture(scope="module")
+def holdout_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The product's data folder with two of the holdout cities (the study imports them itself)."""
+    src = default_data_dir() / "holdout"
+    data = tmp_path_factory.mktemp("holdout-data")
+    (data / "holdout" / "sumo").mkdir(parents=True)
+    (data / "holdout" / "osm").mkdir()
+    (data / "holdout" / "sumo" / "i210-pasadena").symlink_to(src / "sumo" / "i210-pasadena")
+    (data / "holdout" / "osm" / "west-oakland.osm").symlink_to(src / "osm" / "west-oakland.osm")
+    return data
+
+
+def tiny(out: Path, server: Server, catalogue: dict[str, Path], holdout_data: Path) -> StudyConfig:
+    return StudyConfig(
+        out=out,
+        server_url=server.url,
+        catalogue=catalogue["gen-signalised-4way"].parent,
+        holdout_data=holdout_data,
+        scenarios=("gen-signalised-4way",),
+        metrics=("ttc2", "ttc1"),
+        seeds=1,
+        timesteps=128,
+        observation="state",
+        n_steps=64,
+        checkpoint_every=64,
+        levels=("free",),
+        episodes=1,
+        zero_shot_episodes=1,
+        stress=("braking",),
+        severities=(0.9,),
+        stress_episodes=1,
+        penetration=(0.0, 0.5),
+        penetration_radius_m=None,
+        penetration_episodes=1,
+        warmup_s=20.0,
+        max_episode_s=10.0,
+        catalogue_duration_s=300.0,
+    )
+
+
+def test_tiny_study_end_to_end_then_killed_and_resumed(
+    server: Server, catalogue: dict[str, Path], holdout_data: Path, tmp_path: Path
+) -> None:
+    cfg = tiny(tmp_path / "study", server, catalogue, holdout_data)
+    first = run_study(cfg, progress=False, log=lambda _m: None)
+    assert first.trained == ["ttc2-seed0", "ttc1-seed0"] and first.episodes_kept == 0
+    # check 3 + main 3 + zero-shot 3 x 2 cities + stress 3 + penetration 2 x 2
+    assert first.episodes_run == 3 + 3 + 6 + 3 + 4
+    out = cfg.out
+    text = (out / "results.md").read_text()
+    for heading in (
+        "Reading it honestly",
+        "Main table: mixed",
+        "Main table: urban",
+        "Each seed",
+        "Cross-city zero-shot",
+        "Stress families",
+        "AV penetration",
+        "Learning curves",
+    ):
+        assert heading in text
+    assert "Incomplete" not in text
+    assert (out / "learning_curves.png").stat().st_size > 1000
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["missing_episodes"] == 0
+    for name in ("check", "main", "zero_shot", "stress", "penetration"):
+        assert (out / f"{name}.csv").exists() and doc["tables"][name]
+
+    # Zero-shot ran on the holdout cities only, split by city; nothing else touched them.
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    zero_shot = [r["record"] for r in rows if r["section"] == "zero_shot"]
+    assert {r["scenario"] for r in zero_shot} == CITIES
+    assert all(is_holdout(out / "holdout" / r["scenario"]) for r in zero_shot)
+    assert all(r["record"]["scenario"] == "gen-signalised-4way" for r in rows if r["section"] != "zero_shot")
+    assert {r["scenario"] for r in doc["tables"]["zero_shot"]} == CITIES | {"all cities"}
+    # Penetration 0 % is the single-AV episode of the same seed; 50 % drove cars.
+    pen = {
+        (r["record"]["controller"], r["record"]["penetration"]): r["record"]
+        for r in rows
+        if r["section"] == "penetration"
+    }
+    main_ep = {r["record"]["controller"]: r["record"] for r in rows if r["section"] == "main"}
+    for c in ("ttc2/seed0", "ttc1/seed0"):
+        assert pen[(c, 0.0)]["episode_return"] == main_ep[c]["episode_return"]
+        assert pen[(c, 0.0)]["controlled"] == 0 and pen[(c, 0.5)]["controlled"] > 0
+
+    # A later sitting killed in its evaluation: the last 5 episodes lost, a torn line left behind.
+    lines = (out / "episodes.jsonl").read_text().splitlines(keepends=True)
+    (out / "episodes.jsonl").write_text("".join(lines[:-5]) + lines[-5][: len(lines[-5]) // 2])
+    (out / "results.md").unlink()
+    models = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/model.zip")}
+    cmd = [
+        sys.executable, "-m", "service.cli.main", "rl", "study", str(out), "--server", server.url,
+        "--catalogue", str(cfg.catalogue), "--holdout", str(out / "holdout"), "--scenarios", "gen-signalised-4way",
+        "--metrics", "ttc2,ttc1", "--seeds", "1", "--timesteps", "128", "--observation", "state",
+        "--n-steps", "64", "--checkpoint-every", "64", "--levels", "free", "--episodes", "1",
+        "--zero-shot-episodes", "1", "--stress", "braking", "--severity", "0.9", "--stress-episodes", "1",
+        "--penetration", "0,50%", "--all-cars", "--penetration-episodes", "1", "--warmup-s", "20",
+        "--max-episode-s", "10", "--quiet",
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 240
+    while len(load_records(out / "episodes.jsonl")) < len(lines) - 4 and time.monotonic() < deadline:
+        assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert not (out / "results.md").exists()
+    kept = len(load_records(out / "episodes.jsonl"))
+    assert len(lines) - 4 <= kept < len(lines)
+
+    again = run_study(cfg, progress=False, log=lambda _m: None)
+    assert again.trained == [] and again.skipped == ["ttc2-seed0", "ttc1-seed0"]
+    assert again.episodes_kept == kept and again.episodes_run == len(lines) - kept
+    assert {p: p.stat().st_mtime_ns for p in models} == models  # nothing retrained
+    assert (out / "results.md").read_text() == text  # the same tables
+    done = run_study(cfg, progress=False, log=lambda _m: None)
+    assert done.episodes_run == 0 and (out / "results.md").read_text() == text
+
+
+def test_training_refuses_holdout_scenarios(catalogue: dict[str, Path], holdout_data: Path, tmp_path: Path) -> None:
+    hold = tmp_path / "holdout"
+    build_holdout_catalogue(hold, seed=0, data_dir=holdout_data, duration_s=300.0)
+    city = hold / "osm-west-oakland"
+    study = StudyConfig(out=tmp_path / "s", catalogue=hold, holdout=hold, scenarios=("osm-west-oakland",))
+    with pytest.raises(ValueError, match=r"holdout scenarios \(evaluation only\): refusing to train"):
+        prepare_catalogues(study)
+    with pytest.raises(ValueError, match="refusing to train on holdout"):
+        train(TrainConfig(metric="ttc2", scenarios=[city], out_dir=tmp_path / "run", observation="state"))
+    assert not (tmp_path / "run").exists()
+    # Nor does zero-shot take training scenarios for holdout cities.
+    train_root = catalogue["gen-signalised-4way"].parent
+    mixed = StudyConfig(
+        out=tmp_path / "m", catalogue=train_root, holdout=train_root, scenarios=("gen-signalised-4way",)
+    )
+    with pytest.raises(ValueError, match="are not holdout scenarios"):
+        prepare_catalogues(mixed)
+
+
+def test_study_errors_name_the_bad_option(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    for argv, option in (
+        (["--penetration", "0,1.5"], "--penetration"),
+        (["--metrics", "pora,speed"], "--metrics"),
+        (["--stress", "hail"], "--stress"),
+        (["--seeds", "0"], "--seeds"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main(["rl", "study", str(tmp_path / "s"), *argv])
+        assert exc.value.code == 2
+        assert option in capsys.readouterr().err
+    assert main(["rl", "study", str(tmp_path / "s"), "--levels", "free,rush"]) == 2
+    assert "--levels" in capsys.readouterr().err
+    assert main(["rl", "study", str(tmp_path / "s"), "--holdout", str(tmp_path / "none")]) == 2
+    assert "--holdout" in capsys.readouterr().err
