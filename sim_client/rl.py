@@ -40,7 +40,7 @@ __all__ = [
 ]
 
 
-# The scenarios the RL study trains on (scripts/rl_study, `pora sim scenarios` names): one urban,
+# The scenarios the RL study trains on (`pora rl study`, `pora sim scenarios` names): one urban,
 # one highway. The reward's test shows on each that standing still earns less than SUMO's driver.
 DEFAULT_TRAINING_SCENARIOS: tuple[str, ...] = ("gen-signalised-4way", "gen-highway-3lane")
 
