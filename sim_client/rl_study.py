@@ -20,6 +20,7 @@ resumes) plus the trained steps of its policy (a longer budget evaluates the lon
 from __future__ import annotations
 
 import json
+import zipfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
@@ -166,6 +167,27 @@ def _done_steps(run: Path) -> int:
     return int(json.loads(f.read_text())["timesteps"]) if f.exists() else -1
 
 
+def _model_steps(model: Path) -> int:
+    """The decision steps a saved SB3 model was trained for (its zip's "data", without torch)."""
+    try:
+        with zipfile.ZipFile(model) as z:
+            return int(json.loads(z.read("data"))["num_timesteps"])
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return -1
+
+
+def _finished(tc: TrainConfig) -> bool:
+    """done.json says so, or (a sitting killed between saving the model and writing done.json)
+    the final model.zip holds the whole budget: then done.json is written now, and the model is
+    not overwritten by a retrain from an earlier checkpoint."""
+    if _done_steps(tc.out_dir) >= tc.timesteps and (tc.out_dir / "model.zip").exists():
+        return True
+    if _model_steps(tc.out_dir / "model.zip") >= tc.timesteps:
+        (tc.out_dir / "done.json").write_text(json.dumps({"timesteps": tc.timesteps}) + "\n")
+        return True
+    return False
+
+
 def plan_episodes(
     cfg: StudyConfig, train_dirs: Sequence[Path], hold_dirs: Sequence[Path]
 ) -> list[tuple[str, EpisodeTask]]:
@@ -276,7 +298,7 @@ def run_study(
     if not tables_only:
         for i, tc in enumerate(trainings, 1):
             name = tc.out_dir.name
-            if _done_steps(tc.out_dir) >= cfg.timesteps and (tc.out_dir / "model.zip").exists():
+            if _finished(tc):
                 report.skipped.append(name)
                 continue
             log(f"pora rl study: training {i}/{len(trainings)} {name} ({cfg.timesteps} steps)")

@@ -140,8 +140,12 @@ def test_tiny_study_end_to_end_then_killed_and_resumed(
     assert again.episodes_kept == kept and again.episodes_run == len(lines) - kept
     assert {p: p.stat().st_mtime_ns for p in models} == models  # nothing retrained
     assert (out / "results.md").read_text() == text  # the same tables
+    # Killed between saving a final model and writing its done.json: the model is kept, not retrained.
+    (out / "runs" / "ttc1-seed0" / "done.json").unlink()
     done = run_study(cfg, progress=False, log=lambda _m: None)
-    assert done.episodes_run == 0 and (out / "results.md").read_text() == text
+    assert done.trained == [] and done.episodes_run == 0 and (out / "results.md").read_text() == text
+    assert {p: p.stat().st_mtime_ns for p in models} == models
+    assert (out / "runs" / "ttc1-seed0" / "done.json").exists()
 
 
 def test_training_refuses_holdout_scenarios(catalogue: dict[str, Path], holdout_data: Path, tmp_path: Path) -> None:
