@@ -134,6 +134,9 @@ def test_tiny_study_end_to_end_then_killed_and_resumed(
     assert not (out / "results.md").exists()
     kept = len(load_records(out / "episodes.jsonl"))
     assert len(lines) - 4 <= kept < len(lines)
+    partial = run_study(cfg, progress=False, tables_only=True, log=lambda _m: None)
+    assert partial.episodes_run == 0 and partial.trained == []
+    assert f"Incomplete: {len(lines) - kept} planned episodes" in (out / "results.md").read_text()
 
     again = run_study(cfg, progress=False, log=lambda _m: None)
     assert again.trained == [] and again.skipped == ["ttc2-seed0", "ttc1-seed0"]
