@@ -88,6 +88,8 @@ class ControlledCar:
     t_start: float
     time_limit_s: float
     length_m: float
+    # The action held until the next decision; a car taken over between two decisions holds
+    # the zero action (its speed, along its route) until the next one.
     action: tuple[float, float] = (0.0, 0.0)
 
     def progress(self, x: float, y: float) -> tuple[float, float, float]:

@@ -162,7 +162,8 @@ def make_env(configs: list[EnvConfig], seed: int) -> Callable[..., gym.Env]:
 def train(cfg: TrainConfig, progress: bool = True) -> Path:
     """Train (or resume) a PPO controller; returns the final model's path. Holdout scenarios
     (scenario.json "holdout": true) are evaluation only: training on one is refused."""
-    held = [Path(s).name for s in cfg.scenarios if json.loads((Path(s) / "scenario.json").read_text()).get("holdout")]
+    metas = [Path(s) / "scenario.json" for s in cfg.scenarios]
+    held = [m.parent.name for m in metas if m.exists() and json.loads(m.read_text()).get("holdout")]
     if held:
         raise ValueError(f"refusing to train on holdout scenarios (evaluation only): {', '.join(held)}")
     from stable_baselines3 import PPO
@@ -362,25 +363,25 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
         # Controlled cars far from the AV need their own neighbours: SUMO reports every vehicle.
         sumo_states="all" if task.penetration is not None else "around_av",
     )
+    if task.penetration is not None and task.policy == "sumo":
+        raise ValueError("AV penetration needs a policy to drive the cars: a PPO .zip or cruise")
     model = None
     if task.policy not in ("sumo", "cruise"):
         from stable_baselines3 import PPO
 
         model = PPO.load(task.policy, device="cpu")
-    env: gym.Env = PoraDrivingEnv(cfg)
+    driving = PoraDrivingEnv(cfg)
+    env: gym.Env = driving
     if task.penetration is not None:
-        if task.policy == "sumo":
-            raise ValueError("AV penetration needs a policy to drive the cars: a PPO .zip or cruise")
         from sim_client.penetration import PenetrationSpec, PenetrationWrapper
 
         def fleet_policy(obs: np.ndarray) -> np.ndarray:
+            """The AV's policy for every controlled car at once (cruise: the zero action)."""
             if model is None:
                 return np.zeros((len(obs), 2), dtype=np.float32)
             return np.asarray(model.predict(obs, deterministic=True)[0])
 
-        inner = env
-        assert isinstance(inner, PoraDrivingEnv)
-        env = PenetrationWrapper(inner, fleet_policy, PenetrationSpec(task.penetration, task.penetration_radius_m))
+        env = PenetrationWrapper(driving, fleet_policy, PenetrationSpec(task.penetration, task.penetration_radius_m))
     try:
         obs, _ = env.reset(seed=task.seed)
         info: dict[str, Any] = {}
