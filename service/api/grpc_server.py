@@ -231,8 +231,15 @@ class GrpcServer:
 
 
 def build_grpc_server(
-    rt: Runtime, host: str, port: int, tls_cert: Path | None = None, tls_key: Path | None = None
+    rt: Runtime,
+    host: str,
+    port: int,
+    tls_cert: Path | None = None,
+    tls_key: Path | None = None,
+    *,
+    reuse_port: bool = False,
 ) -> GrpcServer:
+    """The server, bound (not started). `reuse_port`: share the port with sibling server processes."""
     if (tls_cert is None) != (tls_key is None):
         raise ValueError("gRPC TLS needs both --tls-cert and --tls-key")
     max_msg = rt.limits.max_body_bytes
@@ -241,8 +248,9 @@ def build_grpc_server(
         options=[
             ("grpc.max_receive_message_length", max_msg),
             ("grpc.max_send_message_length", 64 * 1024 * 1024),
-            # grpc sets SO_REUSEPORT by default: a second server on a busy port would start and share it.
-            ("grpc.so_reuseport", 0),
+            # grpc sets SO_REUSEPORT by default: a second server on a busy port would start and share it. Only
+            # sibling processes of one `pora serve --processes N` share it (their parent checked it was free).
+            ("grpc.so_reuseport", 1 if reuse_port else 0),
         ],
     )
     pb_grpc.add_PoraServiceServicer_to_server(PoraServicer(rt), server)

@@ -94,9 +94,7 @@ class Runtime:
         self.http_port: int | None = None
         self.grpc_port: int | None = None
         info = self.engine.model_info()
-        self.metrics.model.info(
-            {"name": info.name, "version": info.version, "source": loaded.source, "requested": loaded.requested}
-        )
+        self.metrics.set_model(info.name, info.version, loaded.source, loaded.requested)
 
     def at_capacity(self) -> bool:
         if self.in_flight >= self.max_in_flight:

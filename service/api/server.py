@@ -76,8 +76,17 @@ async def serve(
     stop: asyncio.Event | None = None,
     on_ready: Callable[[Runtime, Ports], None] | None = None,
     handle_signals: bool = False,
+    sock: socket.socket | None = None,
+    process_index: int | None = None,
 ) -> int:
-    """Run until `stop` is set (or SIGTERM/SIGINT with `handle_signals`); returns an exit code."""
+    """Run until `stop` is set (or SIGTERM/SIGINT with `handle_signals`); returns an exit code.
+
+    `sock` and `process_index`: one of several server processes (service/api/processes.py). REST
+    accepts on `sock`, the listener the parent bound before forking (every process accepts from
+    its one queue); gRPC binds `settings.grpc_port` with SO_REUSEPORT beside its siblings (the
+    kernel spreads connections over them). The ready line then names the process, and the
+    parent announces the service once every process is ready.
+    """
     stop = stop or asyncio.Event()
     rt = Runtime(settings, loaded or load_model(settings.model, settings.model_store))
     loop = asyncio.get_running_loop()
@@ -85,10 +94,15 @@ async def serve(
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop.set)
     # Bind both ports before starting anything, so a port in use fails cleanly and at once.
-    sock = _bind(settings.host, settings.http_port)
+    sock = sock or _bind(settings.host, settings.http_port)
     try:
         grpc_srv: GrpcServer = build_grpc_server(
-            rt, settings.host, settings.grpc_port, settings.tls_cert, settings.tls_key
+            rt,
+            settings.host,
+            settings.grpc_port,
+            settings.tls_cert,
+            settings.tls_key,
+            reuse_port=process_index is not None,
         )
     except BaseException:
         sock.close()
@@ -127,7 +141,12 @@ async def serve(
         await grpc_srv.set_serving(True)
         rt.set_ready(True)
         log.info("admission: %s", rt.wait.describe(rt.max_in_flight))
-        log.info("ready: REST on %s, gRPC on %s (model %s)", ports.http_url, ports.grpc_target, rt.engine.model_info())
+        if process_index is None:
+            log.info(
+                "ready: REST on %s, gRPC on %s (model %s)", ports.http_url, ports.grpc_target, rt.engine.model_info()
+            )
+        else:
+            log.info("process %d serving: REST on %s, gRPC on %s", process_index, ports.http_url, ports.grpc_target)
         if on_ready is not None:
             on_ready(rt, ports)
         await stop.wait()

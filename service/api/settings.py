@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import os
+from dataclasses import dataclass
 from pathlib import Path
 
 from pydantic import Field
@@ -9,7 +12,31 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service.contract.limits import Limits
 
-__all__ = ["ServerSettings"]
+__all__ = ["Layout", "ServerSettings", "available_cpus"]
+
+
+def available_cpus() -> int:
+    """The CPUs this process may use: its affinity, capped by a cgroup v2 CPU quota (a container's CPU limit)."""
+    n = len(os.sched_getaffinity(0))
+    try:
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()
+        if quota != "max":
+            n = min(n, max(1, math.ceil(int(quota) / int(period))))
+    except (OSError, ValueError):
+        pass
+    return n
+
+
+@dataclass(frozen=True)
+class Layout:
+    """How `pora serve` spreads inference: `processes` server processes of `threads` torch threads each."""
+
+    processes: int
+    threads: int
+    reason: str
+
+    def describe(self) -> str:
+        return f"threads x processes chosen: {self.threads} x {self.processes} ({self.reason})"
 
 
 class ServerSettings(BaseSettings):
@@ -29,7 +56,10 @@ class ServerSettings(BaseSettings):
     # whatever a service time is on this machine and model (the issue's "accepted p99 <= 3 x the one-client p50").
     queue_wait_factor: float = Field(default=2.0, ge=0)
     workers: int = Field(default=1, ge=1)  # inference threads; each runs torch with `threads` threads
-    threads: int | None = Field(default=None, ge=1)  # torch threads; None: the CPUs this process may run on
+    # Server processes forked after the model is loaded (`pora serve` only; service/api/processes.py) and torch
+    # threads in each. None: chosen from the CPUs (`layout`): one single-thread process per CPU by default.
+    processes: int | None = Field(default=None, ge=1)
+    threads: int | None = Field(default=None, ge=1)  # torch threads; None: see `layout` (in-process: the CPUs)
     request_timeout_s: float = Field(default=30.0, gt=0)  # default per-request deadline
     api_keys: str = ""  # comma-separated; PORA_API_KEYS
     api_key_file: Path | None = None  # one key per line; '#' starts a comment
@@ -45,6 +75,25 @@ class ServerSettings(BaseSettings):
     max_map_points: int = Field(default=Limits().max_map_points, gt=0)
     max_candidates: int = Field(default=Limits().max_candidates, gt=0)
     log_level: str = "info"
+
+    def layout(self) -> Layout:
+        """Processes and torch threads: as given, else from the CPUs available.
+
+        Neither given: one single-thread process per CPU. On the 2-core AMD EPYC VM that layout, 2 x 1,
+        costs the CPU of one single-thread call per request (two torch threads spin OpenMP's waiting
+        thread: about twice the CPU) and so answers the most requests at 32 clients (docs/server.md,
+        "Worker processes"). One given: the CPUs divided by it.
+        """
+        cpus = available_cpus()
+        procs, threads = self.processes, self.threads
+        if procs is None and threads is None:
+            return Layout(cpus, 1, f"{cpus} CPU(s): one single-thread process per CPU, the layout measured best")
+        if procs is None:
+            assert threads is not None
+            return Layout(max(1, cpus // threads), threads, f"--threads {threads} on {cpus} CPU(s)")
+        if threads is None:
+            return Layout(procs, max(1, cpus // procs), f"--processes {procs} on {cpus} CPU(s)")
+        return Layout(procs, threads, "both given")
 
     def limits(self) -> Limits:
         return Limits(

@@ -1,4 +1,4 @@
-"""`pora serve`: REST (uvicorn) and gRPC (grpc.aio) in one process on one event loop."""
+"""`pora serve`: REST (uvicorn) and gRPC (grpc.aio) on one event loop per server process."""
 
 from __future__ import annotations
 
@@ -17,9 +17,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "serve",
         help="run the REST and gRPC server",
         description=(
-            "Serve POST /heatmaps, /pora, /surrogates, /encode (REST) and pora.v1.PoraService (gRPC) on one "
-            "inference core. Every flag also reads PORA_<NAME> from the environment (e.g. PORA_API_KEYS, "
-            "PORA_HTTP_PORT); flags win. SIGTERM: health turns NOT_SERVING, in-flight requests finish, exit 0."
+            "Serve POST /heatmaps, /pora, /surrogates, /encode (REST) and pora.v1.PoraService (gRPC). Each "
+            "server process runs both on one event loop over one inference core; by default one single-thread "
+            "process per CPU (the start-up log says the threads x processes chosen). Every flag also reads "
+            "PORA_<NAME> from the environment (e.g. PORA_API_KEYS, PORA_HTTP_PORT, PORA_PROCESSES); flags win. "
+            "SIGTERM: health turns NOT_SERVING, in-flight requests finish, exit 0."
         ),
     )
     p.add_argument("--host", help="address to bind (default 127.0.0.1; 0.0.0.0 in a container)")
@@ -45,8 +47,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the same bound in service times, measured as the server runs (default 2: an accepted request is "
         "answered within about three; 0: off, only the length bound); with both, the smaller wins",
     )
-    p.add_argument("--workers", type=int, help="inference threads (default 1)")
-    p.add_argument("--threads", type=int, help="torch threads (default: the CPUs this process may run on)")
+    p.add_argument(
+        "--processes",
+        type=int,
+        help="server processes, forked after the model is loaded so they share its weights, each serving REST and "
+        "gRPC on the same ports (default: one per CPU when --threads is not given, else CPUs // threads; "
+        "1: no fork)",
+    )
+    p.add_argument("--workers", type=int, help="inference threads per process (default 1)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="torch threads per process (default 1 with one process per CPU; with --processes P, CPUs // P)",
+    )
     p.add_argument("--request-timeout-s", type=float, help="default per-request deadline, s (default 30)")
     p.add_argument("--api-key-file", type=Path, help="file of API keys, one per line (also PORA_API_KEYS)")
     p.add_argument("--tls-cert", type=Path, help="gRPC TLS certificate chain (PEM)")
@@ -69,12 +82,22 @@ def _run(args: argparse.Namespace) -> int:
         settings = ServerSettings(**overrides)
     except ValidationError as exc:
         raise BadInput(str(exc)) from None
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    layout = settings.layout()
+    pid = " [%(process)d]" if layout.processes > 1 else ""
+    logging.basicConfig(
+        level=settings.log_level.upper(), format=f"%(asctime)s %(levelname)s %(name)s{pid}: %(message)s"
+    )
     try:
         loaded = load_model(settings.model, settings.model_store)
     except Exception as exc:  # missing or refused (hash mismatch): refuse to start, with the reason
         raise BadInput(f"cannot load model {settings.model!r}: {exc}") from None
     try:
+        if layout.processes > 1:
+            from service.api.processes import serve_processes
+
+            return serve_processes(settings, loaded, layout)
+        logging.getLogger("pora.server").info(layout.describe())
+        settings = settings.model_copy(update={"threads": layout.threads})
         return asyncio.run(serve(settings, loaded=loaded, handle_signals=True))
     except (OSError, RuntimeError) as exc:  # a port in use (grpc raises RuntimeError), a bad address
         print(f"pora serve: error: {exc}", file=sys.stderr)
