@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -21,8 +22,11 @@ __all__ = [
     "machine_key",
     "print_table",
     "process_cpu_s",
+    "process_tree",
     "start_server",
     "time_call",
+    "tree_cpu_s",
+    "tree_memory_mib",
     "write_results",
 ]
 
@@ -54,8 +58,53 @@ def process_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
 
 
+def process_tree(pid: int) -> list[int]:
+    """`pid` and its descendants (a `pora serve --processes N` parent and its server processes), from /proc."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        for task in Path(f"/proc/{p}/task").glob("*/children"):
+            with contextlib.suppress(OSError):
+                todo += [int(c) for c in task.read_text().split()]
+    return out
+
+
+def tree_cpu_s(pid: int) -> float:
+    """CPU seconds the process tree under `pid` has used so far (its live processes)."""
+    total = 0.0
+    for p in process_tree(pid):
+        with contextlib.suppress(OSError):  # exited meanwhile
+            total += process_cpu_s(p)
+    return total
+
+
+def tree_memory_mib(pid: int) -> dict[str, float]:
+    """The tree's RSS, PSS and peak RSS (VmHWM), each summed over its processes, in MiB.
+
+    RSS counts a page shared by forked processes once in each of them; PSS divides it among them, so
+    the PSS sum is what the tree takes from the machine.
+    """
+    rss = pss = peak = 0.0
+    for p in process_tree(pid):
+        try:
+            for line in Path(f"/proc/{p}/smaps_rollup").read_text().splitlines():
+                key, _, val = line.partition(":")
+                if key == "Rss":
+                    rss += int(val.split()[0]) / 1024
+                elif key == "Pss":
+                    pss += int(val.split()[0]) / 1024
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                key, _, val = line.partition(":")
+                if key == "VmHWM":
+                    peak += int(val.split()[0]) / 1024
+        except OSError:
+            pass
+    return {"rss_mib": rss, "pss_mib": pss, "peak_rss_mib": peak, "processes": float(len(process_tree(pid)))}
+
+
 class CpuClock:
-    """Wall time and the CPU time of this process and of a server process, between two reads.
+    """Wall time and the CPU time of this process and of a server's process tree, between two reads.
 
     What a throughput target needs besides latency: a closed loop cannot exceed
     cores / (CPU per request), however the work is scheduled, so the CPU a request costs at
@@ -67,7 +116,7 @@ class CpuClock:
         self._start = self._read()
 
     def _read(self) -> tuple[float, float, float]:
-        return time.perf_counter(), time.process_time(), process_cpu_s(self.server_pid)
+        return time.perf_counter(), time.process_time(), tree_cpu_s(self.server_pid)
 
     def cores_busy(self) -> dict[str, float]:
         """Since construction: the cores this process (client) and the server kept busy on average."""

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import machine, print_table, process_cpu_s, start_server, write_results
+from bench.common import machine, print_table, process_cpu_s, start_server, tree_cpu_s, write_results
 
 TARGET_STEPS_PER_S_PER_CORE = {"pora": 100.0, "ttc1": 200.0, "ttc2": 200.0, "density": 100.0}
 
@@ -97,11 +97,11 @@ def _env_steps(cfg: Any, steps: int, server_pid: int) -> dict[str, float]:
         wall = cpu = server_cpu = 0.0
         resets = 0
         for _ in range(steps):
-            t, c, sc = time.perf_counter(), time.process_time(), process_cpu_s(server_pid)
+            t, c, sc = time.perf_counter(), time.process_time(), tree_cpu_s(server_pid)
             _, _, term, trunc, _ = env.step(zero)
             wall += time.perf_counter() - t
             cpu += time.process_time() - c
-            server_cpu += process_cpu_s(server_pid) - sc  # in clock ticks (10 ms): summed over the steps
+            server_cpu += tree_cpu_s(server_pid) - sc  # in clock ticks (10 ms): summed over the steps
             if term or trunc:
                 # An episode's start (30 s of SUMO warm-up) is not a decision step: left out of the
                 # timing (and of the waits), counted in "resets"; episodes/s below include it.
@@ -192,12 +192,12 @@ def _vec_rate(cfg: Any, steps: int, n_envs: int, batched: bool, server_pid: int,
         for _ in range(5):
             vec.step(zero)
         jobs0, alone0 = _batch_counts(url)
-        cpu0 = time.process_time() + sum(process_cpu_s(p) for p in pids) + process_cpu_s(server_pid)
+        cpu0 = time.process_time() + sum(process_cpu_s(p) for p in pids) + tree_cpu_s(server_pid)
         t = time.perf_counter()
         for _ in range(steps):
             vec.step(zero)
         wall = time.perf_counter() - t
-        cpu = time.process_time() + sum(process_cpu_s(p) for p in pids) + process_cpu_s(server_pid) - cpu0
+        cpu = time.process_time() + sum(process_cpu_s(p) for p in pids) + tree_cpu_s(server_pid) - cpu0
         jobs1, alone1 = _batch_counts(url)
     finally:
         vec.close()

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import CpuClock, machine, print_table, write_results
+from bench.common import CpuClock, machine, print_table, process_tree, tree_cpu_s, tree_memory_mib, write_results
 
 READY = re.compile(r"ready: REST on (http://\S+), gRPC on (\S+) ")
 TARGETS = {"overhead_p50_ms": 2.0, "throughput_c32_over_c1": 2.0, "rss_mib": 1024.0, "rest_c1_alone_p50_ms": 25.0}
@@ -47,8 +47,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32], help="closed-loop clients per level")
     p.add_argument("--overload", type=int, default=128, help="clients for the overload level (0 to skip)")
     p.add_argument("--refusal-backoff-ms", type=float, default=100.0, help="a refused client's pause before retrying")
-    p.add_argument("--threads", type=int, default=None, help="server torch threads (default: all CPUs)")
+    p.add_argument("--threads", type=int, default=None, help="server torch threads per process (default: the server's)")
+    p.add_argument("--processes", type=int, default=None, help="server processes (default: the server's)")
     p.add_argument("--workers", type=int, default=1, help="server inference threads")
+    p.add_argument(
+        "--layouts",
+        nargs="*",
+        default=["1x1", "1x2", "2x1"],
+        metavar="PxT",
+        help="server layouts (P processes x T torch threads) compared for CPU per request, throughput at "
+        "--layout-clients over one client, and memory (none: skip)",
+    )
+    p.add_argument("--layout-rounds", type=int, default=3, help="rounds over the layouts (each starts each server)")
+    p.add_argument("--layout-clients", type=int, default=32)
+    p.add_argument("--only-layouts", action="store_true", help="run the layout comparison only")
     p.add_argument("--max-batch", type=int, default=8)
     p.add_argument("--max-wait-ms", type=float, default=2.0)
     p.add_argument("--queue-size", type=int, default=32)
@@ -128,14 +140,25 @@ def _stats(samples_ms: list[float], elapsed_s: float, codes: dict[str, int]) -> 
 
 
 class _Server:
-    def __init__(self, args: argparse.Namespace):
+    def __init__(
+        self,
+        args: argparse.Namespace,
+        processes: int | None = None,
+        threads: int | None = None,
+        queue_wait_factor: float | None = None,
+    ):
         cmd = [sys.executable, "-m", "service.cli.main", "serve", "--http-port", "0", "--grpc-port", "0"]
         cmd += ["--model", args.model, "--max-batch", str(args.max_batch), "--max-wait-ms", str(args.max_wait_ms)]
         cmd += ["--queue-size", str(args.queue_size), "--workers", str(args.workers), "--log-level", "info"]
-        if args.queue_wait_factor is not None:
-            cmd += ["--queue-wait-factor", str(args.queue_wait_factor)]
-        if args.threads:
-            cmd += ["--threads", str(args.threads)]
+        factor = args.queue_wait_factor if queue_wait_factor is None else queue_wait_factor
+        if factor is not None:
+            cmd += ["--queue-wait-factor", str(factor)]
+        threads = threads or args.threads
+        processes = processes or args.processes
+        if threads:
+            cmd += ["--threads", str(threads)]
+        if processes:
+            cmd += ["--processes", str(processes)]
         self.proc = subprocess.Popen(
             cmd, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}
         )
@@ -154,17 +177,13 @@ class _Server:
             ready.set()
 
         threading.Thread(target=drain, daemon=True).start()
-        if not ready.wait(120) or not self.url:
+        if not ready.wait(300) or not self.url:
             self.proc.kill()
             raise RuntimeError("pora serve did not get ready:\n" + "".join(self.log[-20:]))
 
     def rss_mib(self) -> dict[str, float]:
-        out = {}
-        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
-            key, _, val = line.partition(":")
-            if key in ("VmRSS", "VmHWM"):
-                out[key] = int(val.split()[0]) / 1024.0
-        return {"rss_mib": out.get("VmRSS", float("nan")), "peak_rss_mib": out.get("VmHWM", float("nan"))}
+        """RSS, PSS and peak RSS summed over the server's processes (PSS: shared pages divided among them)."""
+        return tree_memory_mib(self.proc.pid)
 
     def torch_threads(self) -> int | None:
         for line in self.log:
@@ -172,6 +191,10 @@ class _Server:
             if m:
                 return int(m.group(1))
         return None
+
+    def layout(self) -> str:
+        """The server's own start-up line: 'threads x processes chosen: T x P (why)'."""
+        return next((line.split(": ", 1)[1].strip() for line in self.log if "threads x processes chosen" in line), "")
 
     def stop(self) -> int:
         self.proc.terminate()
@@ -211,6 +234,7 @@ def _server_quantiles(before: list[tuple[float, float]], after: list[tuple[float
 
 
 REFUSED = ("429", "RESOURCE_EXHAUSTED")
+FORMS = ("rest", "grpc", "rest-columnar", "grpc-packed")  # the layout comparison's request forms
 
 
 async def _closed_loop(call: Any, concurrency: int, seconds: float, backoff_s: float = 0.0) -> dict[str, Any]:
@@ -303,21 +327,32 @@ async def _rest_level(url: str, body: bytes, concurrency: int, seconds: float, b
 
 
 async def _grpc_level(target: str, msg: Any, concurrency: int, seconds: float, backoff_s: float) -> dict[str, Any]:
+    """`concurrency` clients over as many channels (connections), taken in turn, as that many planners would.
+
+    One shared channel would be one HTTP/2 connection, and so one server process of several.
+    """
     import grpc
 
     from service.contract.grpc_stubs import pora_pb2_grpc
 
-    async with grpc.aio.insecure_channel(target) as ch:
-        stub = pora_pb2_grpc.PoraServiceStub(ch)
+    channels = [
+        grpc.aio.insecure_channel(target, options=[("grpc.use_local_subchannel_pool", 1)]) for _ in range(concurrency)
+    ]
+    stubs = [pora_pb2_grpc.PoraServiceStub(ch) for ch in channels]
+    turn = iter(range(1 << 62))
+    try:
 
         async def call() -> str:
             try:
-                await stub.ScorePora(msg, timeout=60)
+                await stubs[next(turn) % concurrency].ScorePora(msg, timeout=60)
                 return "OK"
             except grpc.aio.AioRpcError as exc:
                 return str(exc.code().name)
 
         return await _closed_loop(call, concurrency, seconds, backoff_s)
+    finally:
+        for ch in channels:
+            await ch.close()
 
 
 async def _stream(target: str, msg: Any, hz: float, seconds: float) -> dict[str, Any]:
@@ -488,6 +523,222 @@ def _paired_c1(
     return rows
 
 
+def _in_process_cpu_ms(engine: Any, req: Any, raw: bytes, seconds: float) -> dict[str, float]:
+    """CPU ms per call (this thread's, `time.thread_time`) of `Engine.pora` on one torch thread, in this process.
+
+    The parsed request, and bytes to bytes (parse, score, dump: what the REST route does); medians of
+    the calls made in `seconds` each, after two warm-up calls.
+    """
+    import torch
+
+    from service.contract.schemas import PoraRequest
+
+    torch.set_num_threads(1)
+
+    def parsed() -> None:
+        engine.pora(req)
+
+    def via_json() -> None:
+        engine.pora(PoraRequest.model_validate_json(raw)).model_dump_json()
+
+    out = {}
+    for name, fn in (("parsed", parsed), ("json", via_json)):
+        for _ in range(2):
+            fn()
+        cpu = []
+        stop_at = time.perf_counter() + seconds
+        while time.perf_counter() < stop_at:
+            t0 = time.thread_time()
+            fn()
+            cpu.append((time.thread_time() - t0) * 1e3)
+        out[f"in_process_{name}_cpu_ms"] = float(np.median(cpu))
+    return out
+
+
+def _c1_cpu(transport: str, server: _Server, body: bytes, msg: Any, seconds: float) -> dict[str, float]:
+    """One blocking client for `seconds` (after 0.5 s of warm-up): p50, and the server tree's CPU per request."""
+    import grpc
+    import httpx
+
+    from service.contract.grpc_stubs import pora_pb2_grpc
+
+    http = httpx.Client(base_url=server.url, timeout=60)
+    channel = grpc.insecure_channel(server.target)
+    stub = pora_pb2_grpc.PoraServiceStub(channel)
+    headers = {"content-type": "application/json"}
+
+    def call() -> None:
+        if transport.startswith("rest"):
+            http.post("/pora", content=body, headers=headers).raise_for_status()
+        else:
+            stub.ScorePora(msg, timeout=60)
+
+    try:
+        warm_until = time.perf_counter() + 0.5
+        while time.perf_counter() < warm_until:
+            call()
+        lat = []
+        cpu0, wall0 = tree_cpu_s(server.proc.pid), time.perf_counter()
+        while time.perf_counter() < wall0 + seconds:
+            t0 = time.perf_counter()
+            call()
+            lat.append((time.perf_counter() - t0) * 1e3)
+        cpu, wall = tree_cpu_s(server.proc.pid) - cpu0, time.perf_counter() - wall0
+    finally:
+        http.close()
+        channel.close()
+    return {
+        "p50_ms": float(np.median(lat)),
+        "throughput_rps": len(lat) / wall,
+        "server_cpu_ms_per_request": 1e3 * cpu / len(lat),
+        "server_cores_busy": cpu / wall,
+        "requests": len(lat),
+    }
+
+
+def _per_process(url: str) -> dict[str, float]:
+    """Requests answered per server process (pid), from /metrics."""
+    import httpx
+    from prometheus_client.parser import text_string_to_metric_families
+
+    out: dict[str, float] = {}
+    for fam in text_string_to_metric_families(httpx.get(f"{url}/metrics", timeout=30).text):
+        if fam.name == "pora_process_requests":
+            for sample in fam.samples:
+                if sample.name.endswith("_total"):
+                    out[sample.labels["pid"]] = out.get(sample.labels["pid"], 0.0) + sample.value
+    return out
+
+
+def _layouts(args: argparse.Namespace, body: dict[str, Any], raw: bytes, msg: Any) -> dict[str, Any]:
+    """Each layout P x T (processes x torch threads), in `layout_rounds` rounds, the order rotated each round.
+
+    Per layout and round: REST and gRPC at one client (p50, the server tree's CPU per request, over the
+    in-process single-thread CPU measured in the same round), at `layout_clients` clients (throughput
+    over one client's), requests per process, and the tree's RSS and PSS after the load.
+    """
+    from service.api.model_loader import load_model
+    from service.contract.grpc_stubs import pora_pb2 as pb
+    from service.contract.proto_convert import to_proto
+    from service.contract.schemas import PoraRequest
+
+    engine = load_model(args.model).engine
+    req = PoraRequest.model_validate(body)
+    # The object forms (the issue's request) and the column forms the clients send (sim_client/clients.py).
+    col_req = PoraRequest.model_validate(_columnar(body))
+    forms: dict[str, tuple[bytes, Any]] = {
+        "rest": (raw, None),
+        "grpc": (b"", msg),
+        "rest-columnar": (col_req.model_dump_json(exclude_none=True).encode(), None),
+        "grpc-packed": (b"", to_proto(col_req, pb.PoraRequest)),
+    }
+    layouts = [tuple(int(x) for x in name.lower().split("x")) for name in args.layouts]
+    runs: list[dict[str, Any]] = []
+    for rnd in range(args.layout_rounds):
+        ref = _in_process_cpu_ms(engine, req, raw, min(args.seconds, 3.0))
+        print(f"round {rnd}: in-process single-thread CPU {ref}", file=sys.stderr)
+        order = layouts[rnd % len(layouts) :] + layouts[: rnd % len(layouts)]
+        for procs, threads in order:
+            load = os.getloadavg()[0]
+            # Capacity, not the overload policy: the length bound alone (40 in flight per process, above the
+            # clients), so no request is refused and the throughput is what the layout can do.
+            server = _Server(args, processes=procs, threads=threads, queue_wait_factor=0.0)
+            run: dict[str, Any] = {"round": rnd, "layout": f"{procs}x{threads}", "load_1m": load, **ref}
+            try:
+                run["server_says"] = server.layout()
+                for t, (data, message) in forms.items():
+                    one = _c1_cpu(t, server, data, message, args.seconds)
+                    c = args.layout_clients
+                    backoff = args.refusal_backoff_ms / 1e3
+                    if t.startswith("rest"):
+                        many = asyncio.run(_rest_level(server.url, data, c, args.seconds, backoff))
+                    else:
+                        many = asyncio.run(_grpc_level(server.target, message, c, args.seconds, backoff))
+                    run[t] = {
+                        "c1": one,
+                        f"c{c}": many,
+                        "cpu_over_in_process_parsed": one["server_cpu_ms_per_request"]
+                        / ref["in_process_parsed_cpu_ms"],
+                        "cpu_over_in_process_json": one["server_cpu_ms_per_request"] / ref["in_process_json_cpu_ms"],
+                        f"throughput_c{c}_over_c1": many["throughput_rps"] / one["throughput_rps"],
+                    }
+                run["per_process_requests"] = _per_process(server.url)
+                run["memory"] = server.rss_mib()
+                run["processes_seen"] = len(process_tree(server.proc.pid))
+            finally:
+                run["exit_code"] = server.stop()
+            runs.append(run)
+            r, g = run["rest"], run["grpc"]
+            print(
+                f"{run['layout']} (load {load:.1f}): CPU/request c=1 REST "
+                f"{r['c1']['server_cpu_ms_per_request']:.1f} ms "
+                f"(x{r['cpu_over_in_process_parsed']:.2f}), gRPC {g['c1']['server_cpu_ms_per_request']:.1f} ms "
+                f"(x{g['cpu_over_in_process_parsed']:.2f}); c{args.layout_clients}/c1 REST "
+                f"x{r[f'throughput_c{args.layout_clients}_over_c1']:.2f}, gRPC "
+                f"x{g[f'throughput_c{args.layout_clients}_over_c1']:.2f}; PSS {run['memory']['pss_mib']:.0f} MiB",
+                file=sys.stderr,
+            )
+    return {"runs": runs, "summary": _layout_summary(runs, args.layout_clients)}
+
+
+def _layout_summary(runs: list[dict[str, Any]], clients: int) -> dict[str, Any]:
+    """Per layout: the median and [min, max] over the rounds of each figure."""
+
+    def spread(xs: list[float]) -> dict[str, float]:
+        return {"median": float(np.median(xs)), "min": float(min(xs)), "max": float(max(xs))}
+
+    out: dict[str, Any] = {}
+    for name in dict.fromkeys(r["layout"] for r in runs):
+        rs = [r for r in runs if r["layout"] == name]
+        row: dict[str, Any] = {"rounds": len(rs), "load_1m": spread([r["load_1m"] for r in rs])}
+        for t in FORMS:
+            row[t] = {
+                "c1_p50_ms": spread([r[t]["c1"]["p50_ms"] for r in rs]),
+                "c1_rps": spread([r[t]["c1"]["throughput_rps"] for r in rs]),
+                "c1_server_cpu_ms_per_request": spread([r[t]["c1"]["server_cpu_ms_per_request"] for r in rs]),
+                "cpu_over_in_process_parsed": spread([r[t]["cpu_over_in_process_parsed"] for r in rs]),
+                "cpu_over_in_process_json": spread([r[t]["cpu_over_in_process_json"] for r in rs]),
+                f"c{clients}_rps": spread([r[t][f"c{clients}"]["throughput_rps"] for r in rs]),
+                f"throughput_c{clients}_over_c1": spread([r[t][f"throughput_c{clients}_over_c1"] for r in rs]),
+            }
+        for key in ("rss_mib", "pss_mib", "peak_rss_mib"):
+            row[key] = spread([r["memory"][key] for r in rs])
+        row["in_process_parsed_cpu_ms"] = spread([r["in_process_parsed_cpu_ms"] for r in rs])
+        row["in_process_json_cpu_ms"] = spread([r["in_process_json_cpu_ms"] for r in rs])
+        out[name] = row
+    return out
+
+
+def _print_layouts(result: dict[str, Any], clients: int) -> None:
+    def f(d: dict[str, float], fmt: str = ".1f") -> str:
+        return f"{d['median']:{fmt}} [{d['min']:{fmt}}, {d['max']:{fmt}}]"
+
+    rows = []
+    for name, s in result["summary"].items():
+        for t in FORMS:
+            x = s[t]
+            rows.append(
+                {
+                    "layout PxT": name,
+                    "transport": t,
+                    "c1 p50 ms": f(x["c1_p50_ms"]),
+                    "CPU ms/req c1": f(x["c1_server_cpu_ms_per_request"]),
+                    "x in-process 1 thread": f(x["cpu_over_in_process_parsed"], ".2f"),
+                    "x in-process+json": f(x["cpu_over_in_process_json"], ".2f"),
+                    f"c{clients} rps": f(x[f"c{clients}_rps"]),
+                    f"c{clients}/c1": f(x[f"throughput_c{clients}_over_c1"], ".2f"),
+                    "RSS / PSS MiB": f"{s['rss_mib']['median']:.0f} / {s['pss_mib']['median']:.0f}",
+                    "load": f(s["load_1m"]),
+                }
+            )
+    print_table(rows, list(rows[0]))
+    ref = next(iter(result["summary"].values()))
+    print(
+        f"in-process, one torch thread, CPU per call: parsed {f(ref['in_process_parsed_cpu_ms'])} ms, "
+        f"bytes to bytes {f(ref['in_process_json_cpu_ms'])} ms (median [min, max] over the rounds)"
+    )
+
+
 def _c1_line(rows: list[dict[str, Any]]) -> str:
     return "c=1 paired: " + ", ".join(f"{r['transport']} {r['p50_ms']:.1f} ms" for r in rows)
 
@@ -507,6 +758,24 @@ def main(args: argparse.Namespace) -> int:
     print(f"request: 32 participants, 64 candidates, {len(body_bytes) / 1024:.0f} KiB JSON", file=sys.stderr)
 
     load_before = os.getloadavg()
+    layouts = _layouts(args, body, body_bytes, msg) if args.layouts and args.layout_rounds > 0 else None
+    if layouts is not None:
+        _print_layouts(layouts, args.layout_clients)
+    if args.only_layouts:
+        if layouts is None:
+            raise SystemExit("--only-layouts needs --layouts and --layout-rounds > 0")
+        info = {**machine(), "load_average_1m_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)]}
+        path = write_results(
+            "serve_layouts",
+            {
+                "benchmark": "serve layouts",
+                "machine": info,
+                "config": {k: v for k, v in vars(args).items() if k != "func"},
+                "layouts": layouts,
+            },
+        )
+        print(f"wrote {path}")
+        return 0
     server = _Server(args)
     rows: list[dict[str, Any]] = []
     try:
@@ -544,6 +813,7 @@ def main(args: argparse.Namespace) -> int:
         )
         memory = server.rss_mib()
         server_threads = server.torch_threads()
+        server_layout = server.layout()
     finally:
         exit_code = server.stop()
 
@@ -624,6 +894,8 @@ def main(args: argparse.Namespace) -> int:
         "levels": rows,
         "stream": stream,
         "server_memory": memory,
+        "server_layout": server_layout,
+        "layouts": layouts,
         "summary": summary,
         "targets": TARGETS,
         "server_exit_code": exit_code,
@@ -671,7 +943,9 @@ def main(args: argparse.Namespace) -> int:
             f"{stream['frames_dropped']} of {stream['frames_sent']} frames dropped"
         )
     print(
-        f"server RSS {memory['rss_mib']:.0f} MiB (peak {memory['peak_rss_mib']:.0f} MiB); "
+        f"server RSS {memory['rss_mib']:.0f} MiB, PSS {memory['pss_mib']:.0f} MiB "
+        f"(peak RSS {memory['peak_rss_mib']:.0f} MiB), summed over its {memory['processes']:.0f} processes; "
+        f"server: {server_layout}; "
         f"machine: {machine_info['cores']} cores, server torch threads {server_threads}, "
         f"load average (1 min) before/after {machine_info['load_average_1m_before_after']}"
     )
