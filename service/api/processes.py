@@ -87,7 +87,10 @@ def _reserve_grpc_port(host: str, port: int) -> socket.socket:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as probe:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        probe.bind((host, port))
+        try:
+            probe.bind((host, port))
+        except OSError as exc:  # what grpc itself says for a busy port in one process
+            raise OSError(exc.errno, f"Failed to bind to address {host}:{port} for gRPC: {exc.strerror}") from None
         port = probe.getsockname()[1]
     held = socket.socket(family, socket.SOCK_STREAM)
     held.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
