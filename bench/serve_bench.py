@@ -246,6 +246,7 @@ async def _closed_loop(call: Any, concurrency: int, seconds: float, backoff_s: f
     """
     samples: list[float] = []
     codes: dict[str, int] = {}
+    answered = [0]  # warm-up included: what the CPU over the whole level paid for
     warm_until = time.perf_counter() + 0.5
     stop_at = warm_until + seconds
 
@@ -256,6 +257,7 @@ async def _closed_loop(call: Any, concurrency: int, seconds: float, backoff_s: f
                 return
             code = await call()
             t1 = time.perf_counter()
+            answered[0] += code in ("200", "OK")
             if t0 >= warm_until:
                 codes[code] = codes.get(code, 0) + 1
                 if code in ("200", "OK"):
@@ -264,7 +266,7 @@ async def _closed_loop(call: Any, concurrency: int, seconds: float, backoff_s: f
                 await asyncio.sleep(backoff_s)
 
     await asyncio.gather(*[client() for _ in range(concurrency)])
-    return _stats(samples, seconds, codes)
+    return {**_stats(samples, seconds, codes), "answered_with_warmup": answered[0]}
 
 
 def _one_client(transport: str, server: _Server, body: bytes, msg: Any, seconds: float) -> dict[str, Any]:
@@ -650,10 +652,15 @@ def _layouts(args: argparse.Namespace, body: dict[str, Any], raw: bytes, msg: An
                     one = _c1_cpu(t, server, data, message, args.seconds)
                     c = args.layout_clients
                     backoff = args.refusal_backoff_ms / 1e3
+                    cpu0, client0 = tree_cpu_s(server.proc.pid), time.process_time()
                     if t.startswith("rest"):
                         many = asyncio.run(_rest_level(server.url, data, c, args.seconds, backoff))
                     else:
                         many = asyncio.run(_grpc_level(server.target, message, c, args.seconds, backoff))
+                    n = max(many["answered_with_warmup"], 1)
+                    # The CPU a request costs under load: what bounds the throughput on these cores.
+                    many["server_cpu_ms_per_request"] = 1e3 * (tree_cpu_s(server.proc.pid) - cpu0) / n
+                    many["client_cpu_ms_per_request"] = 1e3 * (time.process_time() - client0) / n
                     run[t] = {
                         "c1": one,
                         f"c{c}": many,
@@ -699,6 +706,12 @@ def _layout_summary(runs: list[dict[str, Any]], clients: int) -> dict[str, Any]:
                 "cpu_over_in_process_parsed": spread([r[t]["cpu_over_in_process_parsed"] for r in rs]),
                 "cpu_over_in_process_json": spread([r[t]["cpu_over_in_process_json"] for r in rs]),
                 f"c{clients}_rps": spread([r[t][f"c{clients}"]["throughput_rps"] for r in rs]),
+                f"c{clients}_server_cpu_ms_per_request": spread(
+                    [r[t][f"c{clients}"]["server_cpu_ms_per_request"] for r in rs]
+                ),
+                f"c{clients}_client_cpu_ms_per_request": spread(
+                    [r[t][f"c{clients}"]["client_cpu_ms_per_request"] for r in rs]
+                ),
                 f"throughput_c{clients}_over_c1": spread([r[t][f"throughput_c{clients}_over_c1"] for r in rs]),
             }
         for key in ("rss_mib", "pss_mib", "peak_rss_mib"):
@@ -726,6 +739,10 @@ def _print_layouts(result: dict[str, Any], clients: int) -> None:
                     "x in-process 1 thread": f(x["cpu_over_in_process_parsed"], ".2f"),
                     "x in-process+json": f(x["cpu_over_in_process_json"], ".2f"),
                     f"c{clients} rps": f(x[f"c{clients}_rps"]),
+                    f"CPU ms/req c{clients} server + client": (
+                        f"{x[f'c{clients}_server_cpu_ms_per_request']['median']:.1f}"
+                        f" + {x[f'c{clients}_client_cpu_ms_per_request']['median']:.1f}"
+                    ),
                     f"c{clients}/c1": f(x[f"throughput_c{clients}_over_c1"], ".2f"),
                     "RSS / PSS MiB": f"{s['rss_mib']['median']:.0f} / {s['pss_mib']['median']:.0f}",
                     "load": f(s["load_1m"]),

@@ -45,17 +45,19 @@ spec:
             - {name: http, containerPort: 8000, protocol: TCP}
             - {name: grpc, containerPort: 50051, protocol: TCP}
           env:
-            # Torch threads = the CPU limit: without it torch counts the node's cores, not the
-            # container's quota, and its threads would fight over two cores' worth of CPU time.
-            - name: PORA_THREADS
+            # One single-thread server process per CPU of the limit (the layout measured best on a
+            # 2-core VM: docs/server.md, "Worker processes"), said explicitly: the node's core count is
+            # not the container's quota (the server also reads the cgroup quota when neither is set).
+            - name: PORA_PROCESSES
               valueFrom:
                 resourceFieldRef: {containerName: pora, resource: limits.cpu, divisor: "1"}
+            - {name: PORA_THREADS, value: "1"}
             - name: PORA_API_KEYS
               valueFrom:
                 secretKeyRef: {name: pora-api-keys, key: keys, optional: true}  # absent: auth off
             - {name: PORA_LOG_LEVEL, value: info}
-          # Measured on a 2-core VM: one request keeps up to 1.6 cores busy with two torch threads;
-          # RSS 570-650 MiB, peaks up to 730 MiB (docs/server.md, "Overload, stream and memory").
+          # Measured on a 2-core VM: two processes share the loaded weights (forked after loading); the
+          # cgroup counts a shared page once (docs/server.md, "Worker processes": RSS and PSS).
           resources:
             requests: {cpu: "2", memory: 1Gi}
             limits: {cpu: "2", memory: 1536Mi}
@@ -118,8 +120,9 @@ spec:
   minReplicas: 2
   maxReplicas: 10
   metrics:
-    # Of the CPU request (2 cores). One client alone keeps ~80 % busy (two spinning torch threads),
-    # so 70 % means "more than one planner's worth of work per replica".
+    # Of the CPU request (2 cores). One client alone keeps about one core busy (one single-thread
+    # process works on its request, the other waits), so 70 % means "more than one planner's worth
+    # of work per replica".
     - type: Resource
       resource:
         name: cpu
