@@ -420,7 +420,9 @@ def _paired_c1(
     from service.contract.proto_convert import request_from_proto, to_proto
     from service.contract.schemas import PoraRequest
 
-    torch.set_num_threads(args.threads or len(os.sched_getaffinity(0)))
+    # The server's torch threads per process (one by default now: one process per CPU), so the reference
+    # does the same work the same way; all CPUs here would be the two spinning threads the server gave up.
+    torch.set_num_threads(server.torch_threads() or args.threads or len(os.sched_getaffinity(0)))
     engine = load_model(args.model).engine
     req = PoraRequest.model_validate(req_body)
     wire = msg.SerializeToString()
