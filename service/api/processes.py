@@ -166,6 +166,8 @@ class _Supervisor:
         os.close(ready_w)
         self.children[pid] = _Child(index, pid, ready_r)
         log.info("process %d started (pid %d)", index, pid)
+        if self.stopping:  # a stop signal arrived while this one was being forked
+            os.kill(pid, signal.SIGTERM)
 
     def signal_all(self, sig: int) -> None:
         for pid in list(self.children):
@@ -218,6 +220,9 @@ class _Supervisor:
             self.stopping = True
             self.stop_deadline = time.monotonic() + self.settings.drain_s + self.settings.shutdown_grace_s + 30
         self.signal_all(signal.SIGTERM)
+        # No process will be forked again: the listener now lives only in the children, so once the last
+        # of them stops accepting, new connections are refused at once rather than queued until we exit.
+        self.rest.close()
 
     def poll_ready(self, timeout_s: float) -> None:
         fds = {c.ready_fd: c for c in self.children.values() if not c.ready}
@@ -235,7 +240,7 @@ class _Supervisor:
             self.announced = True
             log.info(
                 "ready: REST on %s, gRPC on %s (model %s; %d processes x %d torch threads, pids %s)",
-                f"http://{self.settings.host}:{self.rest.getsockname()[1]}",
+                f"http://{self.settings.host}:{self.http_port}",
                 f"{self.settings.host}:{self.settings.grpc_port}",
                 self.loaded.engine.model_info(),
                 self.layout.processes,
@@ -252,6 +257,7 @@ class _Supervisor:
         torch.set_num_threads(1)
         _warm_up(self.loaded)
         self.rest = _bind_rest(s.host, s.http_port)
+        self.http_port = self.rest.getsockname()[1]
         try:
             held = _reserve_grpc_port(s.host, s.grpc_port)
         except BaseException:
