@@ -16,14 +16,24 @@ __all__ = ["Layout", "ServerSettings", "available_cpus"]
 
 
 def available_cpus() -> int:
-    """The CPUs this process may use: its affinity, capped by a cgroup v2 CPU quota (a container's CPU limit)."""
+    """The CPUs this process may use: its affinity, capped by a cgroup CPU quota (a container's CPU limit).
+
+    The quota as a container sees its own cgroup: v2's `cpu.max`, or v1's `cfs_quota_us / cfs_period_us`.
+    """
     n = len(os.sched_getaffinity(0))
+    quota = period = None
     try:
-        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()
-        if quota != "max":
-            n = min(n, max(1, math.ceil(int(quota) / int(period))))
+        q, per = Path("/sys/fs/cgroup/cpu.max").read_text().split()
+        quota, period = (None if q == "max" else int(q)), int(per)
     except (OSError, ValueError):
-        pass
+        try:
+            v1 = Path("/sys/fs/cgroup/cpu")
+            q1 = int((v1 / "cpu.cfs_quota_us").read_text())
+            quota, period = (q1 if q1 > 0 else None), int((v1 / "cpu.cfs_period_us").read_text())
+        except (OSError, ValueError):
+            pass
+    if quota is not None and period:
+        n = min(n, max(1, math.ceil(quota / period)))
     return n
 
 
