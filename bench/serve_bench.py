@@ -1,4 +1,10 @@
-"""Server: closed-loop REST and gRPC load at concurrency 1/8/32, overload, a 20 Hz planner stream, RSS.
+"""Server: layouts (processes x threads) compared, closed-loop REST and gRPC load at 1/8/32, overload, a stream, memory.
+
+First, unless `--layouts` is given empty, each layout P x T (default 1x1, 1x2, 2x1) is started in turn
+for `--layout-rounds` rounds and measured for the CPU of the server's process tree per request at one
+client against the in-process single-thread call, throughput at `--layout-clients` over one client,
+the requests each process answered, and RSS and PSS summed over the processes. Then the levels below
+run on one server of the default layout (or `--processes` / `--threads`).
 
 The server is `pora serve` in its own process (so its RSS is its own); the load comes from
 this process on loopback. The request is a scene of 32 participants with 64 candidates
