@@ -90,9 +90,9 @@ class ServerSettings(BaseSettings):
         """Processes and torch threads: as given, else from the CPUs available.
 
         Neither given: one single-thread process per CPU. On the 2-core AMD EPYC VM that layout, 2 x 1,
-        costs the CPU of one single-thread call per request (two torch threads spin OpenMP's waiting
-        thread: about twice the CPU) and so answers the most requests at 32 clients (docs/server.md,
-        "Worker processes"). One given: the CPUs divided by it.
+        cost about one single-thread in-process call's CPU per request, where one process of two torch
+        threads cost 7-14 times that on the busy machine (OpenMP's spinning), and it had the lowest
+        one-client p50 there (docs/server.md, "Worker processes"). One given: the CPUs divided by it.
         """
         cpus = available_cpus()
         procs, threads = self.processes, self.threads
