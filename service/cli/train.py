@@ -36,6 +36,10 @@ MODEL_FLAGS = (
     "latent_channels",
     "head_channels",
     "prior",
+    "prior_logit_clip",
+    "prior_spec",
+    "prior_sha256",
+    "gate",
 )
 
 
@@ -92,6 +96,28 @@ def _common(p: argparse.ArgumentParser) -> None:
         "--cache-dir", type=Path, default=None, help="feature cache (default $PORA_CACHE_DIR or ~/.cache/pora)"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--recordings",
+        type=Path,
+        action="append",
+        default=[],
+        help="real recordings folder (Argoverse 1, CommonRoad, ETH/UCY) trained on: its training split "
+        "(the fitted prior's: 19 in 20 recordings by id hash); repeatable",
+    )
+    p.add_argument(
+        "--stop-data",
+        type=Path,
+        action="append",
+        default=[],
+        help="early stopping on this Argoverse 2 layout set (a held-out network; never holdout/); repeatable",
+    )
+    p.add_argument(
+        "--stop-recordings",
+        type=Path,
+        action="append",
+        default=[],
+        help="early stopping on this recordings folder's validation split (1 in 20 recordings); repeatable",
+    )
     _add_dataclass_flags(p, PhaseConfig)
     _add_dataclass_flags(p, ModelConfig, MODEL_FLAGS)
 
@@ -99,28 +125,60 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _model_config(args: argparse.Namespace) -> Any:
     from service.occupancy.networks import ModelConfig
 
-    return ModelConfig(**_overrides(args, ModelConfig, MODEL_FLAGS))
+    ov = _overrides(args, ModelConfig, MODEL_FLAGS)
+    if ov.get("prior") == "fitted":
+        ov.setdefault("prior_spec", "pora-prior/1")
+        if "prior_sha256" not in ov:  # the stored prior's own digest (checked again when the model loads)
+            from service.occupancy.prior_store import load_prior
+
+            ov["prior_sha256"] = load_prior(ov["prior_spec"]).digest()
+    return ModelConfig(**ov)
+
+
+def _all_caches(args: argparse.Namespace, mcfg: Any) -> tuple[list[Path], dict[str, list[Path]]]:
+    """(training caches: --data and --recordings' training splits, stopping caches by set name)."""
+    from service.training.pipeline import cache_paths, recording_cache_paths
+
+    _guard_holdout([*args.data, *args.stop_data, *args.recordings, *args.stop_recordings])
+    caches = cache_paths(args.data, mcfg, args.cache_dir, progress=not args.quiet)
+    caches += recording_cache_paths(args.recordings, "train", mcfg, args.cache_dir, progress=not args.quiet)
+    stop: dict[str, list[Path]] = {}
+    for d in args.stop_data:
+        stop[Path(d).name] = cache_paths([d], mcfg, args.cache_dir, progress=not args.quiet)
+    for d in args.stop_recordings:
+        stop[f"{Path(d).name}-validation"] = recording_cache_paths(
+            [d], "validation", mcfg, args.cache_dir, progress=not args.quiet
+        )
+    return caches, stop
 
 
 def _guard_holdout(paths: list[Path]) -> None:
     from service.training.cache import dataset_info
+    from service.training.recording_cache import EVALUATION_ONLY
 
     for d in paths:
-        if "holdout" in Path(d).resolve().parts or dataset_info(d).get("holdout"):
+        if EVALUATION_ONLY & set(Path(d).resolve().parts) or (Path(d).is_dir() and dataset_info(d).get("holdout")):
             raise BadInput(f"--data {d} is holdout data: evaluation only, never training (SPEC section 10)")
 
 
 def _phase(args: argparse.Namespace) -> int:
     from service.training.config import PhaseConfig
     from service.training.phases import run_phase
-    from service.training.pipeline import cache_paths, phase_config
+    from service.training.pipeline import phase_config
 
-    _guard_holdout(args.data)
     mcfg = _model_config(args)
-    caches = cache_paths(args.data, mcfg, args.cache_dir, progress=not args.quiet)
-    cfg = phase_config(args.phase, _overrides(args, PhaseConfig), baseline=args.baseline)
+    caches, stop = _all_caches(args, mcfg)
+    cfg = phase_config(args.phase, _overrides(args, PhaseConfig), baseline=args.baseline, recipe=args.recipe)
     summary = run_phase(
-        args.phase, cfg, mcfg, caches, args.out, init=args.init, baseline=args.baseline, progress=not args.quiet
+        args.phase,
+        cfg,
+        mcfg,
+        caches,
+        args.out,
+        init=args.init,
+        baseline=args.baseline,
+        progress=not args.quiet,
+        stop_caches=stop or None,
     )
     print(json.dumps(summary, indent=1))
     return 0
@@ -128,11 +186,12 @@ def _phase(args: argparse.Namespace) -> int:
 
 def _pipeline(args: argparse.Namespace) -> int:
     from service.training.config import PhaseConfig
-    from service.training.pipeline import cache_paths, run_baseline, run_pipeline
+    from service.training.pipeline import run_baseline, run_pipeline
 
-    _guard_holdout(args.data)
     mcfg = _model_config(args)
-    caches = cache_paths(args.data, mcfg, args.cache_dir, progress=not args.quiet)
+    if args.stop_data or args.stop_recordings:
+        raise BadInput("--stop-data/--stop-recordings: early stopping is for single phases (pora train end-to-end)")
+    caches, _ = _all_caches(args, mcfg)
     ov = _overrides(args, PhaseConfig)
     if args.baseline:
         result = run_baseline(caches, args.out, mcfg, ov, args.scale, progress=not args.quiet)
@@ -202,7 +261,9 @@ def _learned(weights: Path | None, model: str | None) -> Any:
     cfg = ModelConfig.from_dict(json.loads((Path(weights).parent / "config.json").read_text())["model"])
     net = OccupancyNet(cfg)
     net.load_state_dict(load_file(str(weights)))
-    return LearnedPredictor(net, "learned", Path(weights).parent.name)
+    from service.occupancy.stored import model_prior
+
+    return LearnedPredictor(net, "learned", Path(weights).parent.name, prior_source=model_prior(cfg))
 
 
 def _fitted_prior(spec: str) -> Any:
@@ -258,11 +319,11 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 def _compare(args: argparse.Namespace) -> int:
     from service.training.compare import compare
-    from service.training.pipeline import cache_paths
 
-    _guard_holdout(args.data)
     mcfg = _model_config(args)
-    caches = cache_paths(args.data, mcfg, args.cache_dir, progress=not args.quiet)
+    if args.stop_data or args.stop_recordings:
+        raise BadInput("--stop-data/--stop-recordings: early stopping is for single phases (pora train end-to-end)")
+    caches, _ = _all_caches(args, mcfg)
     from service.training.config import PhaseConfig
 
     ov = {k: v for k, v in _overrides(args, PhaseConfig).items() if k != "seed"}
@@ -285,6 +346,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         q.add_argument("--init", type=Path, default=None, help="start from these weights (a phase's model.safetensors)")
         q.add_argument(
             "--baseline", action="store_true", help="(end-to-end) the paper's baseline defaults: from scratch, BCE only"
+        )
+        q.add_argument(
+            "--recipe",
+            choices=["v1", "v2"],
+            default="v1",
+            help="phase defaults: v1 (pora-occupancy/1's), v2 (end-to-end on the fitted prior with the gate, "
+            "augmentation, residual penalty and early stopping: pora-occupancy/2, docs/model.md)",
         )
         q.set_defaults(func=_phase, phase=name)
     q = sub.add_parser("pipeline", help="all phases in order (the shipped model's recipe)")

@@ -7,6 +7,7 @@ the same numbers: the prior is quantised exactly as the cache stores it.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Protocol
 
 import numba
 import numpy as np
@@ -19,7 +20,14 @@ from service.occupancy.networks.model import PRIOR_LEVELS, quantize_prior
 from service.occupancy.raster import rasterize_polygons
 from service.occupancy.scene_arrays import SceneArrays, ego_grid, scene_arrays
 
-__all__ = ["drivable_channel", "kinematic_prior", "kinematic_prior_logits", "quantised_logits"]
+__all__ = [
+    "PriorSource",
+    "drivable_channel",
+    "kinematic_prior",
+    "kinematic_prior_logits",
+    "prior_heatmaps",
+    "quantised_logits",
+]
 
 # Drivable rasters by (map content, grid and its frame): a hit is what a raster would give, and a
 # vehicle standing still (or a repeated request) asks for the same one. 32 x 147 KB at 192 x 192.
@@ -56,15 +64,39 @@ def drivable_channel(scene: Scene, grid: GridSpec, arrays: SceneArrays | None = 
     return _DRIVABLE.get_or_make((key, g), make)
 
 
+class PriorSource(Protocol):
+    """A prior the decoder can take instead of today's kinematic one (the fitted prior, `FittedPriorPredictor`)."""
+
+    def heatmaps(self, scene: Scene, arrays: SceneArrays, grid: GridSpec, times_s: Sequence[float]) -> np.ndarray: ...
+
+
+def prior_heatmaps(
+    scene: Scene,
+    grid: GridSpec,
+    times_s: Sequence[float],
+    source: PriorSource | None = None,
+    arrays: SceneArrays | None = None,
+) -> np.ndarray:
+    """float32 [K, rows, cols]: the decoder's prior for a scene, from `source` (None: today's kinematic)."""
+    arr = arrays if arrays is not None else scene_arrays(scene)
+    g = _frame_grid(scene, grid, arr)
+    if source is None:
+        return kinematic_heatmaps(arr, g, times_s)
+    return np.asarray(source.heatmaps(scene, arr, g, times_s), dtype=np.float32)
+
+
 def kinematic_prior(
     scene: Scene,
     grid: GridSpec,
     times_s: Sequence[float],
     config: KinematicConfig | None = None,
     arrays: SceneArrays | None = None,
+    source: PriorSource | None = None,
 ) -> np.ndarray:
-    """uint8 [K, rows, cols]: the kinematic heatmaps, square-root quantised (`quantize_prior`)."""
+    """uint8 [K, rows, cols]: the prior's heatmaps (kinematic, or `source`), sqrt-quantised (`quantize_prior`)."""
     arr = arrays if arrays is not None else scene_arrays(scene)
+    if source is not None:
+        return quantize_prior(prior_heatmaps(scene, grid, times_s, source, arr))
     return quantize_prior(kinematic_heatmaps(arr, _frame_grid(scene, grid, arr), times_s, config))
 
 
@@ -76,6 +108,7 @@ def kinematic_prior_logits(
     out: np.ndarray,
     config: KinematicConfig | None = None,
     arrays: SceneArrays | None = None,
+    source: PriorSource | None = None,
 ) -> None:
     """`table[kinematic_prior(...)]` written into `out` (float32 [K, rows, cols]): what the network reads.
 
@@ -83,6 +116,9 @@ def kinematic_prior_logits(
     looks up (serving), where `kinematic_prior` stores the levels (the dataset cache); the same numbers.
     """
     arr = arrays if arrays is not None else scene_arrays(scene)
+    if source is not None:
+        quantised_logits(prior_heatmaps(scene, grid, times_s, source, arr), table, out)
+        return
     quantised_logits(kinematic_heatmaps(arr, _frame_grid(scene, grid, arr), times_s, config), table, out)
 
 

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from service.contract.errors import RequestError
 from service.contract.schemas import Scene
 from service.occupancy.allocator import keep_freed_memory
-from service.occupancy.context import drivable_channel, kinematic_prior_logits
+from service.occupancy.context import PriorSource, drivable_channel, kinematic_prior_logits
 from service.occupancy.features import SceneFeatures, collate, scene_features, trim_padding
 from service.occupancy.grid import GridSpec
 from service.occupancy.networks import ModelConfig, OccupancyNet
@@ -48,7 +48,10 @@ class LearnedPredictor:
         version: str = "dev",
         device: str = "cpu",
         manifest: dict[str, Any] | None = None,
+        prior_source: PriorSource | None = None,
     ):
+        if net.cfg.prior == "fitted" and prior_source is None:
+            raise ValueError("a model on the fitted prior needs its prior_source (stored.load_predictor resolves it)")
         keep_freed_memory()  # per-request arrays would otherwise be paged in afresh each time
         self.net = net.to(device).eval()
         if torch.device(device).type == "cpu":
@@ -62,6 +65,7 @@ class LearnedPredictor:
         self.device = torch.device(device)
         self.manifest = manifest or {}
         self._prior_lut: np.ndarray | None = None
+        self.prior_source = prior_source if net.cfg.prior == "fitted" else None
         self._handover = EncoderHandover()
 
     @property
@@ -78,10 +82,9 @@ class LearnedPredictor:
         grid = model_grid(cfg)
         times = [(k + 1) * cfg.dt_s for k in range(cfg.steps)]
         shape = (len(scenes), cfg.steps, cfg.rows, cfg.cols)
-        kinematic = cfg.prior == "kinematic"
-        # The prior's logits straight from the kinematic heatmaps: quantised as the dataset cache stores
-        # them, looked up in the 256-level table, written in place (context.kinematic_prior_logits).
-        logits = np.empty(shape, dtype=np.float32) if kinematic else None
+        # The prior's logits straight from its heatmaps (kinematic or fitted): quantised as the dataset cache
+        # stores them, looked up in the 256-level table, written in place (context.kinematic_prior_logits).
+        logits = np.empty(shape, dtype=np.float32) if cfg.uses_prior else None
         feats, drivable = [], []
         for b, sc in enumerate(scenes):
             # The scene is read and fitted once; features, prior and raster share that.
@@ -90,7 +93,9 @@ class LearnedPredictor:
             frame = (float(arrays.ego.x[0]), float(arrays.ego.y[0]), float(arrays.ego.heading[0]))
             feats.append(scene_features(sc, cfg.features, tracks, frame))
             if logits is not None:
-                kinematic_prior_logits(sc, grid, times, self._prior_table(), logits[b], arrays=arrays)
+                kinematic_prior_logits(
+                    sc, grid, times, self._prior_table(), logits[b], arrays=arrays, source=self.prior_source
+                )
             drivable.append(drivable_channel(sc, grid, arrays))
         if logits is not None:
             prior = torch.from_numpy(logits).to(self.device)

@@ -5,19 +5,22 @@ many times, so `build_cache` does it once and writes `<out>.npz` (plus the large
 `.npy` files beside it, memory-mapped when read):
 
     features   ego, ego_mask, agents, agent_mask, polylines, polyline_mask (float16 / bool)
-    prior      uint8 [S, K, R, C]   the kinematic heatmaps, square-root quantised
+    prior      uint8 [S, K, R, C]   the prior's heatmaps (kinematic, or the fitted prior), square-root quantised
     target     uint8 [S, K, R*C/8]  the ground-truth footprints, bit-packed
     drivable   int8  [S, R, C]      +1 / -1 / 0 (see `service.occupancy.context`)
     meta       sample ids, ego types, the dataset's content hash and the config used
 
 A sample folder is anything `load_sample` reads (`pora sim dataset` output, or the real
-Argoverse 2 data). The cache is keyed by the dataset's manifest content hash (or the file list).
+Argoverse 2 data). The cache is keyed by the dataset's manifest content hash (or the file list) and, for the fitted
+prior, the prior's sha256. `write_cache` takes any samples (`CacheItem`s): the real recordings'
+come from `service.training.recording_cache`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,12 +28,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from service.occupancy.context import drivable_channel, kinematic_prior
+from service.contract.schemas import Scene
+from service.occupancy.context import PriorSource, drivable_channel, kinematic_prior
 from service.occupancy.features import FeatureConfig, scene_features
 from service.occupancy.grid import GridSpec
 from service.occupancy.ground_truth import load_sample
 
-__all__ = ["CachedDataset", "build_cache", "dataset_info", "sample_dirs"]
+__all__ = ["CacheItem", "CachedDataset", "build_cache", "cache_key", "dataset_info", "sample_dirs", "write_cache"]
 
 FEATURE_NAMES = ("ego", "ego_mask", "agents", "agent_mask", "polylines", "polyline_mask")
 ARRAY_NAMES = (*FEATURE_NAMES, "prior", "target", "drivable")
@@ -80,6 +84,26 @@ def _times(steps: int, dt_s: float) -> list[float]:
     return [(k + 1) * dt_s for k in range(steps)]
 
 
+@dataclass
+class CacheItem:
+    """One sample to cache: its id, the scene, the ground truth [K, R, C] and where it came from."""
+
+    sample_id: str
+    scene: Scene
+    target: np.ndarray
+
+
+def _av2_items(
+    root: Path, steps: int, dt_s: float, g: GridSpec, fcfg: FeatureConfig, limit: int | None
+) -> Iterator[CacheItem]:
+    dirs = sample_dirs(root)[:limit]
+    if not dirs:
+        raise FileNotFoundError(f"{root}: no samples (folders with scenario_*.parquet)")
+    for d in dirs:
+        scene, gt, _ = load_sample(d, steps=steps, dt_s=dt_s, grid=g, history_steps=fcfg.history_steps)
+        yield CacheItem(d.name, scene, gt)
+
+
 def build_cache(
     root: Path,
     out: Path,
@@ -89,55 +113,116 @@ def build_cache(
     dt_s: float = 0.5,
     limit: int | None = None,
     progress: bool = True,
+    prior: PriorSource | None = None,
+    prior_digest: str | None = None,
 ) -> Path:
-    """Cache a dataset (see the module docstring); returns the .npz path. Reuses a cache of the same content."""
+    """Cache a dataset (see the module docstring); returns the .npz path. Reuses a cache of the same content.
+
+    `prior` (with its `prior_digest`, the sha256 of its parameters): the prior channel comes from it
+    (the fitted prior) instead of today's kinematic predictor; the digest is part of the key, so a
+    cache is reused by every retrain on the same prior and never by one on another.
+    """
+    info = dataset_info(root)
+    return write_cache(
+        _av2_items(Path(root), steps, dt_s, grid or GridSpec(), features or FeatureConfig(), limit),
+        info,
+        out,
+        features,
+        grid,
+        steps,
+        dt_s,
+        key_extra=[limit],
+        progress=progress,
+        label=Path(root).name,
+        prior=prior,
+        prior_digest=prior_digest,
+    )
+
+
+def cache_key(
+    info: dict[str, Any],
+    fcfg: FeatureConfig,
+    g: GridSpec,
+    steps: int,
+    dt_s: float,
+    key_extra: list[Any],
+    prior_digest: str | None,
+) -> str:
+    parts: list[Any] = [info["content_hash"], fcfg.to_dict(), g.__dict__, steps, dt_s, *key_extra]
+    if prior_digest is not None:  # absent for the kinematic prior, so older caches keep their keys
+        parts.append({"prior_sha256": prior_digest})
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def write_cache(
+    items: Iterable[CacheItem],
+    info: dict[str, Any],
+    out: Path,
+    features: FeatureConfig | None = None,
+    grid: GridSpec | None = None,
+    steps: int = 6,
+    dt_s: float = 0.5,
+    key_extra: list[Any] | None = None,
+    progress: bool = True,
+    label: str = "",
+    prior: PriorSource | None = None,
+    prior_digest: str | None = None,
+) -> Path:
+    """The cache of `items` at `out` (.npz + .prior.npy), unless one with the same key is there."""
+    if (prior is None) != (prior_digest is None):
+        raise ValueError("a prior source needs its digest (and a digest its source)")
     fcfg = features or FeatureConfig()
     g = grid or GridSpec()
-    info = dataset_info(root)
-    key = hashlib.sha256(
-        json.dumps(
-            [info["content_hash"], fcfg.to_dict(), g.__dict__, steps, dt_s, limit], sort_keys=True, default=str
-        ).encode()
-    ).hexdigest()[:16]
+    key = cache_key(info, fcfg, g, steps, dt_s, list(key_extra or []), prior_digest)
     out = Path(out)
     npz = out.with_suffix(".npz")
     if npz.exists():
         with np.load(npz, allow_pickle=False) as z:
             if str(z["key"]) == key:
                 return npz
-    dirs = sample_dirs(root)[:limit]
-    if not dirs:
-        raise FileNotFoundError(f"{root}: no samples (folders with scenario_*.parquet)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    n = len(dirs)
     bits = (g.rows * g.cols + 7) // 8
     feats: dict[str, list[np.ndarray]] = {k: [] for k in FEATURE_NAMES}
-    prior = np.lib.format.open_memmap(out.with_suffix(".prior.npy"), "w+", np.uint8, (n, steps, g.rows, g.cols))
-    target = np.zeros((n, steps, bits), dtype=np.uint8)
-    drivable = np.zeros((n, g.rows, g.cols), dtype=np.int8)
+    targets: list[np.ndarray] = []
+    drivables: list[np.ndarray] = []
     ids, ego_types = [], []
     times = _times(steps, dt_s)
-    for i, d in enumerate(tqdm(dirs, desc=f"cache {Path(root).name}", unit="sample", disable=not progress)):
-        scene, gt, _ = load_sample(d, steps=steps, dt_s=dt_s, grid=g, history_steps=fcfg.history_steps)
-        f = scene_features(scene, fcfg)
-        for k in FEATURE_NAMES:
-            feats[k].append(getattr(f, k))
-        prior[i] = kinematic_prior(scene, g, times)
-        target[i] = np.packbits(gt.reshape(steps, -1) > 0.5, axis=-1)
-        drivable[i] = drivable_channel(scene, g).astype(np.int8)
-        ids.append(d.name)
-        ego_types.append(scene.ego.type)
-    prior.flush()
-    del prior
+    raw = out.with_suffix(".prior.raw")
+    # The priors go to disk as they come (a few hundred KB per sample), then into the .npy.
+    with raw.open("wb") as fh:
+        for item in tqdm(items, desc=f"cache {label}", unit="sample", disable=not progress):
+            scene = item.scene
+            f = scene_features(scene, fcfg)
+            for k in FEATURE_NAMES:
+                feats[k].append(getattr(f, k))
+            fh.write(np.ascontiguousarray(kinematic_prior(scene, g, times, source=prior)).tobytes())
+            targets.append(np.packbits(item.target.reshape(steps, -1) > 0.5, axis=-1))
+            drivables.append(drivable_channel(scene, g).astype(np.int8))
+            ids.append(item.sample_id)
+            ego_types.append(scene.ego.type)
+    n = len(ids)
+    if not n:
+        raw.unlink()
+        raise FileNotFoundError(f"{label}: no samples to cache")
+    src = np.memmap(raw, np.uint8, "r", shape=(n, steps, g.rows, g.cols))
+    dst = np.lib.format.open_memmap(out.with_suffix(".prior.npy"), "w+", np.uint8, (n, steps, g.rows, g.cols))
+    for i in range(0, n, 256):
+        dst[i : i + 256] = src[i : i + 256]
+    dst.flush()
+    del dst, src
+    raw.unlink()
     arrays = {k: np.stack(v).astype(np.float16 if not k.endswith("mask") else bool) for k, v in feats.items()}
+    target = np.stack(targets) if targets else np.zeros((0, steps, bits), np.uint8)
+    cfg_json = {"features": fcfg.to_dict(), "grid": g.__dict__, "steps": steps, "dt_s": dt_s}
+    cfg_json["prior_sha256"] = prior_digest or "kinematic"
     payload: dict[str, np.ndarray] = {
         "key": np.array(key),
         "ids": np.array(ids),
         "ego_types": np.array(ego_types),
         "target": target,
-        "drivable": drivable,
+        "drivable": np.stack(drivables),
         "info": np.array(json.dumps(info)),
-        "config": np.array(json.dumps({"features": fcfg.to_dict(), "grid": g.__dict__, "steps": steps, "dt_s": dt_s})),
+        "config": np.array(json.dumps(cfg_json)),
         **arrays,
     }
     np.savez(npz, **payload)  # type: ignore[arg-type]

@@ -21,6 +21,7 @@ class Batch:
     prior_logit: torch.Tensor  # [B, K, R, C]
     drivable: torch.Tensor  # [B, R, C], +1 / -1 / 0
     target: torch.Tensor  # [B, K, R, C] in {0, 1}
+    valid: torch.Tensor | None = None  # [B, R, C] cells the loss counts (None: all); augmentation sets it
 
 
 def to_batch(b: dict[str, np.ndarray], clip: float, use_prior: bool, device: torch.device) -> Batch:
@@ -64,6 +65,17 @@ class Pool:
             raise ValueError("no training samples left after the validation split / vehicle filter")
         if not self.val:  # a tiny dataset: validate on the training samples rather than not at all
             self.val = self.train[: max(1, len(self.train) // 10)]
+
+    @classmethod
+    def validation_only(cls, caches: Sequence[CachedDataset]) -> Pool:
+        """Every sample of `caches` as validation (a stopping set: never trained on)."""
+        pool = cls.__new__(cls)
+        pool.caches = list(caches)
+        pool.train = []
+        pool.val = [(ci, i) for ci, c in enumerate(pool.caches) for i in range(len(c))]
+        if not pool.val:
+            raise ValueError("a stopping set without samples")
+        return pool
 
     def fetch(self, picks: Sequence[tuple[int, int]]) -> dict[str, np.ndarray]:
         parts = []

@@ -137,7 +137,9 @@ def evaluate_weights(
         cfg = ModelConfig.from_dict(json.loads((Path(weights).parent / "config.json").read_text())["model"])
         net = OccupancyNet(cfg)
         net.load_state_dict(load_file(str(weights)))
-        learned: Predictor = LearnedPredictor(net, "learned", Path(weights).parent.name)
+        from service.occupancy.stored import model_prior
+
+        learned: Predictor = LearnedPredictor(net, "learned", Path(weights).parent.name, prior_source=model_prior(cfg))
     elif model is not None:
         from service.occupancy.stored import load_predictor
 

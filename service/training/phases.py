@@ -14,7 +14,7 @@ resumed from there when rerun with the same config; a finished phase is not reru
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,10 +25,13 @@ from safetensors.torch import load_file
 from tqdm import tqdm
 
 from service.occupancy.networks import Discriminator, ModelConfig, OccupancyNet
+from service.training.augment import augment
 from service.training.cache import CachedDataset
 from service.training.config import PHASES, PhaseConfig
 from service.training.data import Batch, Pool, to_batch
+from service.training.early_stop import EarlyStop as _EarlyStop
 from service.training.rundir import RunDir
+from service.training.transfer import transfer_weights
 
 __all__ = ["pick_device", "run_phase", "supervised_loss"]
 
@@ -46,13 +49,40 @@ def _lr_factor(step: int, cfg: PhaseConfig) -> float:
     return cfg.lr_final_fraction + (1 - cfg.lr_final_fraction) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
 
 
-def supervised_loss(logits: torch.Tensor, b: Batch, penalty_lambda: float) -> tuple[torch.Tensor, dict[str, float]]:
-    """BCE (mean over cells, the paper's encoder loss) + lambda * mean over cells of H off the drivable area."""
-    bce = F.binary_cross_entropy_with_logits(logits, b.target)
-    off = (b.drivable < 0).to(logits.dtype)[:, None]
-    penalty = (torch.sigmoid(logits) * off).mean()
+def supervised_loss(
+    logits: torch.Tensor,
+    b: Batch,
+    penalty_lambda: float,
+    correction: torch.Tensor | None = None,
+    residual_lambda: float = 0.0,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """BCE (mean over cells, the paper's encoder loss) + lambda * mean over cells of H off the drivable area.
+
+    Gated models add residual_lambda * mean over cells of (H - H_prior)^2, the squared departure in
+    probability that the gated correction makes (H_prior = sigmoid(logits - correction)): a move that
+    changes no probability (deeper below a prior of 0) is free, one that moves mass pays. Cells an
+    augmentation left unknown (`b.valid` False) count in none of the means.
+    """
+    dev = None if correction is None else (torch.sigmoid(logits) - torch.sigmoid(logits - correction)) ** 2
+    if b.valid is None:
+        bce = F.binary_cross_entropy_with_logits(logits, b.target)
+        off = (b.drivable < 0).to(logits.dtype)[:, None]
+        penalty = (torch.sigmoid(logits) * off).mean()
+        residual = dev.mean() if dev is not None else None
+    else:
+        w = b.valid.to(logits.dtype)[:, None].expand_as(logits)
+        n = w.sum().clamp_min(1.0)
+        bce = (F.binary_cross_entropy_with_logits(logits, b.target, reduction="none") * w).sum() / n
+        off = (b.drivable < 0).to(logits.dtype)[:, None]
+        penalty = (torch.sigmoid(logits) * off * w).sum() / n
+        residual = (dev * w).sum() / n if dev is not None else None
     loss = bce + penalty_lambda * penalty if penalty_lambda > 0 else bce
-    return loss, {"bce": bce.item(), "penalty": penalty.item()}
+    parts = {"bce": bce.item(), "penalty": penalty.item()}
+    if residual is not None:
+        if residual_lambda > 0:
+            loss = loss + residual_lambda * residual
+        parts["residual"] = residual.item()
+    return loss, parts
 
 
 def _trainable(phase: str, net: OccupancyNet, baseline: bool) -> list[torch.nn.Parameter]:
@@ -71,16 +101,49 @@ def _trainable(phase: str, net: OccupancyNet, baseline: bool) -> list[torch.nn.P
 
 
 @torch.no_grad()
+def _stopping_score(
+    net: OccupancyNet,
+    sets: Sequence[tuple[str, Pool]],
+    prior_bce: dict[str, float],
+    cfg: PhaseConfig,
+    mcfg: ModelConfig,
+    device: torch.device,
+) -> dict[str, float]:
+    """Per stopping set the validation BCE and its ratio to the prior's; `stop_score` their mean (lower is better)."""
+    out: dict[str, float] = {}
+    ratios = []
+    for name, pool in sets:
+        bce = _validate(net, pool, cfg, mcfg, device)["val_bce"]
+        out[f"stop_{name}"] = bce
+        ratios.append(bce / prior_bce[name])
+    out["stop_score"] = float(np.mean(ratios))
+    return out
+
+
+@torch.no_grad()
+def _prior_bce(pool: Pool, cfg: PhaseConfig, mcfg: ModelConfig, device: torch.device) -> float:
+    """The prior channel's own validation BCE on the same samples `_validate` scores (what the model starts at)."""
+    picks = pool.val[: cfg.val_samples]
+    tot = 0.0
+    for i in range(0, len(picks), 8):
+        chunk = picks[i : i + 8]
+        b = to_batch(pool.fetch(chunk), mcfg.prior_logit_clip, mcfg.uses_prior, device)
+        tot += F.binary_cross_entropy_with_logits(b.prior_logit, b.target).item() * len(chunk)
+    return tot / len(picks)
+
+
+@torch.no_grad()
 def _validate(
     net: OccupancyNet, pool: Pool, cfg: PhaseConfig, mcfg: ModelConfig, device: torch.device
 ) -> dict[str, float]:
+    was_training = net.training
     net.eval()
     picks = pool.val[: cfg.val_samples]
     tot: dict[str, float] = {"bce": 0.0, "penalty": 0.0}
     mass = off_mass = 0.0
     for i in range(0, len(picks), 8):
         chunk = picks[i : i + 8]
-        b = to_batch(pool.fetch(chunk), mcfg.prior_logit_clip, mcfg.prior == "kinematic", device)
+        b = to_batch(pool.fetch(chunk), mcfg.prior_logit_clip, mcfg.uses_prior, device)
         logits = net(b.inputs, b.prior_logit, b.drivable)
         _, parts = supervised_loss(logits, b, 0.0)
         for k in tot:
@@ -88,7 +151,7 @@ def _validate(
         h = torch.sigmoid(logits)
         mass += h.sum().item()
         off_mass += (h * (b.drivable < 0).to(h.dtype)[:, None]).sum().item()
-    net.train()
+    net.train(was_training)
     out = {f"val_{k}": v / len(picks) for k, v in tot.items()}
     out["val_nd_share"] = off_mass / mass if mass > 0 else float("nan")
     return out
@@ -103,11 +166,20 @@ def run_phase(
     init: Path | None = None,
     baseline: bool = False,
     progress: bool = True,
+    stop_caches: Mapping[str, Sequence[Path]] | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume, or skip if finished) one phase; returns its summary (done.json)."""
+    """Run (or resume, or skip if finished) one phase; returns its summary (done.json).
+
+    `stop_caches` (name -> caches, never trained on): early stopping. Every `eval_every` steps the
+    validation BCE on each set is divided by the prior channel's own BCE there and averaged (the
+    stopping score; the model at the prior scores 1); the best weights so far are kept, the phase
+    stops after `patience` evaluations without a better score, and its weights are the best ones,
+    the initial weights included (so a phase that never beats its start returns its start).
+    """
     if phase not in PHASES:
         raise ValueError(f"unknown phase {phase!r}; one of {PHASES}")
     datasets = [CachedDataset.open(p) for p in caches]
+    stop_sets = {n: [CachedDataset.open(p) for p in ps] for n, ps in (stop_caches or {}).items()}
     run = RunDir(
         out,
         {
@@ -117,6 +189,7 @@ def run_phase(
             "model": mcfg.to_dict(),
             "init": str(init) if init else None,
             "data": [d.info for d in datasets],
+            **({"stop_data": {n: [d.info for d in ds] for n, ds in stop_sets.items()}} if stop_sets else {}),
         },
     )
     done = run.done()
@@ -127,8 +200,12 @@ def run_phase(
     rng = np.random.default_rng(cfg.seed)
     device = pick_device(cfg.device)
     net = OccupancyNet(mcfg)
+    transferred: list[str] = []
     if init is not None:
-        net.load_state_dict(load_file(str(init)))
+        if cfg.init_transfer:
+            transferred = transfer_weights(net, load_file(str(init)))
+        else:
+            net.load_state_dict(load_file(str(init)))
     net.to(device).train()
     params = _trainable(phase, net, baseline)
     gan = phase == "decoder-gan"
@@ -143,9 +220,20 @@ def run_phase(
         optimizers["disc"] = torch.optim.AdamW(disc.parameters(), lr=cfg.lr_discriminator, betas=betas)
     pool = Pool(datasets, cfg.val_fraction, vehicle_only=cfg.vehicle_only)
     start = run.load_checkpoint(modules, optimizers, rng)
-    use_prior = mcfg.prior == "kinematic"
+    use_prior = mcfg.uses_prior
     last_val: dict[str, float] = {}
     curve: list[dict[str, float]] = []
+    aug = cfg.augmentation()
+    grid_geom = (mcfg.x_min, mcfg.y_min, mcfg.resolution_m)
+    stop_pools = [(n, Pool.validation_only(ds)) for n, ds in stop_sets.items()]
+    stopper = _EarlyStop(run.path, cfg.patience) if stop_pools else None
+    if stopper is not None:
+        prior_bce = {n: _prior_bce(p, cfg, mcfg, device) for n, p in stop_pools}
+        if not stopper.started:
+            init_score = _stopping_score(net, stop_pools, prior_bce, cfg, mcfg, device)
+            stopper.update(start, init_score, net)
+            curve.append({"step": start, "wall_s": run.wall(), **init_score})
+            run.log(start, init_score)
     bar = tqdm(
         range(start, cfg.steps),
         initial=start,
@@ -160,6 +248,10 @@ def run_phase(
             for g in o.param_groups:
                 g["lr"] = (cfg.lr if o is opt else cfg.lr_discriminator) * _lr_factor(step, cfg)
         b = to_batch(pool.sample(rng, cfg.batch_size), mcfg.prior_logit_clip, use_prior, device)
+        if aug.active:  # seeded per step, so a resumed run draws what an uninterrupted one does
+            b = augment(
+                b, aug, torch.Generator().manual_seed(cfg.seed * 1_000_003 + step), grid_geom, mcfg.prior_logit_clip
+            )
         row: dict[str, float] = {"lr": opt.param_groups[0]["lr"]}
         if gan:
             assert disc is not None
@@ -198,8 +290,12 @@ def run_phase(
                 }
             )
         else:
-            logits = net(b.inputs, b.prior_logit, b.drivable)
-            loss, parts = supervised_loss(logits, b, cfg.penalty_lambda)
+            if mcfg.gate:
+                logits, correction = net.forward_gated(b.inputs, b.prior_logit, b.drivable)
+                loss, parts = supervised_loss(logits, b, cfg.penalty_lambda, correction, cfg.residual_lambda)
+            else:
+                logits = net(b.inputs, b.prior_logit, b.drivable)
+                loss, parts = supervised_loss(logits, b, cfg.penalty_lambda)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -208,14 +304,24 @@ def run_phase(
         last_step = step == cfg.steps - 1
         if not gan and ((step + 1) % cfg.eval_every == 0 or last_step):
             last_val = _validate(net, pool, cfg, mcfg, device)
+            if stopper is not None:
+                last_val.update(_stopping_score(net, stop_pools, prior_bce, cfg, mcfg, device))
+                stopper.update(step + 1, last_val, net)
             row.update(last_val)
             curve.append({"step": step + 1, "wall_s": run.wall(), **last_val})
         if (step + 1) % cfg.log_every == 0 or last_step or "val_bce" in row:
             run.log(step + 1, row)
             bar.set_postfix({k: f"{v:.4g}" for k, v in row.items() if k in ("loss", "val_bce", "d_loss", "g_loss")})
+        if stopper is not None and stopper.exhausted:
+            break
         if (step + 1) % cfg.ckpt_every == 0 and not last_step:
             run.save_checkpoint(step + 1, modules, optimizers, rng)
     bar.close()
+    stopping: dict[str, Any] | None = None
+    if stopper is not None:
+        stopping = stopper.summary() | {"prior_bce": prior_bce, "curve": stopper.history}
+        stopper.restore_best(net)
+        last_val = _validate(net, pool, cfg, mcfg, device)
     if not gan and not last_val:
         last_val = _validate(net, pool, cfg, mcfg, device)
     summary = {
@@ -229,5 +335,9 @@ def run_phase(
         "weights": str(run.path / "model.safetensors"),
         "device": str(device),
     }
+    if transferred:
+        summary["init_transferred"] = len(transferred)
+    if stopping is not None:
+        summary["early_stopping"] = stopping
     run.finish(net.state_dict(), summary)
     return summary

@@ -30,6 +30,7 @@ LOG_FIELDS = (
     "loss",
     "bce",
     "penalty",
+    "residual",
     "val_bce",
     "val_penalty",
     "val_nd_share",
@@ -37,6 +38,7 @@ LOG_FIELDS = (
     "g_loss",
     "fake_mean",
     "real_mean",
+    "stop_score",
 )
 
 

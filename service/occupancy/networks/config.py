@@ -29,9 +29,22 @@ class ModelConfig:
     resolution_m: float = 0.5
     x_min: float = -24.0
     y_min: float = -48.0
-    prior: str = "kinematic"  # "kinematic": the head also sees the kinematic heatmap (logit skip); "none"
+    prior: str = "kinematic"  # the head's prior channel: "kinematic" (today's), "fitted" (prior_spec), "none"
     prior_logit_clip: float = 8.0  # prior logits clipped to +-this; "no prior" is -clip everywhere
+    prior_spec: str = ""  # prior "fitted": the stored fitted prior (NAME/VERSION, e.g. pora-prior/1)
+    prior_sha256: str = ""  # prior "fitted": its tables' sha256 (a model is refused with another prior)
+    gate: bool = False  # logit = prior + g * correction, g a learned per-cell gate (decoder.py); False: /1's form
     features: FeatureConfig = field(default_factory=FeatureConfig)
+
+    def __post_init__(self) -> None:
+        if self.prior not in ("kinematic", "fitted", "none"):
+            raise ValueError(f"prior must be kinematic, fitted or none, got {self.prior!r}")
+        if self.prior == "fitted" and not (self.prior_spec and self.prior_sha256):
+            raise ValueError("prior 'fitted' needs prior_spec and prior_sha256")
+
+    @property
+    def uses_prior(self) -> bool:
+        return self.prior != "none"
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -6,12 +6,23 @@ maps (a, b, c). The logit of each cell is
 
     logit = b + (gain + a) * prior_logit + (w_drivable + c) * drivable + bias_k
 
-where `prior_logit` is the kinematic heatmap's clipped logit (constant -clip = "nothing known",
+where `prior_logit` is the prior heatmap's clipped logit (constant -clip = "nothing known",
 as during GAN pretraining from noise) and `drivable` is +1 on the drivable area, -1 off it and 0
 where the map is unknown. So G can reproduce, sharpen, shift or suppress the analytic prior per
 cell, and learn occupancy on its own where there is none. Everything at full resolution is
 pointwise, which keeps G at a few ms on one CPU thread (transposed convolutions and 3x3 convs
 at 192 x 192 are not). D is a strided-conv classifier of single heatmaps (probabilities).
+
+Gated (`ModelConfig.gate`, `pora-occupancy/2`): a fourth map d gives a per-cell gate and the
+logit is the prior's plus the gated correction,
+
+    logit = prior_logit + g * (b + a * prior_logit + (w_drivable + c) * drivable + bias_k),
+    g = sigmoid(d + gate_bias)
+
+so G departs from the prior only where it opens the gate, and a residual penalty on the
+probability it moves, (H - H_prior)^2 (`training.phases.supervised_loss`), makes every departure
+pay. With the last layer and w_drivable, bias_k at zero the correction is 0 and the output is the
+prior's logit exactly.
 """
 
 from __future__ import annotations
@@ -25,6 +36,7 @@ from service.occupancy.networks.config import ModelConfig
 __all__ = ["Discriminator", "Generator", "pixel_shuffle", "pixel_shuffle_nhwc"]
 
 FULL_RES_MAPS = 3  # a (prior scale), b (own occupancy), c (drivable scale)
+GATED_MAPS = 4  # the same and d (the gate's logit)
 
 
 def pixel_shuffle(x: torch.Tensor, r: int) -> torch.Tensor:
@@ -72,7 +84,8 @@ class Generator(nn.Module):
         factor = cfg.rows // hw
         if hw * factor != cfg.rows or hw * factor != cfg.cols:
             raise ValueError(f"latent {cfg.latent_hw} x 2^{len(cfg.decoder_channels)} does not tile {cfg.rows}")
-        last = nn.Conv2d(cfg.head_channels, FULL_RES_MAPS * factor**2, 1)
+        self.maps = GATED_MAPS if cfg.gate else FULL_RES_MAPS
+        last = nn.Conv2d(cfg.head_channels, self.maps * factor**2, 1)
         layers += [
             nn.Conv2d(c, cfg.head_channels, 3, padding=1),
             nn.LeakyReLU(0.2),
@@ -87,6 +100,8 @@ class Generator(nn.Module):
         self.gain = nn.Parameter(torch.ones(()))
         self.w_drivable = nn.Parameter(torch.zeros(()))
         self.bias = nn.Parameter(torch.zeros(cfg.steps))
+        if cfg.gate:
+            self.gate_bias = nn.Parameter(torch.zeros(()))  # g = 0.5 where d = 0
         self.nhwc = False
 
     def use_channels_last(self) -> Generator:
@@ -106,15 +121,32 @@ class Generator(nn.Module):
 
     def forward(self, z: torch.Tensor, prior_logit: torch.Tensor, drivable: torch.Tensor) -> torch.Tensor:
         """z [B, K, C, hw, hw], prior_logit [B, K, R, C], drivable [B, R, C] -> logits [B, K, R, C]."""
-        b, k = z.shape[:2]
-        x = z.flatten(0, 1)
-        maps = self.up(x.contiguous(memory_format=torch.channels_last) if self.nhwc else x).view(
-            b, k, FULL_RES_MAPS, *prior_logit.shape[2:]
-        )
-        a, own, c = maps.unbind(dim=2)
+        if self.cfg.gate:
+            return self.gated(z, prior_logit, drivable)[0]
+        a, own, c = self._maps(z, prior_logit).unbind(dim=2)
+        k = z.shape[1]
         return (
             own + (self.gain + a) * prior_logit + (self.w_drivable + c) * drivable[:, None] + self.bias[:k, None, None]
         )
+
+    def _maps(self, z: torch.Tensor, prior_logit: torch.Tensor) -> torch.Tensor:
+        b, k = z.shape[:2]
+        x = z.flatten(0, 1)
+        return self.up(x.contiguous(memory_format=torch.channels_last) if self.nhwc else x).view(
+            b, k, self.maps, *prior_logit.shape[2:]
+        )
+
+    def gated(
+        self, z: torch.Tensor, prior_logit: torch.Tensor, drivable: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(logits, the gated correction g * delta) [B, K, R, C] of the gated form (module docstring)."""
+        if not self.cfg.gate:
+            raise ValueError("gated(): this generator has no gate (ModelConfig.gate is False)")
+        a, own, c, d = self._maps(z, prior_logit).unbind(dim=2)
+        k = z.shape[1]
+        delta = own + a * prior_logit + (self.w_drivable + c) * drivable[:, None] + self.bias[:k, None, None]
+        correction = torch.sigmoid(d + self.gate_bias) * delta
+        return prior_logit + correction, correction
 
     def noise(
         self, batch: int, generator: torch.Generator | None = None, device: str | torch.device = "cpu"

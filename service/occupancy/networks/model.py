@@ -53,6 +53,13 @@ class OccupancyNet(nn.Module):
         z, _ = self.encoder(*inputs)
         return self.generator(z, prior_logit, drivable)
 
+    def forward_gated(
+        self, inputs: tuple[torch.Tensor, ...], prior_logit: torch.Tensor, drivable: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(logits, gated correction) of a gated model (`Generator.gated`)."""
+        z, _ = self.encoder(*inputs)
+        return self.generator.gated(z, prior_logit, drivable)
+
     def encode(self, inputs: tuple[torch.Tensor, ...]) -> torch.Tensor:
         """The served latent: Z mean-pooled over its rows, [B, d_model]."""
         return self.latents(inputs)[1]
