@@ -22,7 +22,7 @@ import copy
 import statistics
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +44,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=50, help="timed calls per case (after 5 warm-up calls)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (the targets are single-threaded)")
     p.add_argument("--scene", type=Path, default=SCENE, help="an Argoverse 2 sample folder to take the scene from")
+    p.add_argument(
+        "--against",
+        default=None,
+        metavar="NAME/VERSION",
+        help="also time this stored model's encoder + decoder at batch 1, alternating call by call with --model's, "
+        "and report the ratio (issue 15: pora-occupancy/2 within 1.3x of /1 in the same run)",
+    )
 
 
 def _serve_scene() -> Any:
@@ -130,6 +137,24 @@ def layout_ab(
         "served_layout": "channels_last" if served.nhwc else "contiguous",
         "repeats": repeats,
     }
+
+
+def encdec_ab(nets: Mapping[str, tuple[torch.nn.Module, tuple[Any, ...]]], repeats: int) -> dict[str, Any]:
+    """Median ms of each model's encoder + decoder at batch 1 on its own inputs, calls alternating."""
+    times: dict[str, list[float]] = {k: [] for k in nets}
+    with torch.inference_mode():
+        for net, inp in nets.values():
+            for _ in range(3):
+                net(*inp)
+        for i in range(repeats):
+            order = list(nets.items()) if i % 2 else list(nets.items())[::-1]
+            for name, (net, inp) in order:
+                t = time.perf_counter()
+                net(*inp)
+                times[name].append((time.perf_counter() - t) * 1e3)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    a, b = list(med)
+    return {"median_ms": med, "ratio": med[a] / med[b], "ratio_of": f"{a} / {b}", "repeats": repeats}
 
 
 def main(args: argparse.Namespace) -> int:
@@ -230,6 +255,19 @@ def main(args: argparse.Namespace) -> int:
                     "target_ms": results[key]["target_ms"],
                 }
             )
+    if args.against:
+        from service.occupancy.stored import load_predictor as _load
+
+        ref = _load(args.against)
+        ref_label = f"{ref.name}/{ref.version}"
+        pair = {}
+        for lab, p in ((label, pred), (ref_label, ref)):
+            f_in = feature_tensors(collate([scene_features(scene, p.cfg.features)]))
+            _, pr, dr = p._inputs([scene])
+            pair[lab] = (p.net, (f_in, pr, dr))
+        results["encoder+decoder_against_b1"] = encdec_ab(pair, args.repeats)
+        for lab, ms in results["encoder+decoder_against_b1"]["median_ms"].items():
+            rows.append({"case": f"encoder+decoder A/B: {lab}", "batch": 1, "median_ms": ms, "per_scene_ms": ms})
     params = sum(p.numel() for p in net.parameters())
     payload = {
         "model": label,
@@ -247,5 +285,8 @@ def main(args: argparse.Namespace) -> int:
         f"scene {args.scene.name} ({len(scene.participants)} participants); torch threads {args.threads}"
     )
     print_table(rows, ["case", "batch", "median_ms", "p95_ms", "per_scene_ms", "paper_ms (b1)", "target_ms"])
+    if args.against:
+        ab = results["encoder+decoder_against_b1"]
+        print(f"encoder + decoder, alternating: {ab['ratio_of']} = {ab['ratio']:.3f}")
     print(f"-> {out}")
     return 0

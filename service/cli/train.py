@@ -227,7 +227,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from service.occupancy.prior_eval import ConstantVelocityFootprint
     from service.training.evaluation_report import evaluate_sets, format_tables
 
-    if not args.data and not args.recordings:
+    if not args.data and not args.recordings and not args.validation_recordings:
         raise BadInput("--data: give at least one --data or --recordings set")
     predictors: dict[str, Predictor] = {}
     if args.weights is not None or args.model is not None:
@@ -239,7 +239,15 @@ def _evaluate(args: argparse.Namespace) -> int:
             raise BadInput(f"--prior: {exc}") from None
     predictors["kinematic"] = KinematicPredictor()
     predictors["cv-footprint"] = ConstantVelocityFootprint()
-    res = evaluate_sets(predictors, args.data, args.recordings, args.limit, not args.quiet, plots=args.plots)
+    res = evaluate_sets(
+        predictors,
+        args.data,
+        args.recordings,
+        args.limit,
+        not args.quiet,
+        plots=args.plots,
+        validation_recordings=args.validation_recordings,
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
     print(format_tables(res))
@@ -293,6 +301,37 @@ def _export(args: argparse.Namespace) -> int:
         promote=args.promote,
     )
     print(json.dumps({k: manifest[k] for k in ("name", "version", "evaluation")}, indent=1))
+    return 0
+
+
+def _export_candidate(args: argparse.Namespace) -> int:
+    from service.training.export_candidate import export_candidate
+
+    evaluation = json.loads(Path(args.evaluation).read_text())
+    missing = [s for s in args.real_set if s not in evaluation["sets"]]
+    if missing:
+        raise BadInput(f"--real-set: {missing} not in the evaluation's sets {sorted(evaluation['sets'])}")
+    bench = None
+    if args.bench is not None:
+        res = json.loads(Path(args.bench).read_text())["results"]
+        if "encoder+decoder_against_b1" not in res:
+            raise BadInput("--bench: no 'encoder+decoder_against_b1' result (run pora bench model --against ...)")
+        bench = res["encoder+decoder_against_b1"]
+    manifest = export_candidate(
+        args.run,
+        args.name,
+        args.version,
+        evaluation,
+        args.real_set,
+        bench=bench,
+        promote=args.promote,
+        notes={"evaluation_json": str(args.evaluation), "bench_json": str(args.bench) if args.bench else None},
+    )
+    t = manifest["targets"]
+    print(json.dumps({"name": manifest["name"], "version": manifest["version"], "targets_met": t["met"]}, indent=1))
+    for c in t["checks"]:
+        print(f"  {'ok  ' if c['ok'] else 'FAIL'} {c['check']}")
+    print("promoted to production" if args.promote and t["met"] else "stays a candidate (production unchanged)")
     return 0
 
 
@@ -386,6 +425,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     q.add_argument("--data", type=Path, action="append", default=[], help="Argoverse 2 layout dataset(s)")
     q.add_argument("--recordings", type=Path, action="append", default=[], help="recordings folder(s) or files")
+    q.add_argument(
+        "--validation-recordings",
+        type=Path,
+        action="append",
+        default=[],
+        help="recordings folder(s) scored on their validation split only (1 in 20 recordings by id hash: "
+        "the ones the fitted prior and a model trained with --recordings never saw)",
+    )
     q.add_argument("--cache-dir", type=Path, default=None)
     q.add_argument("--limit", type=int, default=None, help="score only the first N samples of each set")
     q.add_argument("--plots", type=Path, default=None, help="write reliability diagrams and example heatmaps here")
@@ -409,6 +456,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--cache-dir", type=Path, default=None)
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(func=_export)
+    q = sub.add_parser(
+        "export-candidate",
+        help="store a finished single-phase run (recipe v2) with its evaluation; promote only if item 7 is met",
+    )
+    q.add_argument("--run", type=Path, required=True, help="the phase's run folder (config.json, done.json)")
+    q.add_argument("--name", required=True)
+    q.add_argument("--version", required=True)
+    q.add_argument("--evaluation", type=Path, required=True, help="`pora train evaluate --json` of this run")
+    q.add_argument(
+        "--real-set", action="append", default=[], help="a set of the evaluation that is real recordings (3 s targets)"
+    )
+    q.add_argument("--bench", type=Path, default=None, help="`pora bench model --against pora-occupancy/1` JSON")
+    q.add_argument("--promote", action="store_true", help="make it production if every item-7 target is met")
+    q.set_defaults(func=_export_candidate)
     q = sub.add_parser("compare", help="modular pipeline vs end-to-end baseline over seeds (Welch's t-test)")
     _common(q)
     q.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 for each recipe")

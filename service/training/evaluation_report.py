@@ -31,15 +31,18 @@ def evaluate_sets(
     progress: bool = True,
     grid: GridSpec | None = None,
     plots: Path | None = None,
+    validation_recordings: Sequence[Path] = (),
 ) -> dict[str, Any]:
     """{"sets": {name: {"kind", "scenes", "predictors": {p: MetricAccumulator.summary()}}}}.
 
     `plots`: the Argoverse 2 sets' pooled reliability diagram and example heatmaps (as before), and a
-    reliability diagram per horizon for each recordings set."""
+    reliability diagram per horizon for each recordings set. `validation_recordings`: recordings
+    folders scored on their validation split only (`prior_fit._is_validation`, the recordings the
+    fitted prior and pora-occupancy/2 were not trained on), as the set `<name>-validation`."""
     from tqdm import tqdm
 
     from service.occupancy.prior_eval import TIMES_S, recording_case, score
-    from service.occupancy.prior_fit import recording_views
+    from service.occupancy.prior_fit import _is_validation, recording_views
     from service.training.evaluate import evaluate_predictors
 
     g = grid or GridSpec()
@@ -58,10 +61,14 @@ def evaluate_sets(
             example_heatmaps_png(res.pop("_examples"), plots / "example_heatmaps.png")
         for name, d in res["datasets"].items():
             out["sets"][name] = {"kind": "av2", "scenes": d["samples"], "predictors": d["predictors"]}
-    for path in recordings:
+    jobs = [(Path(p), False) for p in recordings] + [(Path(p), True) for p in validation_recordings]
+    for path, split in jobs:
         cases = []
+        name = f"{path.name}-validation" if split else path.name
         views = recording_views(Path(path), limit=None, with_map=True)
-        for rec, t0, ego in tqdm(views, desc=f"evaluate {Path(path).name}", unit="scene", disable=not progress):
+        for rec, t0, ego in tqdm(views, desc=f"evaluate {name}", unit="scene", disable=not progress):
+            if split and not _is_validation(rec.recording_id.split("@")[0]):
+                continue
             try:
                 cases.append(recording_case(rec, t0, ego, g))
             except ValueError:
@@ -72,8 +79,8 @@ def evaluate_sets(
         if plots is not None:
             from service.occupancy.prior_eval import reliability_png
 
-            reliability_png(accs, plots / f"reliability-{Path(path).name}.png", title=Path(path).name)
-        out["sets"][Path(path).name] = {
+            reliability_png(accs, plots / f"reliability-{name}.png", title=name)
+        out["sets"][name] = {
             "kind": "recordings",
             "scenes": len(cases),
             "predictors": {n: a.summary() for n, a in accs.items()},

@@ -267,3 +267,32 @@ def test_a_recordings_cache_holds_real_scenes_and_refuses_holdout(tmp_path: Path
     with pytest.raises(ValueError, match="hold-out"):
         build_recording_cache(REAL.parent / "holdout" / "realworld", tmp_path / "h", "train", limit=1, progress=False)
     _ = to_batch  # the batches feed the phases as any cache's do
+
+
+def _summary(pr: float, iou: float, nd: float = 0.0005) -> dict[str, object]:
+    return {
+        "mean": {"pr_auc": pr, "soft_iou": iou, "non_drivable_share": nd},
+        "per_step": {"pr_auc": [pr] * 6, "soft_iou": [iou] * 6},
+    }
+
+
+def test_item_7_targets_fail_on_the_check_that_fails() -> None:
+    from service.training.targets import check_targets, stopped_car_centre
+
+    good = {
+        "learned": _summary(0.9, 0.6),
+        "fitted-prior": _summary(0.85, 0.55),
+        "cv-footprint": _summary(0.7, 0.58),
+        "kinematic": _summary(0.8, 0.3),
+    }
+    ev = {"sets": {"real": {"predictors": good}}}
+    assert check_targets(ev, ["real"], [0.9] * 6, 1.1)["met"]
+    worse = dict(good, **{"learned": _summary(0.9, 0.57)})  # below the constant-velocity soft-IoU
+    r = check_targets({"sets": {"real": {"predictors": worse}}}, ["real"], [0.9] * 6, 1.1)
+    assert not r["met"] and r["failed"] == ["real: learned > constant velocity, soft_iou"]
+    assert not check_targets(ev, ["real"], [0.9, 0.7], 1.1)["met"]  # a fading stopped car
+    assert not check_targets(ev, ["real"], [0.9] * 6, None)["met"]  # the speed not measured is not met
+    from service.occupancy.kinematic import KinematicPredictor
+
+    fading = stopped_car_centre(KinematicPredictor())
+    assert fading[0] > 0.8 > fading[-1]  # today's prior fades it (docs/model.md: 0.92 ... 0.16)
