@@ -326,6 +326,7 @@ def _export_candidate(args: argparse.Namespace) -> int:
         bench=bench,
         promote=args.promote,
         notes={"evaluation_json": str(args.evaluation), "bench_json": str(args.bench) if args.bench else None},
+        overwrite=args.overwrite,
     )
     t = manifest["targets"]
     print(json.dumps({"name": manifest["name"], "version": manifest["version"], "targets_met": t["met"]}, indent=1))
@@ -469,6 +470,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     q.add_argument("--bench", type=Path, default=None, help="`pora bench model --against pora-occupancy/1` JSON")
     q.add_argument("--promote", action="store_true", help="make it production if every item-7 target is met")
+    q.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace NAME/VERSION (the same run stored again, e.g. with the bench figures measured on it)",
+    )
     q.set_defaults(func=_export_candidate)
     q = sub.add_parser("compare", help="modular pipeline vs end-to-end baseline over seeds (Welch's t-test)")
     _common(q)

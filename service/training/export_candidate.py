@@ -54,6 +54,7 @@ def export_candidate(
     promote: bool = False,
     store: ModelStore | None = None,
     notes: dict[str, Any] | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Store the run as NAME/VERSION; returns the stored manifest (with `targets`: item 7's verdict)."""
     store = store or ModelStore()
@@ -104,7 +105,7 @@ def export_candidate(
         "calibrated_params": {"beta": 1.0, "calibrated": False, "note": "SPEC default; not calibrated for /2"},
         "trained_on": {"torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine()},
     }
-    stored = store.add(name, version, predictor.net.state_dict(), manifest)
+    stored = store.add(name, version, predictor.net.state_dict(), manifest, overwrite=overwrite)
     if promote and targets["met"]:
         store.promote(f"{name}/{version}")
     return stored

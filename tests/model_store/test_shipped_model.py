@@ -53,3 +53,20 @@ def test_reproduces_its_recorded_check_set_metrics() -> None:
     assert got["samples"] == check["samples"]
     for k, v in check["mean"].items():
         assert got["predictors"]["learned"]["mean"][k] == pytest.approx(v, rel=1e-3, abs=1e-4), k
+
+
+def test_the_v2_candidate_verifies_reproduces_its_stopped_car_and_is_production_only_if_it_met_item_7() -> None:
+    """pora-occupancy/2 (issue 15): stored with its fitted prior and item-7 verdict; never production unmet."""
+    from service.training.targets import stopped_car_centre
+
+    spec = "pora-occupancy/2"
+    assert spec in STORE.models()
+    assert STORE.verify(spec).ok
+    m = STORE.manifest(spec)
+    assert m["prior"]["spec"] == "pora-prior/1" and m["architecture"]["config"]["gate"] is True
+    pred = load_predictor(spec, root=STORE.root)
+    got = stopped_car_centre(pred)
+    assert got == pytest.approx(m["evaluation"]["stopped_car_centre"], abs=1e-5)
+    assert m["evaluation"]["passes"] == m["targets"]["met"]
+    if STORE.aliases().get("production") == spec:
+        assert m["targets"]["met"] and not m["targets"]["failed"]
