@@ -33,6 +33,7 @@ class PhaseConfig:
     lr_final_fraction: float = 0.05  # learning rate at the last step, as a fraction of lr
     penalty_lambda: float = 0.0  # drivable-area penalty weight: lambda * mean over cells of H * [not drivable]
     vehicle_only: bool = False  # train only on samples whose perspective participant is a vehicle (D_filtered)
+    loss: str = "bce"  # the main supervised loss: "bce" (mean over cells) or "brier" (mean of (H - y)^2)
     residual_lambda: float = 0.0  # gated models: lambda * mean over cells of (H - H_prior)^2, toward the prior
     rotate_deg: float = 0.0  # augmentation: each sample's ego frame rotated by U(-this, this) degrees
     reflect_p: float = 0.0  # augmentation: probability of a reflection across the ego's heading

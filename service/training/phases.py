@@ -55,8 +55,12 @@ def supervised_loss(
     penalty_lambda: float,
     correction: torch.Tensor | None = None,
     residual_lambda: float = 0.0,
+    main: str = "bce",
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """BCE (mean over cells, the paper's encoder loss) + lambda * mean over cells of H off the drivable area.
+
+    `main` "brier": the mean over cells of (H - y)^2 instead of BCE (bounded per cell, so a cell the
+    prior is sure is empty but is occupied costs at most 1, not up to the logit clip in nats).
 
     Gated models add residual_lambda * mean over cells of (H - H_prior)^2, the squared departure in
     probability that the gated correction makes (H_prior = sigmoid(logits - correction)): a move that
@@ -66,6 +70,7 @@ def supervised_loss(
     dev = None if correction is None else (torch.sigmoid(logits) - torch.sigmoid(logits - correction)) ** 2
     if b.valid is None:
         bce = F.binary_cross_entropy_with_logits(logits, b.target)
+        brier = ((torch.sigmoid(logits) - b.target) ** 2).mean()
         off = (b.drivable < 0).to(logits.dtype)[:, None]
         penalty = (torch.sigmoid(logits) * off).mean()
         residual = dev.mean() if dev is not None else None
@@ -73,11 +78,15 @@ def supervised_loss(
         w = b.valid.to(logits.dtype)[:, None].expand_as(logits)
         n = w.sum().clamp_min(1.0)
         bce = (F.binary_cross_entropy_with_logits(logits, b.target, reduction="none") * w).sum() / n
+        brier = (((torch.sigmoid(logits) - b.target) ** 2) * w).sum() / n
         off = (b.drivable < 0).to(logits.dtype)[:, None]
         penalty = (torch.sigmoid(logits) * off * w).sum() / n
         residual = (dev * w).sum() / n if dev is not None else None
-    loss = bce + penalty_lambda * penalty if penalty_lambda > 0 else bce
-    parts = {"bce": bce.item(), "penalty": penalty.item()}
+    if main not in ("bce", "brier"):
+        raise ValueError(f"main loss must be bce or brier, got {main!r}")
+    first = bce if main == "bce" else brier
+    loss = first + penalty_lambda * penalty if penalty_lambda > 0 else first
+    parts = {"bce": bce.item(), "penalty": penalty.item(), "brier": brier.item()}
     if residual is not None:
         if residual_lambda > 0:
             loss = loss + residual_lambda * residual
@@ -109,11 +118,12 @@ def _stopping_score(
     mcfg: ModelConfig,
     device: torch.device,
 ) -> dict[str, float]:
-    """Per stopping set the validation BCE and its ratio to the prior's; `stop_score` their mean (lower is better)."""
+    """Per stopping set the validation loss (the phase's main loss) and its ratio to the prior's; `stop_score`
+    their mean (lower is better)."""
     out: dict[str, float] = {}
     ratios = []
     for name, pool in sets:
-        bce = _validate(net, pool, cfg, mcfg, device)["val_bce"]
+        bce = _validate(net, pool, cfg, mcfg, device)[f"val_{cfg.loss}"]
         out[f"stop_{name}"] = bce
         ratios.append(bce / prior_bce[name])
     out["stop_score"] = float(np.mean(ratios))
@@ -128,7 +138,10 @@ def _prior_bce(pool: Pool, cfg: PhaseConfig, mcfg: ModelConfig, device: torch.de
     for i in range(0, len(picks), 8):
         chunk = picks[i : i + 8]
         b = to_batch(pool.fetch(chunk), mcfg.prior_logit_clip, mcfg.uses_prior, device)
-        tot += F.binary_cross_entropy_with_logits(b.prior_logit, b.target).item() * len(chunk)
+        if cfg.loss == "brier":
+            tot += ((torch.sigmoid(b.prior_logit) - b.target) ** 2).mean().item() * len(chunk)
+        else:
+            tot += F.binary_cross_entropy_with_logits(b.prior_logit, b.target).item() * len(chunk)
     return tot / len(picks)
 
 
@@ -139,7 +152,7 @@ def _validate(
     was_training = net.training
     net.eval()
     picks = pool.val[: cfg.val_samples]
-    tot: dict[str, float] = {"bce": 0.0, "penalty": 0.0}
+    tot: dict[str, float] = {"bce": 0.0, "penalty": 0.0, "brier": 0.0}
     mass = off_mass = 0.0
     for i in range(0, len(picks), 8):
         chunk = picks[i : i + 8]
@@ -292,10 +305,12 @@ def run_phase(
         else:
             if mcfg.gate:
                 logits, correction = net.forward_gated(b.inputs, b.prior_logit, b.drivable)
-                loss, parts = supervised_loss(logits, b, cfg.penalty_lambda, correction, cfg.residual_lambda)
+                loss, parts = supervised_loss(
+                    logits, b, cfg.penalty_lambda, correction, cfg.residual_lambda, main=cfg.loss
+                )
             else:
                 logits = net(b.inputs, b.prior_logit, b.drivable)
-                loss, parts = supervised_loss(logits, b, cfg.penalty_lambda)
+                loss, parts = supervised_loss(logits, b, cfg.penalty_lambda, main=cfg.loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)

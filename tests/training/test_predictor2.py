@@ -255,6 +255,11 @@ def test_the_residual_penalty_is_the_probability_moved() -> None:
     _, parts = supervised_loss(logits, b, 0.0, corr, 1.0)
     want = ((torch.sigmoid(torch.tensor(2.0)) - torch.sigmoid(torch.tensor(1.0))) ** 2 / 2).item()
     assert parts["residual"] == pytest.approx(want)
+    loss, parts = supervised_loss(logits, b, 0.0, main="brier")
+    brier = ((torch.sigmoid(logits) - b.target) ** 2).mean().item()
+    assert loss.item() == pytest.approx(brier) and parts["bce"] > brier  # the BCE is still logged
+    with pytest.raises(ValueError, match="bce or brier"):
+        supervised_loss(logits, b, 0.0, main="focal")
 
 
 @pytest.mark.skipif(not (REAL / "commonroad").exists(), reason="the real recordings are not on this machine")
