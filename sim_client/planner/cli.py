@@ -78,11 +78,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--png", type=Path, default=None, help="write the picture here")
     r.add_argument("--at", type=float, default=None, help="draw the decision nearest this time (s from the entry)")
     r.add_argument("--json", type=Path, default=None, help="write the row as JSON here")
+    add_beta_arg(r)
     r.set_defaults(func=_run)
 
     from sim_client.planner import evaluate_cli
 
     evaluate_cli.register(psub, _common)
+
+
+def add_beta_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--beta",
+        type=float,
+        default=None,
+        help="PORA's Cox coefficient sent with every request (default: the served model's calibrated one, "
+        "GET /models default_beta); fix it to compare models calibrated differently",
+    )
 
 
 def planner_config(args: argparse.Namespace, scenario_dir: Path, driver: str, level: str, seed: int) -> Any:
@@ -103,6 +114,7 @@ def planner_config(args: argparse.Namespace, scenario_dir: Path, driver: str, le
         max_episode_s=args.max_episode_s,
         weights=CostWeights(w_risk=args.w_risk, w_progress=args.w_progress, w_comfort=args.w_comfort),
         predictor=args.predictor,
+        pora_beta=getattr(args, "beta", None),  # plan run / evaluate; the beta study sets its own
     )
 
 

@@ -115,6 +115,9 @@ def register(psub: argparse._SubParsersAction, common: Callable[[argparse.Argume
         "seeds run each metric at the w_risk chosen on the calibration seeds only)",
     )
     e.add_argument("--out", type=Path, required=True, help="output folder")
+    from sim_client.planner.cli import add_beta_arg
+
+    add_beta_arg(e)
     e.add_argument(
         "--table-only", action="store_true", help="run nothing: write results.md from the episodes OUT already holds"
     )

@@ -165,6 +165,8 @@ def test_resuming_with_other_settings_is_refused_naming_them(
     assert pora([*args, "--predictor", "kinematic"]) == 2  # another experiment in the same folder
     err = capsys.readouterr().err
     assert "--out" in err and "predictor None then, 'kinematic' now" in err
+    assert pora([*args, "--beta", "0.5"]) == 2  # --beta reaches the episodes' shared settings
+    assert "pora_beta None then, 0.5 now" in capsys.readouterr().err
     assert _strip(read_rows(tmp_path / "run" / "episodes.csv")) == _strip(rows)  # nothing run, nothing lost
     assert pora(args) == 0  # the same settings resume
 
