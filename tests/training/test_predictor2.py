@@ -25,16 +25,17 @@ from service.occupancy.scene_arrays import scene_arrays, scene_tracks
 from service.training.augment import AugmentConfig, augment, transform_frame
 from service.training.cache import CachedDataset, build_cache, cache_key, dataset_info
 from service.training.config import PhaseConfig
-from service.training.data import Batch, Pool, to_batch
+from service.training.data import Batch, Pool
 from service.training.phases import run_phase, supervised_loss
 from service.training.recording_cache import build_recording_cache
 from service.training.transfer import transfer_weights
+from sim_client.scenarios import default_data_dir
 from tests.occupancy.test_fitted_prior import TIMES, _stopped_scene
 
 FIXTURES = Path(__file__).parents[1] / "occupancy" / "fixtures"
 TRAIN_MINI = FIXTURES / "train-mini"
 SHIPPED = Path(__file__).resolve().parents[2] / "model_store" / "models"
-REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
+REAL = default_data_dir() / "real"  # the shared data beside the repository, as the reader tests find it
 
 
 @pytest.fixture(scope="module")
@@ -262,7 +263,6 @@ def test_the_residual_penalty_is_the_probability_moved() -> None:
         supervised_loss(logits, b, 0.0, main="focal")
 
 
-@pytest.mark.skipif(not (REAL / "commonroad").exists(), reason="the real recordings are not on this machine")
 def test_a_recordings_cache_holds_real_scenes_and_refuses_holdout(tmp_path: Path) -> None:
     npz = build_recording_cache(REAL / "commonroad", tmp_path / "cr", "train", limit=3, progress=False)
     ds = CachedDataset.open(npz)
@@ -271,7 +271,6 @@ def test_a_recordings_cache_holds_real_scenes_and_refuses_holdout(tmp_path: Path
     assert b["target"].sum() > 0 and (b["drivable"] != 0).any()  # lanelet maps give a drivable area
     with pytest.raises(ValueError, match="hold-out"):
         build_recording_cache(REAL.parent / "holdout" / "realworld", tmp_path / "h", "train", limit=1, progress=False)
-    _ = to_batch  # the batches feed the phases as any cache's do
 
 
 def _summary(pr: float, iou: float, nd: float = 0.0005) -> dict[str, object]:
