@@ -280,7 +280,7 @@ def best_w_risk(rows: Sequence[dict[str, Any]], metric: str, seeds: set[int]) ->
 def _who_hit_whom(test_rows: Sequence[dict[str, Any]], chosen: Mapping[str, float]) -> list[str]:
     """Each driver's collisions on the test seeds (every family) by the AV's role, the other's
     side in the AV's frame and its type, with the AV's speed at the moment."""
-    drivers = [(m, w) for m, w in chosen.items()] + [("sumo", None)]
+    drivers: list[tuple[str, float | None]] = [*chosen.items(), ("sumo", None)]
     out = [
         "## who hit whom (test seeds, every family)",
         "",
@@ -301,7 +301,7 @@ def _who_hit_whom(test_rows: Sequence[dict[str, Any]], chosen: Mapping[str, floa
         ]
         if not hits:
             continue
-        known = [r for r in hits if str(r.get("collision_av_role", "") or "")]
+        known = [r for r in hits if r["collision_av_role"]]  # read_rows gives older rows ""
         roles = " / ".join(_count(known, "collision_av_role", ("collider", "victim", "overlap")))
         sides = " / ".join(_count(known, "collision_side", ("front", "rear", "left", "right")))
         types: dict[str, int] = {}
