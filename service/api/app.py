@@ -20,6 +20,7 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ValidationError
+from starlette.datastructures import Headers
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -142,12 +143,72 @@ async def _drain(receive: Receive, budget: int) -> None:
             return
 
 
-async def _send_fault(send: Send, exc: Exception) -> None:
+async def _send_fault(send: Send, exc: Exception, close: bool = False) -> None:
+    """The fault's JSON body (with `Retry-After` on a 429 or 503); `close`: ask the client to drop the connection.
+
+    A client that sent `Expect: 100-continue` and gets a final answer may skip sending its body, so the
+    connection cannot carry another request: it is closed after the answer (uvicorn does so on
+    `connection: close`).
+    """
     fault = fault_for(exc)
     body = fault.body.model_dump_json().encode()
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    if fault.http_status in (429, 503):
+        headers.append((b"retry-after", WaitBound.retry_after_header(exc).encode()))
+    if close:
+        headers.append((b"connection", b"close"))
     await send({"type": "http.response.start", "status": fault.http_status, "headers": headers})
     await send({"type": "http.response.body", "body": body})
+
+
+class EarlyRefusal:
+    """429 from a scoring request's headers when the server is at capacity, before its body is read.
+
+    Refusing in `_guard` first read the whole body through the ASGI stack (so the connection would
+    not be reset) and went through FastAPI's routing and dependencies: under 4x overload that was
+    most of what the event loop did, and the accepted requests' bodies waited behind it
+    (docs/server.md, "Overload bounded in time"). Here the refusal is a few microseconds and the
+    body is never handed to Python: uvicorn keeps the connection and its parser skips the rest of
+    the body as it arrives (a response sent before the body was read), so nothing is reset and the
+    client's next request on the same connection is read as usual.
+
+    It refuses only what `_guard` would refuse by admission, and in the same order: a request with
+    a wrong key or a malformed deadline header goes on to be answered 401 / 400 as before.
+    """
+
+    def __init__(self, app: ASGIApp, runtime: Runtime):
+        self.app = app
+        self.runtime = runtime
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (
+            scope["type"] == "http"
+            and scope.get("method") == "POST"
+            and scope.get("path") in BODIES
+            and self.runtime.at_capacity()
+        ):
+            headers = Headers(scope=scope)
+            if self._refusable(headers):
+                try:
+                    self.runtime.refuse()
+                except QueueFull as exc:
+                    close = "100-continue" in headers.get("expect", "").lower()
+                    await _send_fault(send, exc, close=close)
+                return
+        await self.app(scope, receive, send)
+
+    def _refusable(self, headers: Headers) -> bool:
+        """What `_guard` checks before admission passes: a valid key (when keys are on) and a valid deadline."""
+        rt = self.runtime
+        if rt.keys.enabled and not rt.keys.valid_all(
+            ApiKeys.from_headers(headers.get("authorization"), headers.get("x-api-key"))
+        ):
+            return False
+        try:
+            _client_timeout_s(headers.get(TIMEOUT_HEADER))
+        except BadHeader:
+            return False
+        return True
 
 
 class RequestMetrics:
@@ -382,6 +443,8 @@ def create_app(rt: Runtime) -> FastAPI:
     app.state.runtime = rt
     app.openapi = _openapi(app, rt.keys.enabled)  # type: ignore[method-assign]
     app.add_middleware(BodyLimit, max_bytes=rt.limits.max_body_bytes)
+    # Inside the metrics (a refusal is counted and timed like any answer), outside everything that reads a body.
+    app.add_middleware(EarlyRefusal, runtime=rt)
     app.add_middleware(RequestMetrics, runtime=rt)
 
     @app.exception_handler(RequestValidationError)

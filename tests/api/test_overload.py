@@ -1,0 +1,169 @@
+"""Overload on a real server on loopback: refusals come from the headers alone, and nothing admitted is lost.
+
+The requests here are sent by hand over sockets so the tests can hold a request's body back: an
+admitted request whose body is still on its way stays in flight for as long as the test wants,
+which fills the server to its bound without any timing, and a refusal that arrives while the
+refused request's own body is still unsent is one that did not wait for it.
+"""
+
+from __future__ import annotations
+
+import json
+import select
+import socket
+import time
+from typing import Any
+
+from service.api.server import BackgroundServer
+from tests.api.bodies import pora_body
+
+PATIENCE_S = 60.0  # how long a read may block before the test fails (a hang, not a speed limit)
+
+
+class _Conn:
+    """One HTTP/1.1 connection driven by hand: write any part of a request, read whole answers."""
+
+    def __init__(self, port: int):
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=PATIENCE_S)
+        self.buf = b""
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendall(data)
+
+    def answered(self) -> bool:
+        """Whether some answer (or the end of the connection) is waiting to be read."""
+        return bool(self.buf) or bool(select.select([self.sock], [], [], 0)[0])
+
+    def _more(self) -> bytes:
+        data = self.sock.recv(65536)
+        self.buf += data
+        return data
+
+    def response(self) -> tuple[int, dict[str, str], Any]:
+        while b"\r\n\r\n" not in self.buf:
+            if not self._more():
+                raise ConnectionError("closed before an answer")
+        head, self.buf = self.buf.split(b"\r\n\r\n", 1)
+        lines = head.decode().split("\r\n")
+        headers = {k.lower(): v.strip() for k, v in (line.split(":", 1) for line in lines[1:])}
+        length = int(headers["content-length"])
+        while len(self.buf) < length:
+            if not self._more():
+                raise ConnectionError("closed in the middle of an answer")
+        body, self.buf = self.buf[:length], self.buf[length:]
+        return int(lines[0].split()[1]), headers, json.loads(body)
+
+    def closed_by_server(self) -> bool:
+        return not self.buf and self._more() == b""
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _split_request(body: dict[str, Any], extra: str = "") -> tuple[bytes, bytes]:
+    """A POST /pora cut in two: the headers with the first half of the body, and the rest."""
+    raw = json.dumps(body).encode()
+    head = f"POST /pora HTTP/1.1\r\nhost: t\r\ncontent-type: application/json\r\ncontent-length: {len(raw)}\r\n"
+    head += f"{extra}\r\n"
+    cut = len(raw) // 2
+    return head.encode() + raw[:cut], raw[cut:]
+
+
+def _wait_until(condition: Any) -> None:
+    stop = time.monotonic() + PATIENCE_S
+    while not condition():
+        if time.monotonic() > stop:
+            raise AssertionError("the server did not get there")
+        time.sleep(0.005)
+
+
+def _hold(srv: BackgroundServer, conns: list[_Conn], body: dict[str, Any]) -> list[bytes]:
+    """Send each connection a request with half its body, one at a time, until it is admitted or refused."""
+    assert srv.runtime is not None
+    rests = []
+    for conn in conns:
+        before = srv.runtime.in_flight
+        first, rest = _split_request(body)
+        conn.send(first)
+        _wait_until(lambda c=conn, n=before: srv.runtime.in_flight > n or c.answered())  # type: ignore[union-attr]
+        rests.append(rest)
+    return rests
+
+
+def test_a_refusal_needs_only_the_headers_and_the_connection_serves_on(make_server) -> None:
+    # The length bound alone, two in flight at most (one queued, one running).
+    srv = make_server(queue_size=1, max_batch=1, queue_wait_factor=0)
+    assert srv.runtime.max_in_flight == 2
+    body = pora_body(3)
+    held = [_Conn(srv.ports.http) for _ in range(2)]
+    rests = _hold(srv, held, body)
+    assert srv.runtime.in_flight == 2 and not any(c.answered() for c in held)  # both admitted, both waiting
+    probe = _Conn(srv.ports.http)
+    first, rest = _split_request(body)
+    probe.send(first)
+    status, headers, err = probe.response()  # its body is half unsent: refused from the headers
+    assert status == 429 and int(headers["retry-after"]) >= 1 and err["code"], (status, headers, err)
+    assert headers.get("connection") != "close"
+    for conn, r in zip(held, rests, strict=True):  # the admitted ones get their bodies and are answered in full
+        conn.send(r)
+        status, _, answer = conn.response()
+        assert status == 200 and len(answer["results"]) == 3, answer
+    # The refused request's connection is still good: the rest of its body is skipped, the next request served.
+    _wait_until(lambda: srv.runtime.in_flight == 0)
+    probe.send(rest)
+    raw = json.dumps(pora_body(2, request_id="after")).encode()
+    probe.send(
+        b"POST /pora HTTP/1.1\r\nhost: t\r\ncontent-type: application/json\r\n"
+        + f"content-length: {len(raw)}\r\n\r\n".encode()
+        + raw
+    )
+    status, _, answer = probe.response()
+    assert status == 200 and answer["request_id"] == "after" and len(answer["results"]) == 2, answer
+    for c in (*held, probe):
+        c.close()
+
+
+def test_expect_100_continue_is_refused_without_the_body_and_the_connection_closed(make_server) -> None:
+    srv = make_server(queue_size=1, max_batch=1, queue_wait_factor=0)
+    held = [_Conn(srv.ports.http) for _ in range(2)]
+    rests = _hold(srv, held, pora_body(3))
+    probe = _Conn(srv.ports.http)
+    first, _ = _split_request(pora_body(3), extra="expect: 100-continue\r\n")
+    probe.send(first.split(b"\r\n\r\n")[0] + b"\r\n\r\n")  # the headers only, as a client waiting for 100 does
+    status, headers, _ = probe.response()
+    # A client told its answer before 100 Continue may not send the body: the connection cannot go on.
+    assert status == 429 and headers["connection"] == "close" and int(headers["retry-after"]) >= 1
+    assert probe.closed_by_server()
+    for conn, r in zip(held, rests, strict=True):
+        conn.send(r)
+        assert conn.response()[0] == 200
+    for c in (*held, probe):
+        c.close()
+
+
+def test_a_burst_over_the_wait_bound_refuses_the_rest_at_once_and_answers_all_it_admits(make_server) -> None:
+    """Default settings (the wait bound on): a burst of requests whose bodies are held back. Those over the
+    bound are refused while their bodies are still unsent (429, Retry-After), the admitted ones are all
+    answered in full once their bodies arrive, and nothing gets any other answer."""
+    srv = make_server()
+    rt = srv.runtime
+    assert rt.wait.enabled and rt.wait.service_s is not None
+    body = pora_body(4)
+    conns = [_Conn(srv.ports.http) for _ in range(8)]
+    rests = _hold(srv, conns, body)
+    refused = [c for c in conns if c.answered()]
+    admitted = [c for c in conns if not c.answered()]
+    # Admitted while the expected wait, in flight x service time / workers, is within the factor's service times.
+    expected = int(rt.wait.factor * rt.settings.workers) + 1
+    assert len(admitted) == expected and rt.in_flight == expected, (len(admitted), expected)
+    for c in refused:  # before their bodies were sent
+        status, headers, err = c.response()
+        assert status == 429 and int(headers["retry-after"]) >= 1 and "overloaded" in err["message"], err
+    for c, r in zip(conns, rests, strict=True):
+        if c in admitted:
+            c.send(r)
+    for c in admitted:
+        status, _, answer = c.response()
+        assert status == 200 and len(answer["results"]) == 4, answer
+    for c in conns:
+        c.close()
