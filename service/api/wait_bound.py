@@ -5,9 +5,14 @@ service times, whatever a service time is: 40 x 25 ms is a second, 40 x 200 ms e
 measures the service time as the server runs (an exponential average of each request's own work
 plus its share of its batch's model call) and refuses a request at once when the wait it would
 see, `in flight x service time / workers`, is over the limit: a fixed `max_queue_wait_ms`, or
-`queue_wait_factor` service times (a request accepted with a factor of 2 waits about two service
-times and is answered in about three). The refusal says when to come back (`Retry-After`, the
-expected wait rounded up to whole seconds).
+`queue_wait_factor` service times (a request accepted with a factor of 1, the default, waits about
+one service time and is answered in about two). The refusal says when to come back (`Retry-After`,
+the expected wait rounded up to whole seconds).
+
+With the factor alone the service time cancels out of the comparison (`in flight x s / workers >
+F x s`): the bound admits at most `F x workers` ahead of a request, on any machine and model, and the
+measured time sets the `Retry-After` and, with `max_queue_wait_ms`, which of the two limits is the
+smaller.
 """
 
 from __future__ import annotations

@@ -87,14 +87,14 @@ def test_a_server_refuses_what_would_wait_over_two_service_times(make_server) ->
 
 
 def test_the_wait_bound_is_on_by_default_and_loses_nothing_it_accepts(make_server, caplog) -> None:
-    """Default settings: the bound is two measured service times (the warm-up's first), said at start-up;
+    """Default settings: the bound is one measured service time (the warm-up's second), said at start-up;
     a burst far over it is partly refused at once (429 + Retry-After, RESOURCE_EXHAUSTED + retry-after) and
     every request it accepts is answered."""
     caplog.set_level(logging.INFO, logger="pora.server")
     srv = make_server()
-    assert srv.runtime.wait.factor == 2.0 and srv.runtime.wait.service_s is not None
+    assert srv.runtime.wait.factor == 1.0 and srv.runtime.wait.service_s is not None
     said = [r.getMessage() for r in caplog.records if r.getMessage().startswith("admission:")]
-    assert said and "2 x the service time" in said[0] and "ms now" in said[0], said
+    assert said and "1 x the service time" in said[0] and "ms now" in said[0], said
     results = asyncio.run(_burst(srv.ports.http_url, 16))
     codes = [c for c, _, _ in results]
     assert set(codes) <= {200, 429} and codes.count(429) >= 4 and codes.count(200) >= 2, codes
