@@ -51,7 +51,13 @@ TARGETS = {"overhead_p50_ms": 2.0, "throughput_c32_over_c1": 2.0, "rss_mib": 102
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=4.0, help="measured seconds per load level (after 0.5 s warm-up)")
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32], help="closed-loop clients per level")
-    p.add_argument("--overload", type=int, default=128, help="clients for the overload level (0 to skip)")
+    p.add_argument(
+        "--overload",
+        type=float,
+        default=4.0,
+        help="the overload level's offered load, open loop, in multiples of the capacity measured on the same "
+        "server just before (0 to skip; bench/overload.py)",
+    )
     p.add_argument("--refusal-backoff-ms", type=float, default=100.0, help="a refused client's pause before retrying")
     p.add_argument("--threads", type=int, default=None, help="server torch threads per process (default: the server's)")
     p.add_argument("--processes", type=int, default=None, help="server processes (default: the server's)")
@@ -71,7 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-wait-ms", type=float, default=2.0)
     p.add_argument("--queue-size", type=int, default=32)
     p.add_argument(
-        "--queue-wait-factor", type=float, default=None, help="as pora serve (default: the server's, 2; 0: off)"
+        "--queue-wait-factor", type=float, default=None, help="as pora serve (default: the server's, 1; 0: off)"
     )
     p.add_argument("--model", default="production", help="as pora serve --model")
     p.add_argument("--stream-seconds", type=float, default=10.0, help="length of the 20 Hz planner stream")
@@ -363,6 +369,57 @@ async def _grpc_level(target: str, msg: Any, concurrency: int, seconds: float, b
             await ch.close()
 
 
+def _overload_level(
+    transport: str, server: _Server, body: bytes, msg: Any, rows: list[dict[str, Any]], args: argparse.Namespace
+) -> dict[str, Any]:
+    """Open-loop arrivals at `args.overload` x the capacity, which a short calibration measures first.
+
+    The calibration starts at twice the best closed-loop throughput just measured for this transport
+    and doubles until half the arrivals are refused: the accepted rate then is what this server
+    answers when it has more than it can take (bench/overload.py). The level's first second is left
+    out of the figures (the queue filling); its one-client p50 is the c = 1 level's, measured alone.
+    """
+    from bench.overload import capacity_rps, grpc_overload, rest_overload, summarize
+
+    def run(rate: float, seconds: float) -> Any:
+        if transport == "rest":
+            return rest_overload(server.url, body, rate, seconds, args.seed)
+        return grpc_overload(server.target, msg, rate, seconds, args.seed)
+
+    closed = [r for r in rows if r["transport"] == transport and r["mode"] == "alone"]
+    one = next((r["p50_ms"] for r in closed if r["concurrency"] == 1), float("nan"))
+    best = max((r["throughput_rps"] for r in closed), default=10.0)
+    capacity, calibration = asyncio.run(capacity_rps(run, 2 * best))
+    key = ("rest", "/pora") if transport == "rest" else ("grpc", "ScorePora")
+    before = _server_buckets(server.url).get(key, [])
+    clock = CpuClock(server.proc.pid)
+    outcomes = asyncio.run(run(args.overload * capacity, args.seconds + 1.0))
+    busy = clock.cores_busy()
+    res = summarize(outcomes, 1.0, one)
+    res.update(busy)
+    res.update(_server_quantiles(before, _server_buckets(server.url).get(key, [])))
+    # The table's columns: the accepted requests' latency and rate.
+    res |= {"p50_ms": res["accepted_p50_ms"], "p95_ms": res["accepted_p95_ms"], "p99_ms": res["accepted_p99_ms"]}
+    res |= {"throughput_rps": res["accepted_rps"], "capacity_rps": capacity, "calibration": calibration}
+    row = {"transport": transport, "concurrency": f"{args.overload:g}x", "mode": "open loop", "overload": True}
+    row |= {"factor": args.overload, **res}
+    print(_overload_line(row), file=sys.stderr)
+    return row
+
+
+def _overload_line(r: dict[str, Any]) -> str:
+    met = "met" if r["p99_over_target"] <= 1 else "not met"
+    return (
+        f"{r['transport']} overload {r['factor']:g}x the capacity ({r['capacity_rps']:.1f} rps; offered "
+        f"{r['offered_rps']:.1f} rps, open loop): accepted {r['accepted']} at {r['accepted_rps']:.1f} rps, p50 "
+        f"{r['accepted_p50_ms']:.0f} / p99 {r['accepted_p99_ms']:.0f} ms; refused {r['refused']}, p50 "
+        f"{r['refused_p50_ms']:.1f} / p99 {r['refused_p99_ms']:.1f} ms, {r['refused_without_retry_after']} without "
+        f"Retry-After; lost {r['lost']}; one-client p50 {r['one_client_p50_ms']:.1f} ms: p99 / (3 x p50) = "
+        f"{r['p99_over_target']:.2f} ({met}); load generator {r['client_cores_busy']:.2f} cores, late by "
+        f"{r['generator_lag_p99_ms']:.1f} ms p99; server {r['server_cores_busy']:.2f} cores"
+    )
+
+
 async def _stream(target: str, msg: Any, hz: float, seconds: float) -> dict[str, Any]:
     """A planner at `hz`: one frame per period with latest_only; latency from send to answer."""
     import grpc
@@ -373,6 +430,7 @@ async def _stream(target: str, msg: Any, hz: float, seconds: float) -> dict[str,
     sent: dict[int, float] = {}
     latencies: list[float] = []
     dropped: list[int] = []
+    answered: dict[int, float] = {}  # frame id: its latency, ms
     errors = 0
     n = int(seconds * hz)
     async with grpc.aio.insecure_channel(target) as ch:
@@ -389,11 +447,23 @@ async def _stream(target: str, msg: Any, hz: float, seconds: float) -> dict[str,
         sender = asyncio.create_task(send())
         async for reply in call:
             latencies.append((time.perf_counter() - sent[reply.frame_id]) * 1e3)
+            answered[reply.frame_id] = latencies[-1]
             dropped.extend(reply.dropped_frame_ids)
             errors += reply.HasField("error")
         await sender
     a = np.asarray(latencies)
+    period_ms = 1e3 / hz
+    # A frame is dropped (latest_only) when a newer one is already waiting as the server gets to it, which
+    # needs the frame answered before it to have taken over a period. A drop after a frame answered within
+    # the period is one the issue rules out ("no frame dropped while the service time is under 50 ms").
+    answered_ids = sorted(answered)
+    after_fast = 0
+    for j in dropped:
+        before = [i for i in answered_ids if i < j]
+        after_fast += bool(before) and answered[before[-1]] <= period_ms
     return {
+        "frames_over_period": int((a > period_ms).sum()),
+        "drops_after_a_frame_within_period": after_fast,
         "hz": hz,
         "frames_sent": n,
         "frames_answered": len(latencies),
@@ -807,7 +877,7 @@ def main(args: argparse.Namespace) -> int:
         if 1 in args.concurrency:
             rows += _paired_c1(server, body, body_bytes, msg, args)
             print(_c1_line(rows), file=sys.stderr)
-        levels = list(args.concurrency) + ([args.overload] if args.overload else [])
+        levels = list(args.concurrency)
         for transport in ("rest", "grpc"):
             for c in levels:
                 backoff = args.refusal_backoff_ms / 1e3
@@ -825,12 +895,12 @@ def main(args: argparse.Namespace) -> int:
                 # CPU (client + server) per answered request: what bounds a closed loop's throughput.
                 res["cpu_ms_per_request"] = 1e3 * sum(busy.values()) / res["throughput_rps"]
                 res.update(_server_quantiles(before, _server_buckets(server.url).get(key, [])))
-                rows.append(
-                    {"transport": transport, "concurrency": c, "mode": "alone", "overload": c == args.overload, **res}
-                )
+                rows.append({"transport": transport, "concurrency": c, "mode": "alone", "overload": False, **res})
                 print(
                     f"{transport} c={c}: {res['p50_ms']:.1f} ms p50, {res['throughput_rps']:.1f} rps", file=sys.stderr
                 )
+            if args.overload > 0:
+                rows.append(_overload_level(transport, server, body_bytes, msg, rows, args))
         stream = (
             asyncio.run(_stream(server.target, msg, args.stream_hz, args.stream_seconds))
             if args.stream_seconds > 0
@@ -959,13 +1029,15 @@ def main(args: argparse.Namespace) -> int:
             f"(cores busy {s[f'cores_busy_c{c_lo}']:.2f} at c={c_lo}, {s[f'cores_busy_c{c_hi}']:.2f} at c={c_hi}: "
             f"at c={c_lo}'s CPU per request this machine allows at most x{bound:.2f})"
         )
-    over = [r for r in rows if r.get("overload")]
-    for r in over:
-        print(f"{r['transport']} overload c={r['concurrency']}: p99 {r['p99_ms']:.0f} ms, codes {r['codes']}")
+    for r in rows:
+        if r.get("overload"):
+            print(_overload_line(r))
     if stream is not None:
         print(
             f"stream {stream['hz']:.0f} Hz: p50 {stream['p50_ms']:.1f} ms, p99 {stream['p99_ms']:.1f} ms, "
-            f"{stream['frames_dropped']} of {stream['frames_sent']} frames dropped"
+            f"{stream['frames_dropped']} of {stream['frames_sent']} frames dropped "
+            f"({stream['drops_after_a_frame_within_period']} of them after a frame answered within the period; "
+            f"{stream['frames_over_period']} frames took over {1e3 / stream['hz']:.0f} ms)"
         )
     print(
         f"server RSS {memory['rss_mib']:.0f} MiB, PSS {memory['pss_mib']:.0f} MiB "
