@@ -41,7 +41,11 @@ P = TypeVar("P", bound=Message)
 
 
 class _AuthInterceptor(grpc.aio.ServerInterceptor):
-    """UNAUTHENTICATED unless `authorization: Bearer KEY` (or a bare key) matches a configured key."""
+    """UNAUTHENTICATED unless `authorization: Bearer KEY` (or a bare key) matches a configured key.
+
+    Then, for a unary scoring call, admission: a call the server is at capacity for is refused here,
+    after its key was checked (as REST refuses: 401 first) and before its message is parsed.
+    """
 
     def __init__(self, rt: Runtime):
         self.rt = rt
@@ -52,17 +56,47 @@ class _AuthInterceptor(grpc.aio.ServerInterceptor):
         details: grpc.HandlerCallDetails,
     ) -> grpc.RpcMethodHandler:
         handler = await continuation(details)
-        if not self.rt.keys.enabled or details.method.startswith(_OPEN_PREFIXES) or handler is None:
+        if handler is None or details.method.startswith(_OPEN_PREFIXES):
             return handler
-        meta = {k.lower(): v for k, v in (details.invocation_metadata or ())}
-        raw = meta.get("authorization")
-        key = None
-        if isinstance(raw, str):
-            scheme, _, token = raw.strip().partition(" ")
-            key = token.strip() if scheme.lower() == "bearer" else raw.strip()
-        if self.rt.keys.valid(key):
-            return handler
-        return _refusal(handler)
+        if self.rt.keys.enabled:
+            meta = {k.lower(): v for k, v in (details.invocation_metadata or ())}
+            raw = meta.get("authorization")
+            key = None
+            if isinstance(raw, str):
+                scheme, _, token = raw.strip().partition(" ")
+                key = token.strip() if scheme.lower() == "bearer" else raw.strip()
+            if not self.rt.keys.valid(key):
+                return _refusal(handler)
+        route = details.method.rpartition("/")[2]
+        if route in _UNARY_ROUTES and self.rt.at_capacity():
+            return _overloaded(self.rt, route)
+        return handler
+
+
+# The unary scoring RPCs, refused from their metadata when the server is at capacity (a stream's frames are
+# admitted one by one, in `_frame`).
+_UNARY_ROUTES = frozenset({"PredictHeatmaps", "ScorePora", "ScoreSurrogates", "Encode"})
+
+
+def _overloaded(rt: Runtime, route: str) -> grpc.RpcMethodHandler:
+    """RESOURCE_EXHAUSTED (with `retry-after`) for a call the server has no room for, its message never parsed.
+
+    The handler takes the raw bytes (no deserializer): parsing a 140 KiB planner request only to refuse it
+    was work the overloaded server's event loop did for nothing, as reading refused bodies was on REST
+    (docs/server.md, "Overload bounded in time").
+    """
+
+    async def refuse(request: bytes, context: grpc.aio.ServicerContext) -> Any:
+        t0 = time.perf_counter()
+        try:
+            rt.refuse()
+        except Exception as exc:
+            fault = fault_for(exc)
+            context.set_trailing_metadata((("retry-after", WaitBound.retry_after_header(exc)),))
+            rt.metrics.observe("grpc", route, fault.grpc_code.name, (time.perf_counter() - t0) * 1e3)
+            await context.abort(fault.grpc_code, fault.body.message)
+
+    return grpc.unary_unary_rpc_method_handler(refuse)
 
 
 def _refusal(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:

@@ -14,8 +14,14 @@ import socket
 import time
 from typing import Any
 
+import grpc
+import pytest
+
 from service.api.server import BackgroundServer
+from service.contract.grpc_stubs import pora_pb2 as pb
+from service.contract.grpc_stubs import pora_pb2_grpc
 from tests.api.bodies import pora_body
+from tests.api.protobodies import to_message
 
 PATIENCE_S = 60.0  # how long a read may block before the test fails (a hang, not a speed limit)
 
@@ -166,4 +172,34 @@ def test_a_burst_over_the_wait_bound_refuses_the_rest_at_once_and_answers_all_it
         status, _, answer = c.response()
         assert status == 200 and len(answer["results"]) == 4, answer
     for c in conns:
+        c.close()
+
+
+def test_grpc_refuses_from_the_metadata_without_parsing_the_message(make_server) -> None:
+    """At capacity (held by REST requests: admission is per process, across transports), a unary call is
+    refused RESOURCE_EXHAUSTED with retry-after before its message is parsed: bytes that are no message at all
+    get the refusal. Once there is room again the same bytes reach the parser and fail there."""
+    srv = make_server(queue_size=1, max_batch=1, queue_wait_factor=0)
+    held = [_Conn(srv.ports.http) for _ in range(2)]
+    rests = _hold(srv, held, pora_body(3))
+    garbage = b"\xff\xff\xff\xff not a protobuf message"
+    with grpc.insecure_channel(srv.ports.grpc_target) as ch:
+        raw_call = ch.unary_unary("/pora.v1.PoraService/ScorePora")  # bytes in, bytes out: nothing serialised
+        with pytest.raises(grpc.RpcError) as refused:
+            raw_call(garbage, timeout=PATIENCE_S)
+        assert refused.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, refused.value
+        assert int(dict(refused.value.trailing_metadata() or ())["retry-after"]) >= 1
+        stub = pora_pb2_grpc.PoraServiceStub(ch)
+        with pytest.raises(grpc.RpcError) as well_formed:
+            stub.ScorePora(to_message(pora_body(2), pb.PoraRequest), timeout=PATIENCE_S)
+        assert well_formed.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        for conn, r in zip(held, rests, strict=True):
+            conn.send(r)
+            assert conn.response()[0] == 200
+        _wait_until(lambda: srv.runtime.in_flight == 0)
+        with pytest.raises(grpc.RpcError) as parsed:
+            raw_call(garbage, timeout=PATIENCE_S)
+        assert parsed.value.code() != grpc.StatusCode.RESOURCE_EXHAUSTED, parsed.value  # it got to the parser
+        assert len(stub.ScorePora(to_message(pora_body(2), pb.PoraRequest), timeout=PATIENCE_S).results) == 2
+    for c in held:
         c.close()
