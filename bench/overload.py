@@ -47,13 +47,18 @@ class Outcome:
 
 @dataclass
 class _Response:
-    status: int = 0
+    parser: Any = None
     headers: dict[bytes, bytes] = field(default_factory=dict)
+    keep_alive: bool = False
     complete: bool = False
 
     # httptools' parser callbacks
     def on_header(self, name: bytes, value: bytes) -> None:
         self.headers[name.lower()] = value
+
+    def on_headers_complete(self) -> None:
+        # Read here: once the message is complete the parser has reset for the next one and says False.
+        self.keep_alive = bool(self.parser.should_keep_alive())
 
     def on_message_complete(self) -> None:
         self.complete = True
@@ -84,7 +89,7 @@ class RawHttp:
 
         reader, writer = self._idle.pop() if self._idle else await asyncio.open_connection(self.host, self.port)
         resp = _Response()
-        parser = httptools.HttpResponseParser(resp)
+        parser = resp.parser = httptools.HttpResponseParser(resp)
         try:
             writer.write(raw)
             await writer.drain()
@@ -96,12 +101,11 @@ class RawHttp:
         except BaseException:
             writer.close()
             raise
-        resp.status = parser.get_status_code()
-        if parser.should_keep_alive():
+        if resp.keep_alive:
             self._idle.append((reader, writer))
         else:
             writer.close()
-        return resp.status, resp.headers
+        return parser.get_status_code(), resp.headers
 
     async def close(self) -> None:
         for _, writer in self._idle:
