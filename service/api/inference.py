@@ -131,9 +131,13 @@ class InferenceCore:
         self._accepting = False
         self._stopping = False
         self._threads = [
-            threading.Thread(target=self._worker, name=f"pora-infer-{i}", daemon=True) for i in range(workers)
+            threading.Thread(target=self._worker, args=(i,), name=f"pora-infer-{i}", daemon=True)
+            for i in range(workers)
         ]
         self._busy = 0
+        # When each worker's batch started (time.monotonic()), None while it waits: how far the work in hand
+        # has got, for the wait bound (service/api/wait_bound.py). Written by its worker, read by the loop.
+        self._started: list[float | None] = [None] * workers
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -170,6 +174,11 @@ class InferenceCore:
     @property
     def depth(self) -> int:
         return len(self._pending)
+
+    def running_elapsed_s(self, cap_s: float) -> float:
+        """How long the batches running now have run, summed over the workers, each counted up to `cap_s`."""
+        now = time.monotonic()
+        return sum(min(now - t, cap_s) for t in self._started if t is not None)
 
     # ------------------------------------------------------------------ submitting
 
@@ -240,11 +249,12 @@ class InferenceCore:
                 keep.append(job)
         self._pending = keep
 
-    def _worker(self) -> None:
+    def _worker(self, index: int) -> None:
         while True:
             batch = self._take_batch()
             if batch is None:
                 return
+            self._started[index] = time.monotonic()
             try:
                 self._run_batch(batch)
             except BaseException:  # a bug here must not kill the worker and hang every caller
@@ -256,6 +266,7 @@ class InferenceCore:
                 # Let go of the jobs now: held until the next batch, the last reference to a request made
                 # the worker free its ~10,000 objects at the start of the next one.
                 del batch
+                self._started[index] = None
                 with self._cond:
                     self._busy -= 1
 

@@ -96,19 +96,27 @@ class Runtime:
         info = self.engine.model_info()
         self.metrics.set_model(info.name, info.version, loaded.source, loaded.requested)
 
+    def _elapsed_s(self) -> float:
+        """How far the requests being computed have got, each credited up to half a service time (WaitBound.check)."""
+        return self.core.running_elapsed_s(0.5 * (self.wait.service_s or 0.0))
+
     def at_capacity(self) -> bool:
         if self.in_flight >= self.max_in_flight:
             return True
         try:
-            self.wait.check(self.in_flight)
+            self.wait.check(self.in_flight, self._elapsed_s())
         except QueueFull:
             return True
         return False
 
     def refuse(self) -> NoReturn:
         self.metrics.rejected.labels("queue_full").inc()
-        self.wait.check(self.in_flight)  # over the wait bound: refused with its expected wait (Retry-After)
-        raise QueueFull(f"the server is at capacity ({self.max_in_flight} requests in flight); retry later")
+        # Over the wait bound: refused with its expected wait (Retry-After).
+        self.wait.check(self.in_flight, self._elapsed_s())
+        raise QueueFull(
+            f"the server is at capacity ({self.in_flight} requests in flight, at most {self.max_in_flight}); "
+            "retry later"
+        )
 
     @contextlib.contextmanager
     def admission(self) -> Iterator[None]:

@@ -62,11 +62,13 @@ class ServerSettings(BaseSettings):
     queue_size: int = Field(default=32, ge=1)  # with workers*max_batch running: ~40 in flight bounds latency
     # Admission by expected wait (service/api/wait_bound.py); 0 turns each off. With both, the smaller wins.
     max_queue_wait_ms: float = Field(default=0.0, ge=0)
-    # In measured service times. 1: an accepted request waits at most about one (the request ahead of it) and is
-    # answered in about two, whatever a service time is on this machine and model, which leaves the tail room
-    # under the issue's "accepted p99 <= 3 x the one-client p50"; 2 put the bound itself at three service times,
-    # so the p99 was over by construction (docs/server.md, "Overload bounded in time").
-    queue_wait_factor: float = Field(default=1.0, ge=0)
+    # In measured service times, counting what the running request has done (WaitBound.check). 0.5: an accepted
+    # request waits at most about half a service time (the rest of the one in hand) and is answered in about
+    # one and a half, whatever a service time is on this machine and model, which leaves the tail room under
+    # the issue's "accepted p99 <= 3 x the one-client p50"; 2 put the bound itself at three service times, so
+    # the p99 was over by construction, and 1 measured about twice 0.5's p99 at 4x overload on the 2-core VM
+    # (docs/server.md, "Overload bounded in time").
+    queue_wait_factor: float = Field(default=0.5, ge=0)
     workers: int = Field(default=1, ge=1)  # inference threads; each runs torch with `threads` threads
     # Server processes forked after the model is loaded (`pora serve` only; service/api/processes.py) and torch
     # threads in each. None: chosen from the CPUs (`layout`): one single-thread process per CPU by default.

@@ -5,14 +5,15 @@ service times, whatever a service time is: 40 x 25 ms is a second, 40 x 200 ms e
 measures the service time as the server runs (an exponential average of each request's own work
 plus its share of its batch's model call) and refuses a request at once when the wait it would
 see, `in flight x service time / workers`, is over the limit: a fixed `max_queue_wait_ms`, or
-`queue_wait_factor` service times (a request accepted with a factor of 1, the default, waits about
-one service time and is answered in about two). The refusal says when to come back (`Retry-After`,
-the expected wait rounded up to whole seconds).
+`queue_wait_factor` service times; the work the running requests have done is taken off (`check`).
+A request accepted with a factor of 0.5, the default, waits at most about half a service time (the
+rest of the request in hand) and is answered in about one and a half. The refusal says when to come
+back (`Retry-After`, the expected wait rounded up to whole seconds).
 
-With the factor alone the service time cancels out of the comparison (`in flight x s / workers >
-F x s`): the bound admits at most `F x workers` ahead of a request, on any machine and model, and the
-measured time sets the `Retry-After` and, with `max_queue_wait_ms`, which of the two limits is the
-smaller.
+With the factor alone the service time scales out of the comparison (`in flight x s - done >
+F x s`): what it admits is a number of requests ahead and how far the one in hand has got, the same
+on any machine and model; the measured time sets the `Retry-After` and, with `max_queue_wait_ms`,
+which of the two limits is the smaller.
 """
 
 from __future__ import annotations
@@ -85,15 +86,25 @@ class WaitBound:
             f"{length}; refusing at once what would wait over {' or '.join(parts)}{now}, with {self.workers} worker(s)"
         )
 
-    def expected_wait_s(self, in_flight: int) -> float:
-        return in_flight * (self.service_s or 0.0) / self.workers
+    def expected_wait_s(self, in_flight: int, elapsed_s: float = 0.0) -> float:
+        """The work ahead, `in flight x service time`, less what the running requests have done, per worker."""
+        return max(in_flight * (self.service_s or 0.0) - elapsed_s, 0.0) / self.workers
 
-    def check(self, in_flight: int) -> None:
-        """Raise `Overloaded` if a request arriving now, with `in_flight` ahead of it, would wait too long."""
+    def check(self, in_flight: int, elapsed_s: float = 0.0) -> None:
+        """Raise `Overloaded` if a request arriving now, with `in_flight` ahead of it, would wait too long.
+
+        `elapsed_s`: how long the requests being computed now have run, summed over the workers, each
+        credited up to half a service time (`Runtime._elapsed_s`): a request half done leaves half a
+        service time of wait, not a whole one. One that has run longer is taken to have at least half
+        left (it is slow for a reason, a busy machine), so a whole factor admits exactly what it did
+        without the credit (`F x workers` ahead), and F = 0.5, the default, admits the next request
+        once the one in hand is half done: it is read and parsed meanwhile, and the worker is not left
+        waiting for it.
+        """
         if not self.enabled or in_flight == 0:
             return  # a request alone never waits; one always gets through
         limit = self.limit_s()
-        wait = self.expected_wait_s(in_flight)
+        wait = self.expected_wait_s(in_flight, elapsed_s)
         if limit is not None and wait > limit:
             raise Overloaded(
                 f"the server is overloaded: a request now would wait about {wait * 1e3:.0f} ms "

@@ -44,9 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--queue-wait-factor",
         type=float,
-        help="the same bound in service times, measured as the server runs (default 1: an accepted request waits "
-        "for at most about one and is answered in about two; 0: off, only the length bound); with both, the "
-        "smaller wins",
+        help="the same bound in service times, measured as the server runs, less what the running request has "
+        "done (default 0.5: an accepted request waits for at most about half a service time, the rest of the one "
+        "in hand; 0: off, only the length bound); with both, the smaller wins",
     )
     p.add_argument(
         "--processes",

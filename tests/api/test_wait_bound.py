@@ -46,6 +46,21 @@ def test_the_bound_in_service_times_and_in_ms() -> None:
     assert slow.service_s == pytest.approx(2.5 + 0.2 * (0.5 - 2.5))  # an exponential average
 
 
+def test_the_wait_counts_what_the_running_requests_have_done() -> None:
+    b = WaitBound(workers=1, factor=2.0)
+    b.observe(0.125)  # binary fractions, so "at the limit" is exact
+    with pytest.raises(Overloaded):
+        b.check(3, elapsed_s=0.0625)  # 0.375 s of work ahead, 0.0625 done: 0.3125 s > 0.25 s
+    b.check(3, elapsed_s=0.125)  # 0.25 s left: at the limit
+    half = WaitBound(workers=1, factor=0.5)
+    half.observe(0.125)
+    with pytest.raises(Overloaded) as err:
+        half.check(1)  # the one ahead has just started: a whole service time of wait
+    assert err.value.retry_after_s == pytest.approx(0.125)
+    half.check(1, elapsed_s=0.0625)  # half done: half a service time left, at the limit
+    assert half.expected_wait_s(1, elapsed_s=0.5) == 0.0  # never negative
+
+
 async def _burst(url: str, n: int) -> list[tuple[int, float, str | None]]:
     body = slow_pora_body()
     async with httpx.AsyncClient(base_url=url, timeout=120) as c:
@@ -87,17 +102,17 @@ def test_a_server_refuses_what_would_wait_over_two_service_times(make_server) ->
 
 
 def test_the_wait_bound_is_on_by_default_and_loses_nothing_it_accepts(make_server, caplog) -> None:
-    """Default settings: the bound is one measured service time (the warm-up's second), said at start-up;
+    """Default settings: the bound is half a measured service time (the warm-up's second), said at start-up;
     a burst far over it is partly refused at once (429 + Retry-After, RESOURCE_EXHAUSTED + retry-after) and
     every request it accepts is answered."""
     caplog.set_level(logging.INFO, logger="pora.server")
     srv = make_server()
-    assert srv.runtime.wait.factor == 1.0 and srv.runtime.wait.service_s is not None
+    assert srv.runtime.wait.factor == 0.5 and srv.runtime.wait.service_s is not None
     said = [r.getMessage() for r in caplog.records if r.getMessage().startswith("admission:")]
-    assert said and "1 x the service time" in said[0] and "ms now" in said[0], said
+    assert said and "0.5 x the service time" in said[0] and "ms now" in said[0], said
     results = asyncio.run(_burst(srv.ports.http_url, 16))
     codes = [c for c, _, _ in results]
-    assert set(codes) <= {200, 429} and codes.count(429) >= 4 and codes.count(200) >= 2, codes
+    assert set(codes) <= {200, 429} and codes.count(429) >= 4 and codes.count(200) >= 1, codes
     assert all(int(ra) >= 1 for c, _, ra in results if c == 429 and ra is not None)
     assert all(ra is not None for c, _, ra in results if c == 429)
     msg = to_message(slow_pora_body(), pb.PoraRequest)
@@ -113,4 +128,4 @@ def test_the_wait_bound_is_on_by_default_and_loses_nothing_it_accepts(make_serve
                 assert exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, exc
                 assert int(dict(exc.trailing_metadata() or ())["retry-after"]) >= 1
                 refused += 1
-    assert answered >= 2 and refused >= 4, (answered, refused)
+    assert answered >= 1 and refused >= 4, (answered, refused)
