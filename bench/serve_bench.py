@@ -77,7 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-wait-ms", type=float, default=2.0)
     p.add_argument("--queue-size", type=int, default=32)
     p.add_argument(
-        "--queue-wait-factor", type=float, default=None, help="as pora serve (default: the server's, 1; 0: off)"
+        "--queue-wait-factor", type=float, default=None, help="as pora serve (default: the server's, 0.5; 0: off)"
     )
     p.add_argument("--model", default="production", help="as pora serve --model")
     p.add_argument("--stream-seconds", type=float, default=10.0, help="length of the 20 Hz planner stream")
@@ -456,14 +456,19 @@ async def _stream(target: str, msg: Any, hz: float, seconds: float) -> dict[str,
     # A frame is dropped (latest_only) when a newer one is already waiting as the server gets to it, which
     # needs the frame answered before it to have taken over a period. A drop after a frame answered within
     # the period is one the issue rules out ("no frame dropped while the service time is under 50 ms").
+    # Such a drop can also be the client's: a sender running late writes two frames at once, and the older
+    # is then rightly stale. Those are counted apart (the next frame written within half a period).
     answered_ids = sorted(answered)
-    after_fast = 0
+    after_fast = bursts = 0
     for j in dropped:
         before = [i for i in answered_ids if i < j]
-        after_fast += bool(before) and answered[before[-1]] <= period_ms
+        if before and answered[before[-1]] <= period_ms:
+            after_fast += 1
+            bursts += j + 1 in sent and (sent[j + 1] - sent[j]) * 1e3 < period_ms / 2
     return {
         "frames_over_period": int((a > period_ms).sum()),
         "drops_after_a_frame_within_period": after_fast,
+        "of_which_sent_in_a_burst": bursts,
         "hz": hz,
         "frames_sent": n,
         "frames_answered": len(latencies),
@@ -1036,7 +1041,8 @@ def main(args: argparse.Namespace) -> int:
         print(
             f"stream {stream['hz']:.0f} Hz: p50 {stream['p50_ms']:.1f} ms, p99 {stream['p99_ms']:.1f} ms, "
             f"{stream['frames_dropped']} of {stream['frames_sent']} frames dropped "
-            f"({stream['drops_after_a_frame_within_period']} of them after a frame answered within the period; "
+            f"({stream['drops_after_a_frame_within_period']} of them after a frame answered within the period, "
+            f"{stream['of_which_sent_in_a_burst']} of those sent by a late client right before the next; "
             f"{stream['frames_over_period']} frames took over {1e3 / stream['hz']:.0f} ms)"
         )
     print(
