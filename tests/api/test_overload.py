@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import select
 import socket
+import threading
 import time
 from typing import Any
 
@@ -159,7 +160,8 @@ def test_a_burst_over_the_wait_bound_refuses_the_rest_at_once_and_answers_all_it
     rests = _hold(srv, conns, body)
     refused = [c for c in conns if c.answered()]
     admitted = [c for c in conns if not c.answered()]
-    # Admitted while the expected wait, in flight x service time / workers, is within the factor's service times.
+    # Admitted while the expected wait, in flight x service time / workers, is within the factor's service times
+    # (nothing is being computed while the bodies are held, so no running request is credited).
     expected = int(rt.wait.factor * rt.settings.workers) + 1
     assert len(admitted) == expected and rt.in_flight == expected, (len(admitted), expected)
     for c in refused:  # before their bodies were sent
@@ -203,3 +205,18 @@ def test_grpc_refuses_from_the_metadata_without_parsing_the_message(make_server)
         assert len(stub.ScorePora(to_message(pora_body(2), pb.PoraRequest), timeout=PATIENCE_S).results) == 2
     for c in held:
         c.close()
+
+
+def test_the_core_says_how_long_the_work_in_hand_has_run(make_server) -> None:
+    """What the wait bound credits: the running batch's time so far, capped, and nothing once the worker is idle."""
+    srv = make_server()
+    core = srv.runtime.core
+    # The warm-up's batch lets go of the worker just after its answer is out.
+    _wait_until(lambda: core.running_elapsed_s(10.0) == 0.0)
+    release = threading.Event()
+    job = core.submit(lambda share: release.wait(PATIENCE_S), None, PATIENCE_S)
+    _wait_until(lambda: core.running_elapsed_s(10.0) > 0.0)  # running on the worker now
+    _wait_until(lambda: core.running_elapsed_s(1e-3) == 1e-3)  # credited up to the cap, never beyond
+    release.set()
+    assert job.future.result(PATIENCE_S) is True
+    _wait_until(lambda: core.running_elapsed_s(10.0) == 0.0)
