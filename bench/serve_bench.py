@@ -408,7 +408,8 @@ def _overload_level(
 
 
 def _overload_line(r: dict[str, Any]) -> str:
-    met = "met" if r["p99_over_target"] <= 1 else "not met"
+    ratio = r["p99_over_target"]
+    met = "met" if ratio <= 1 else "not met" if ratio > 1 else "no c = 1 level to compare with"
     return (
         f"{r['transport']} overload {r['factor']:g}x the capacity ({r['capacity_rps']:.1f} rps; offered "
         f"{r['offered_rps']:.1f} rps, open loop): accepted {r['accepted']} at {r['accepted_rps']:.1f} rps, p50 "
