@@ -229,6 +229,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     if not args.data and not args.recordings and not args.validation_recordings:
         raise BadInput("--data: give at least one --data or --recordings set")
+    if args.bootstrap != 0 and args.bootstrap < 2:
+        raise BadInput(f"--bootstrap: 0 (none) or at least 2 resamples, got {args.bootstrap}")
     predictors: dict[str, Predictor] = {}
     if args.weights is not None or args.model is not None:
         predictors["learned"] = _learned(args.weights, args.model)
@@ -247,6 +249,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         not args.quiet,
         plots=args.plots,
         validation_recordings=args.validation_recordings,
+        n_boot=args.bootstrap,
+        seed=args.seed,
     )
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
@@ -437,6 +441,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--cache-dir", type=Path, default=None)
     q.add_argument("--limit", type=int, default=None, help="score only the first N samples of each set")
     q.add_argument("--plots", type=Path, default=None, help="write reliability diagrams and example heatmaps here")
+    q.add_argument(
+        "--bootstrap",
+        type=int,
+        default=1000,
+        help="resamples of each set's scenes for the 95 %% intervals and the paired differences (learned - "
+        "fitted prior, learned - constant velocity, fitted prior - kinematic); 0 for none (default 1000)",
+    )
+    q.add_argument("--seed", type=int, default=0, help="the bootstrap's seed (default 0)")
     q.add_argument("--json", type=Path, default=None, help="also write the result here")
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(func=_evaluate)

@@ -100,11 +100,15 @@ class ConstantVelocityFootprint:
 
 
 def score(
-    cases: Iterable[EvalCase], predictors: Mapping[str, Predictor], grid: GridSpec | None = None
+    cases: Iterable[EvalCase],
+    predictors: Mapping[str, Predictor],
+    grid: GridSpec | None = None,
+    keep_samples: bool = False,
 ) -> dict[str, MetricAccumulator]:
-    """Pooled metric accumulators per predictor over the cases (each predicted one scene at a time)."""
+    """Pooled metric accumulators per predictor over the cases (each predicted one scene at a time;
+    `keep_samples`: each scene's sums kept, for `bootstrap.bootstrap_metrics`)."""
     g = grid or GridSpec()
-    acc = {name: MetricAccumulator(len(TIMES_S)) for name in predictors}
+    acc = {name: MetricAccumulator(len(TIMES_S), keep_samples=keep_samples) for name in predictors}
     for case in cases:
         for name, p in predictors.items():
             pred = p.predict([case.scene], g, TIMES_S)[0]

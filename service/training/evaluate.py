@@ -49,15 +49,19 @@ def evaluate_predictors(
     limit: int | None = None,
     progress: bool = True,
     examples: int = 0,
+    keep_samples: bool = False,
 ) -> dict[str, Any]:
-    """{"datasets": {name: {"info", "samples", "predictors": {p: summary}, "reliability": {p: ...}}}}."""
+    """{"datasets": {name: {"info", "samples", "predictors": {p: summary}, "reliability": {p: ...}}}}.
+
+    `keep_samples`: each set's accumulators (their per-sample sums, for a bootstrap) under
+    `"_accumulators"` of the set."""
     g = grid or GridSpec()
     times = [(k + 1) * dt_s for k in range(steps)]
     out: dict[str, Any] = {"grid": g.__dict__, "times_s": times, "datasets": {}}
     kept: list[dict[str, Any]] = []
     for d in datasets:
         dirs = sample_dirs(Path(d))[:limit]
-        accs = {name: MetricAccumulator(steps) for name in predictors}
+        accs = {name: MetricAccumulator(steps, keep_samples=keep_samples) for name in predictors}
         mc_accs = {name: MetricAccumulator(steps) for name in predictors}
         mc_n = 0
         for sd in tqdm(dirs, desc=f"evaluate {Path(d).name}", unit="sample", disable=not progress):
@@ -79,6 +83,8 @@ def evaluate_predictors(
             "predictors": {n: a.summary() for n, a in accs.items()},
             "reliability": {n: reliability(a) for n, a in accs.items()},
         }
+        if keep_samples:
+            out["datasets"][Path(d).name]["_accumulators"] = accs
         if mc_n:  # against the Monte Carlo frequencies (a probabilistic ground truth), where the samples have them
             out["datasets"][Path(d).name]["monte_carlo"] = {
                 "samples": mc_n,

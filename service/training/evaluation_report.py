@@ -6,7 +6,10 @@ Sets are Argoverse 2 layout datasets (`pora sim dataset`, the real Argoverse 2 s
 by `training.evaluate.evaluate_predictors` as before) and recordings in any reader's format
 (`service.occupancy.readers`: ScenarioNet, CommonRoad, ETH/UCY, Argoverse 1), scored by
 `prior_eval` with the recorded footprints as ground truth. Every predictor goes through its
-serving `predict`.
+serving `predict`. Each set also gets 95 % bootstrap intervals over its scenes
+(`service.occupancy.bootstrap`), for every predictor and, paired, for the comparisons item 7
+makes (`COMPARISONS`: learned - fitted prior, learned - constant velocity, fitted prior -
+kinematic).
 """
 
 from __future__ import annotations
@@ -18,9 +21,18 @@ from typing import Any
 from service.occupancy.grid import GridSpec
 from service.occupancy.predictor import Predictor
 
-__all__ = ["METRICS", "evaluate_sets", "format_tables"]
+__all__ = ["COMPARISONS", "METRICS", "evaluate_sets", "format_tables"]
 
 METRICS = ("pr_auc", "soft_iou", "brier", "ece", "non_drivable_share")
+COMPARISONS = (("learned", "fitted-prior"), ("learned", "cv-footprint"), ("fitted-prior", "kinematic"))
+INTERVAL_METRICS = ("pr_auc", "soft_iou")
+
+
+def _bootstrap(accs: Mapping[str, Any], n_boot: int, seed: int) -> dict[str, Any]:
+    from service.occupancy.bootstrap import bootstrap_metrics
+
+    pairs = [(a, b) for a, b in COMPARISONS if a in accs and b in accs]
+    return bootstrap_metrics(accs, pairs=pairs, n_boot=n_boot, seed=seed, metrics=INTERVAL_METRICS)
 
 
 def evaluate_sets(
@@ -32,13 +44,16 @@ def evaluate_sets(
     grid: GridSpec | None = None,
     plots: Path | None = None,
     validation_recordings: Sequence[Path] = (),
+    n_boot: int = 1000,
+    seed: int = 0,
 ) -> dict[str, Any]:
-    """{"sets": {name: {"kind", "scenes", "predictors": {p: MetricAccumulator.summary()}}}}.
+    """{"sets": {name: {"kind", "scenes", "predictors": {p: MetricAccumulator.summary()}, "bootstrap"}}}.
 
     `plots`: the Argoverse 2 sets' pooled reliability diagram and example heatmaps (as before), and a
     reliability diagram per horizon for each recordings set. `validation_recordings`: recordings
     folders scored on their validation split only (`prior_fit._is_validation`, the recordings the
-    fitted prior and pora-occupancy/2 were not trained on), as the set `<name>-validation`."""
+    fitted prior and pora-occupancy/2 were not trained on), as the set `<name>-validation`.
+    `n_boot` resamples (0: none) with `seed` give each set's "bootstrap" (`bootstrap_metrics`' result)."""
     from tqdm import tqdm
 
     from service.occupancy.prior_eval import TIMES_S, recording_case, score
@@ -51,7 +66,13 @@ def evaluate_sets(
         plots.mkdir(parents=True, exist_ok=True)
     if datasets:
         res = evaluate_predictors(
-            predictors, datasets, grid=g, limit=limit, progress=progress, examples=3 if plots else 0
+            predictors,
+            datasets,
+            grid=g,
+            limit=limit,
+            progress=progress,
+            examples=3 if plots else 0,
+            keep_samples=n_boot > 0,
         )
         if plots is not None:
             from service.training.plots import example_heatmaps_png
@@ -61,6 +82,8 @@ def evaluate_sets(
             example_heatmaps_png(res.pop("_examples"), plots / "example_heatmaps.png")
         for name, d in res["datasets"].items():
             out["sets"][name] = {"kind": "av2", "scenes": d["samples"], "predictors": d["predictors"]}
+            if n_boot > 0:
+                out["sets"][name]["bootstrap"] = _bootstrap(d.pop("_accumulators"), n_boot, seed)
     jobs = [(Path(p), False) for p in recordings] + [(Path(p), True) for p in validation_recordings]
     for path, split in jobs:
         cases = []
@@ -75,7 +98,7 @@ def evaluate_sets(
                 continue
             if limit is not None and len(cases) >= limit:
                 break
-        accs = score(cases, predictors, g)
+        accs = score(cases, predictors, g, keep_samples=n_boot > 0)
         if plots is not None:
             from service.occupancy.prior_eval import reliability_png
 
@@ -85,6 +108,8 @@ def evaluate_sets(
             "scenes": len(cases),
             "predictors": {n: a.summary() for n, a in accs.items()},
         }
+        if n_boot > 0:
+            out["sets"][name]["bootstrap"] = _bootstrap(accs, n_boot, seed)
     return out
 
 
@@ -107,4 +132,34 @@ def format_tables(res: Mapping[str, Any]) -> str:
                 )
                 cells = "".join((fmt.format(100 * v) if m == "non_drivable_share" else fmt.format(v)) for v in vals)
                 lines.append(f"  {m:20s} {p:14s}{cells}")
+        lines.extend(_interval_lines(s, times[-1]))
     return "\n".join(lines)
+
+
+def _interval_lines(s: Mapping[str, Any], t_last: float) -> list[str]:
+    """The set's bootstrap: each predictor's mean and 3 s figure with its interval, then the paired differences."""
+    b = s.get("bootstrap")
+    if not b:
+        return []
+    pct = round(100 * b["level"])
+    if not b["intervals"]:
+        return [f"  ({b['scenes']} scene(s): no bootstrap interval)"]
+    lines = [f"  {pct} % bootstrap intervals over {b['scenes']} scenes ({b['n_boot']} resamples):"]
+    for m in INTERVAL_METRICS:
+        for p, iv in b["intervals"].items():
+            mean = s["predictors"][p]["mean"][m]
+            last = s["predictors"][p]["per_step"][m][-1]
+            (lo, hi), (lo3, hi3) = iv[m]["mean"], iv[m]["per_step"][-1]
+            lines.append(
+                f"    {m:9s} {p:14s} mean {mean:.3f} [{lo:.3f}, {hi:.3f}]"
+                f"   at {t_last:.1f} s {last:.3f} [{lo3:.3f}, {hi3:.3f}]"
+            )
+    for pair, d in b["differences"].items():
+        for m in INTERVAL_METRICS:
+            lo, hi = d[m]["mean"]
+            verdict = "ahead" if lo > 0 else "behind" if hi < 0 else "not separated"
+            lines.append(
+                f"    {pair:30s} {m:9s} mean difference [{lo:+.4f}, {hi:+.4f}] {verdict}"
+                f" (share of resamples <= 0: {d[m]['p_not_above']:.3f})"
+            )
+    return lines

@@ -8,7 +8,10 @@
 * encoder + decoder within 1.3x of pora-occupancy/1's time in the same `pora bench model` run.
 
 `check_targets` returns every check with its figures and `met` (all of them); a target that was
-not measured counts as not met.
+not measured counts as not met. A "beats" check is met on the pooled figures, as the issue states
+it; where the evaluation carries a bootstrap (`pora train evaluate`), the check also carries the
+paired 95 % interval of the difference and `separated` (its lower end above 0), so a win inside
+the noise is visible as one.
 """
 
 from __future__ import annotations
@@ -52,6 +55,15 @@ def _mean(s: Mapping[str, Any], pred: str, metric: str) -> float:
     return float(s["predictors"][pred]["mean"][metric])
 
 
+def _paired(s: Mapping[str, Any], pair: str, metric: str) -> dict[str, Any]:
+    """The set's paired bootstrap interval of `pair`'s mean difference, if it has one."""
+    d = s.get("bootstrap", {}).get("differences", {}).get(pair, {}).get(metric)
+    if d is None:
+        return {}
+    lo, hi = d["mean"]
+    return {"difference_interval": [lo, hi], "separated": bool(lo > 0)}
+
+
 def check_targets(
     evaluation: Mapping[str, Any],
     real_sets: Sequence[str],
@@ -68,9 +80,27 @@ def check_targets(
     for name, s in evaluation["sets"].items():
         for metric in ("pr_auc", "soft_iou"):
             lv, fp, cv, kin = (_mean(s, p, metric) for p in (learned, "fitted-prior", "cv-footprint", "kinematic"))
-            add(f"{name}: learned > fitted prior, {metric}", lv > fp, learned=lv, fitted_prior=fp)
-            add(f"{name}: learned > constant velocity, {metric}", lv > cv, learned=lv, cv_footprint=cv)
-            add(f"{name}: fitted prior > kinematic, {metric}", fp > kin, fitted_prior=fp, kinematic=kin)
+            add(
+                f"{name}: learned > fitted prior, {metric}",
+                lv > fp,
+                learned=lv,
+                fitted_prior=fp,
+                **_paired(s, f"{learned} - fitted-prior", metric),
+            )
+            add(
+                f"{name}: learned > constant velocity, {metric}",
+                lv > cv,
+                learned=lv,
+                cv_footprint=cv,
+                **_paired(s, f"{learned} - cv-footprint", metric),
+            )
+            add(
+                f"{name}: fitted prior > kinematic, {metric}",
+                fp > kin,
+                fitted_prior=fp,
+                kinematic=kin,
+                **_paired(s, "fitted-prior - kinematic", metric),
+            )
         nd = _mean(s, learned, "non_drivable_share")
         if math.isfinite(nd):
             add(f"{name}: non-drivable share <= 0.1 %", nd <= NON_DRIVABLE_MAX, learned=nd)

@@ -44,6 +44,15 @@ def test_evaluate_prints_every_predictor_and_metric(tmp_path: Path, capsys: pyte
     assert set(res["sets"]) == {"heldout-mini", "commonroad"}
     cr = res["sets"]["commonroad"]
     assert cr["scenes"] == 2 and cr["kind"] == "recordings"
+    # every set carries its bootstrap over scenes, with item 7's comparisons paired
+    assert "bootstrap intervals over 2 scenes" in text
+    for s in res["sets"].values():
+        b = s["bootstrap"]
+        assert b["scenes"] == 2 and b["n_boot"] == 1000
+        assert set(b["differences"]) == {"learned - fitted-prior", "learned - cv-footprint", "fitted-prior - kinematic"}
+        for p, iv in b["intervals"].items():
+            lo, hi = iv["pr_auc"]["mean"]
+            assert lo - 1e-12 <= s["predictors"][p]["mean"]["pr_auc"] <= hi + 1e-12 or not np.isfinite(lo)
     # the Argoverse 2 set's figures are evaluate_predictors' own
     ref = evaluate_predictors(
         {
@@ -64,3 +73,6 @@ def test_evaluate_prints_every_predictor_and_metric(tmp_path: Path, capsys: pyte
 def test_evaluate_without_sets_is_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["train", "evaluate", "--prior", "none"]) == 2
     assert "--data" in capsys.readouterr().err
+    mini = str(FIXTURES / "heldout-mini")
+    assert main(["train", "evaluate", "--prior", "none", "--data", mini, "--bootstrap", "1"]) == 2
+    assert "--bootstrap" in capsys.readouterr().err

@@ -296,6 +296,11 @@ def test_item_7_targets_fail_on_the_check_that_fails() -> None:
     assert not r["met"] and r["failed"] == ["real: learned > constant velocity, soft_iou"]
     assert not check_targets(ev, ["real"], [0.9, 0.7], 1.1)["met"]  # a fading stopped car
     assert not check_targets(ev, ["real"], [0.9] * 6, None)["met"]  # the speed not measured is not met
+    # with a bootstrap, a "beats" check carries the paired interval and whether it clears 0
+    boot = {"differences": {"learned - fitted-prior": {"pr_auc": {"mean": [-0.01, 0.11]}}}}
+    r = check_targets({"sets": {"real": {"predictors": good, "bootstrap": boot}}}, ["real"], [0.9] * 6, 1.1)
+    c = next(c for c in r["checks"] if c["check"] == "real: learned > fitted prior, pr_auc")
+    assert c["ok"] and c["difference_interval"] == [-0.01, 0.11] and c["separated"] is False
     from service.occupancy.kinematic import KinematicPredictor
 
     fading = stopped_car_centre(KinematicPredictor())
