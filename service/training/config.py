@@ -35,6 +35,8 @@ class PhaseConfig:
     vehicle_only: bool = False  # train only on samples whose perspective participant is a vehicle (D_filtered)
     loss: str = "bce"  # the main supervised loss: "bce" (mean over cells) or "brier" (mean of (H - y)^2)
     residual_lambda: float = 0.0  # gated models: lambda * mean over cells of (H - H_prior)^2, toward the prior
+    soft_iou_weight: float = 0.0  # adds w * (1 - soft-IoU), the batch's soft-IoU per waypoint then averaged
+    stop_on: str = "loss"  # early stopping score: "loss" (the main loss / the prior's) or "metrics" (soft-IoU, PR-AUC)
     rotate_deg: float = 0.0  # augmentation: each sample's ego frame rotated by U(-this, this) degrees
     reflect_p: float = 0.0  # augmentation: probability of a reflection across the ego's heading
     track_noise_m: float = 0.0  # augmentation: sigma of the noise on track positions (m)

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file
 from tqdm import tqdm
 
+from service.occupancy.metrics import MetricAccumulator
 from service.occupancy.networks import Discriminator, ModelConfig, OccupancyNet
 from service.training.augment import augment
 from service.training.cache import CachedDataset
@@ -56,6 +57,7 @@ def supervised_loss(
     correction: torch.Tensor | None = None,
     residual_lambda: float = 0.0,
     main: str = "bce",
+    soft_iou_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """BCE (mean over cells, the paper's encoder loss) + lambda * mean over cells of H off the drivable area.
 
@@ -66,6 +68,11 @@ def supervised_loss(
     probability that the gated correction makes (H_prior = sigmoid(logits - correction)): a move that
     changes no probability (deeper below a prior of 0) is free, one that moves mass pays. Cells an
     augmentation left unknown (`b.valid` False) count in none of the means.
+
+    `soft_iou_weight` w adds w * (1 - soft-IoU), the Waymo soft-IoU sum(H y) / (sum H + sum y - sum H y)
+    pooled over the batch's cells per waypoint and averaged over the waypoints that hold any occupied
+    cell (elsewhere it is 0 whatever H is, and has no gradient): the metric the targets are stated
+    in, which a proper score (BCE, Brier) does not reward for being sharp rather than spread.
     """
     dev = None if correction is None else (torch.sigmoid(logits) - torch.sigmoid(logits - correction)) ** 2
     if b.valid is None:
@@ -87,11 +94,30 @@ def supervised_loss(
     first = bce if main == "bce" else brier
     loss = first + penalty_lambda * penalty if penalty_lambda > 0 else first
     parts = {"bce": bce.item(), "penalty": penalty.item(), "brier": brier.item()}
+    if soft_iou_weight > 0:
+        iou = _soft_iou(torch.sigmoid(logits), b.target, None if b.valid is None else b.valid)
+        if iou is not None:
+            loss = loss + soft_iou_weight * (1.0 - iou)
+            parts["soft_iou"] = iou.item()
     if residual is not None:
         if residual_lambda > 0:
             loss = loss + residual_lambda * residual
         parts["residual"] = residual.item()
     return loss, parts
+
+
+def _soft_iou(h: torch.Tensor, y: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor | None:
+    """[B, K, R, C] -> the soft-IoU pooled over batch and cells per waypoint, averaged over the waypoints
+    with an occupied cell (None when none has one)."""
+    if valid is not None:
+        w = valid.to(h.dtype)[:, None]
+        h, y = h * w, y * w
+    py = (h * y).sum(dim=(0, 2, 3))
+    union = h.sum(dim=(0, 2, 3)) + y.sum(dim=(0, 2, 3)) - py
+    has = y.sum(dim=(0, 2, 3)) > 0
+    if not bool(has.any()):
+        return None
+    return (py[has] / union[has].clamp_min(1e-9)).mean()
 
 
 def _trainable(phase: str, net: OccupancyNet, baseline: bool) -> list[torch.nn.Parameter]:
@@ -113,35 +139,51 @@ def _trainable(phase: str, net: OccupancyNet, baseline: bool) -> list[torch.nn.P
 def _stopping_score(
     net: OccupancyNet,
     sets: Sequence[tuple[str, Pool]],
-    prior_bce: dict[str, float],
+    prior_bce: Mapping[str, float | dict[str, float]],
     cfg: PhaseConfig,
     mcfg: ModelConfig,
     device: torch.device,
 ) -> dict[str, float]:
-    """Per stopping set the validation loss (the phase's main loss) and its ratio to the prior's; `stop_score`
-    their mean (lower is better)."""
+    """Per stopping set the measure and its ratio to the prior's; `stop_score` their mean (lower is better).
+
+    `cfg.stop_on` "loss": the validation loss (the phase's main loss). "metrics": the shortfalls
+    1 - soft-IoU and 1 - PR-AUC (means over the waypoints), each divided by the prior's, averaged:
+    the figures the targets are stated in. Either way the model at its prior scores 1."""
     out: dict[str, float] = {}
     ratios = []
     for name, pool in sets:
-        bce = _validate(net, pool, cfg, mcfg, device)[f"val_{cfg.loss}"]
-        out[f"stop_{name}"] = bce
-        ratios.append(bce / prior_bce[name])
+        val = _validate(net, pool, cfg, mcfg, device)
+        if cfg.stop_on == "metrics":
+            ref = prior_bce[name]
+            r = [(1 - val[f"val_{m}"]) / max(1 - ref[m], 1e-9) for m in ("soft_iou", "pr_auc")]  # type: ignore[index]
+            out[f"stop_{name}_soft_iou"], out[f"stop_{name}_pr_auc"] = val["val_soft_iou"], val["val_pr_auc"]
+            ratios.append(float(np.mean(r)))
+        else:
+            out[f"stop_{name}"] = val[f"val_{cfg.loss}"]
+            ratios.append(val[f"val_{cfg.loss}"] / prior_bce[name])  # type: ignore[operator]
     out["stop_score"] = float(np.mean(ratios))
     return out
 
 
 @torch.no_grad()
-def _prior_bce(pool: Pool, cfg: PhaseConfig, mcfg: ModelConfig, device: torch.device) -> float:
-    """The prior channel's own validation BCE on the same samples `_validate` scores (what the model starts at)."""
+def _prior_bce(pool: Pool, cfg: PhaseConfig, mcfg: ModelConfig, device: torch.device) -> float | dict[str, float]:
+    """The prior channel's own score on the same samples `_validate` scores (what the model starts at):
+    its main loss, or with `stop_on` "metrics" its {"soft_iou", "pr_auc"}."""
     picks = pool.val[: cfg.val_samples]
     tot = 0.0
+    acc = MetricAccumulator(mcfg.steps)
     for i in range(0, len(picks), 8):
         chunk = picks[i : i + 8]
         b = to_batch(pool.fetch(chunk), mcfg.prior_logit_clip, mcfg.uses_prior, device)
-        if cfg.loss == "brier":
+        if cfg.stop_on == "metrics":
+            acc.add(torch.sigmoid(b.prior_logit).cpu().numpy(), b.target.cpu().numpy())
+        elif cfg.loss == "brier":
             tot += ((torch.sigmoid(b.prior_logit) - b.target) ** 2).mean().item() * len(chunk)
         else:
             tot += F.binary_cross_entropy_with_logits(b.prior_logit, b.target).item() * len(chunk)
+    if cfg.stop_on == "metrics":
+        mean = acc.summary()["mean"]
+        return {"soft_iou": float(mean["soft_iou"]), "pr_auc": float(mean["pr_auc"])}  # type: ignore[index]
     return tot / len(picks)
 
 
@@ -154,6 +196,7 @@ def _validate(
     picks = pool.val[: cfg.val_samples]
     tot: dict[str, float] = {"bce": 0.0, "penalty": 0.0, "brier": 0.0}
     mass = off_mass = 0.0
+    acc = MetricAccumulator(mcfg.steps) if cfg.stop_on == "metrics" else None
     for i in range(0, len(picks), 8):
         chunk = picks[i : i + 8]
         b = to_batch(pool.fetch(chunk), mcfg.prior_logit_clip, mcfg.uses_prior, device)
@@ -164,9 +207,14 @@ def _validate(
         h = torch.sigmoid(logits)
         mass += h.sum().item()
         off_mass += (h * (b.drivable < 0).to(h.dtype)[:, None]).sum().item()
+        if acc is not None:  # the metrics as `pora train evaluate` computes them, on the cached targets
+            acc.add(h.cpu().numpy(), b.target.cpu().numpy())
     net.train(was_training)
     out = {f"val_{k}": v / len(picks) for k, v in tot.items()}
     out["val_nd_share"] = off_mass / mass if mass > 0 else float("nan")
+    if acc is not None:
+        mean = acc.summary()["mean"]
+        out["val_soft_iou"], out["val_pr_auc"] = float(mean["soft_iou"]), float(mean["pr_auc"])  # type: ignore[index]
     return out
 
 
@@ -191,6 +239,8 @@ def run_phase(
     """
     if phase not in PHASES:
         raise ValueError(f"unknown phase {phase!r}; one of {PHASES}")
+    if cfg.stop_on not in ("loss", "metrics"):
+        raise ValueError(f"stop_on must be 'loss' or 'metrics', got {cfg.stop_on!r}")
     datasets = [CachedDataset.open(p) for p in caches]
     stop_sets = {n: [CachedDataset.open(p) for p in ps] for n, ps in (stop_caches or {}).items()}
     run = RunDir(
@@ -306,11 +356,19 @@ def run_phase(
             if mcfg.gate:
                 logits, correction = net.forward_gated(b.inputs, b.prior_logit, b.drivable)
                 loss, parts = supervised_loss(
-                    logits, b, cfg.penalty_lambda, correction, cfg.residual_lambda, main=cfg.loss
+                    logits,
+                    b,
+                    cfg.penalty_lambda,
+                    correction,
+                    cfg.residual_lambda,
+                    main=cfg.loss,
+                    soft_iou_weight=cfg.soft_iou_weight,
                 )
             else:
                 logits = net(b.inputs, b.prior_logit, b.drivable)
-                loss, parts = supervised_loss(logits, b, cfg.penalty_lambda, main=cfg.loss)
+                loss, parts = supervised_loss(
+                    logits, b, cfg.penalty_lambda, main=cfg.loss, soft_iou_weight=cfg.soft_iou_weight
+                )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)

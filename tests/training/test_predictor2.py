@@ -263,6 +263,51 @@ def test_the_residual_penalty_is_the_probability_moved() -> None:
         supervised_loss(logits, b, 0.0, main="focal")
 
 
+def test_the_soft_iou_term_is_the_metric_of_the_batch() -> None:
+    """The loss's soft-IoU is `pora train evaluate`'s per-waypoint soft-IoU on the same cells, averaged
+    over the waypoints with an occupied cell (where none is, the metric's 0 carries no gradient), and
+    its term is w * (1 - soft-IoU)."""
+    from service.occupancy.metrics import MetricAccumulator
+    from service.training.phases import _soft_iou
+
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(3, 4, 8, 8, generator=g)
+    target = (torch.rand(3, 4, 8, 8, generator=g) < 0.2).float()
+    target[:, 2] = 0.0  # a waypoint with nothing occupied
+    acc = MetricAccumulator(4)
+    acc.add(torch.sigmoid(logits).numpy(), target.numpy())
+    per_step = acc.per_step()["soft_iou"]
+    iou = _soft_iou(torch.sigmoid(logits), target, None)
+    assert per_step[2] == 0.0
+    assert iou is not None and iou.item() == pytest.approx(np.mean([per_step[k] for k in (0, 1, 3)]), rel=1e-5)
+    b = Batch((), logits, torch.ones(3, 8, 8), target)
+    base, _ = supervised_loss(logits, b, 0.0, main="brier")
+    loss, parts = supervised_loss(logits, b, 0.0, main="brier", soft_iou_weight=0.5)
+    assert loss.item() == pytest.approx(base.item() + 0.5 * (1 - iou.item()), rel=1e-6)
+    assert parts["soft_iou"] == pytest.approx(iou.item())
+    assert _soft_iou(torch.sigmoid(logits), torch.zeros_like(target), None) is None
+
+
+def test_stopping_on_the_metrics_starts_at_the_prior(
+    fitted_cache: Path, tmp_path: Path, prior: FittedPriorPredictor
+) -> None:
+    """`stop_on="metrics"`: the untrained gated model is its prior, so its shortfall ratios are 1; the
+    curve records each set's soft-IoU and PR-AUC; a bad value is refused."""
+    mcfg = _cfg(prior)
+    cfg = PhaseConfig(
+        steps=2, batch_size=1, lr=1e-3, eval_every=2, val_samples=2, warmup_steps=1, val_fraction=0.0, stop_on="metrics"
+    )
+    s = run_phase(
+        "end-to-end", cfg, mcfg, [fitted_cache], tmp_path / "r", progress=False, stop_caches={"m": [fitted_cache]}
+    )
+    first = s["early_stopping"]["curve"][0]
+    assert first["step"] == 0 and first["stop_score"] == pytest.approx(1.0, abs=1e-6)
+    assert 0 < first["stop_m_soft_iou"] <= 1 and 0 < first["stop_m_pr_auc"] <= 1
+    assert set(s["early_stopping"]["prior_bce"]["m"]) == {"soft_iou", "pr_auc"}
+    with pytest.raises(ValueError, match="stop_on"):
+        run_phase("end-to-end", PhaseConfig(stop_on="iou"), mcfg, [fitted_cache], tmp_path / "x", progress=False)
+
+
 def test_a_recordings_cache_holds_real_scenes_and_refuses_holdout(tmp_path: Path) -> None:
     npz = build_recording_cache(REAL / "commonroad", tmp_path / "cr", "train", limit=3, progress=False)
     ds = CachedDataset.open(npz)
