@@ -7,6 +7,11 @@ waypoints; the interval is the (1 - level) / 2 and (1 + level) / 2 percentiles o
 (the percentile bootstrap). Every predictor is resampled with the same counts, so the difference
 between two predictors, m_a(S_b) - m_b(S_b), is a paired bootstrap: it keeps the scene-to-scene
 correlation that a comparison of two separate intervals would throw away.
+
+Scenes cut from one recording a few seconds apart, or seen from several participants at one
+moment, share most of their cells, so they are not independent draws: with `groups` the
+resampled unit is the group (a cluster bootstrap; `scene_group` is the grouping
+`pora train evaluate` uses), and the interval is as wide as the independent evidence allows.
 """
 
 from __future__ import annotations
@@ -19,7 +24,16 @@ import numpy as np
 
 from service.occupancy.metrics import METRIC_NAMES, MetricAccumulator, metrics_from_sums
 
-__all__ = ["bootstrap_metrics"]
+__all__ = ["BLOCK_S", "bootstrap_metrics", "scene_group"]
+
+BLOCK_S = 6.0  # scenes of one recording whose t0 fall in one block of this length form one group
+
+
+def scene_group(source: str, t0_s: float) -> str:
+    """The cluster of a scene: its recording (or simulation run) and the BLOCK_S block its t0 falls in.
+    A scene spans t0 - 2 s ... t0 + 3 s, so scenes in one block overlap; those in different blocks
+    mostly do not."""
+    return f"{source}@{int(t0_s // BLOCK_S)}"
 
 
 def _per_step_and_mean(sums: np.ndarray, metrics: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -52,14 +66,16 @@ def bootstrap_metrics(
     level: float = 0.95,
     seed: int = 0,
     metrics: Sequence[str] = METRIC_NAMES,
+    groups: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Intervals for each predictor's metrics and paired intervals for `pairs` (a - b).
 
     The accumulators must have been made with `keep_samples=True` and fed the same scenes in the
     same order (one `add` per scene or batch, as `evaluate_sets` does). With fewer than two scenes
-    there is nothing to resample: the result says so (`"scenes": n`, no intervals).
+    there is nothing to resample: the result says so (`"scenes": n`, no intervals). `groups`: one
+    label per scene; whole groups are resampled (fewer than two groups: no intervals either).
 
-    {"scenes", "n_boot", "level", "intervals": {pred: {metric: {"per_step": [[lo, hi]], "mean": [lo, hi]}}},
+    {"scenes", "groups", "n_boot", "level", "intervals": {pred: {metric: {"per_step": [[lo, hi]], "mean": [lo, hi]}}},
      "differences": {"a - b": {metric: {"per_step", "mean", "p_not_above": share of resamples with a - b <= 0}}}}
     """
     if not 0 < level < 1:
@@ -75,11 +91,24 @@ def bootstrap_metrics(
             if name not in accs:
                 raise ValueError(f"pairs: unknown predictor {name!r} (have {sorted(accs)})")
     n = next(iter(counts.values()), 0)
-    out: dict[str, Any] = {"scenes": n, "n_boot": n_boot, "level": level, "intervals": {}, "differences": {}}
-    if n < 2:
+    if groups is not None and len(groups) != n:
+        raise ValueError(f"groups: one label per scene, got {len(groups)} for {n} scenes")
+    labels, member = np.unique(np.asarray(groups if groups is not None else np.arange(n)), return_inverse=True)
+    g = len(labels)
+    out: dict[str, Any] = {
+        "scenes": n,
+        "groups": g,
+        "n_boot": n_boot,
+        "level": level,
+        "intervals": {},
+        "differences": {},
+    }
+    if g < 2:
         return out
+    onehot = np.zeros((g, n))
+    onehot[member, np.arange(n)] = 1.0  # [G, n]: a group's sums are its scenes' sums
     rng = np.random.default_rng(seed)
-    w = rng.multinomial(n, np.full(n, 1.0 / n), size=n_boot).astype(np.float64)  # [B, n]
+    w = rng.multinomial(g, np.full(g, 1.0 / g), size=n_boot).astype(np.float64) @ onehot  # [B, n]
     resampled = {}
     for name, s in per_scene.items():
         boot = (w @ s.reshape(n, -1)).reshape(n_boot, *s.shape[1:])  # [B, K, WIDTH]

@@ -54,7 +54,7 @@ def evaluate_predictors(
     """{"datasets": {name: {"info", "samples", "predictors": {p: summary}, "reliability": {p: ...}}}}.
 
     `keep_samples`: each set's accumulators (their per-sample sums, for a bootstrap) under
-    `"_accumulators"` of the set."""
+    `"_accumulators"` of the set, and the samples' folder names, in the same order, under `"_sample_names"`."""
     g = grid or GridSpec()
     times = [(k + 1) * dt_s for k in range(steps)]
     out: dict[str, Any] = {"grid": g.__dict__, "times_s": times, "datasets": {}}
@@ -85,6 +85,7 @@ def evaluate_predictors(
         }
         if keep_samples:
             out["datasets"][Path(d).name]["_accumulators"] = accs
+            out["datasets"][Path(d).name]["_sample_names"] = [sd.name for sd in dirs]
         if mc_n:  # against the Monte Carlo frequencies (a probabilistic ground truth), where the samples have them
             out["datasets"][Path(d).name]["monte_carlo"] = {
                 "samples": mc_n,

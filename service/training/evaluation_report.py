@@ -6,14 +6,16 @@ Sets are Argoverse 2 layout datasets (`pora sim dataset`, the real Argoverse 2 s
 by `training.evaluate.evaluate_predictors` as before) and recordings in any reader's format
 (`service.occupancy.readers`: ScenarioNet, CommonRoad, ETH/UCY, Argoverse 1), scored by
 `prior_eval` with the recorded footprints as ground truth. Every predictor goes through its
-serving `predict`. Each set also gets 95 % bootstrap intervals over its scenes
-(`service.occupancy.bootstrap`), for every predictor and, paired, for the comparisons item 7
-makes (`COMPARISONS`: learned - fitted prior, learned - constant velocity, fitted prior -
-kinematic).
+serving `predict`. Each set also gets 95 % bootstrap intervals (`service.occupancy.bootstrap`),
+for every predictor and, paired, for the comparisons item 7 makes (`COMPARISONS`: learned -
+fitted prior, learned - constant velocity, fitted prior - kinematic). The resampled unit is a
+cluster of overlapping scenes (`scene_group`): the focal participants of one simulation moment,
+or a recording's scenes whose t0 fall in one 6 s block.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,11 +30,23 @@ COMPARISONS = (("learned", "fitted-prior"), ("learned", "cv-footprint"), ("fitte
 INTERVAL_METRICS = ("pr_auc", "soft_iou")
 
 
-def _bootstrap(accs: Mapping[str, Any], n_boot: int, seed: int) -> dict[str, Any]:
+_AV2_NAME = re.compile(r"^(?P<run>.+)-t(?P<t>\d+)-v[^-]+$")  # `pora sim dataset`'s <run>-t<deciseconds>-v<focal>
+
+
+def av2_group(sample_name: str) -> str:
+    """The cluster of a `pora sim dataset` sample: its simulation run and 6 s block of t0 (its focal
+    participants at one moment, and its neighbours in time, share it); any other name is its own."""
+    from service.occupancy.bootstrap import scene_group
+
+    m = _AV2_NAME.match(sample_name)
+    return scene_group(m["run"], int(m["t"]) / 10.0) if m else sample_name
+
+
+def _bootstrap(accs: Mapping[str, Any], groups: Sequence[str], n_boot: int, seed: int) -> dict[str, Any]:
     from service.occupancy.bootstrap import bootstrap_metrics
 
     pairs = [(a, b) for a, b in COMPARISONS if a in accs and b in accs]
-    return bootstrap_metrics(accs, pairs=pairs, n_boot=n_boot, seed=seed, metrics=INTERVAL_METRICS)
+    return bootstrap_metrics(accs, pairs=pairs, n_boot=n_boot, seed=seed, metrics=INTERVAL_METRICS, groups=groups)
 
 
 def evaluate_sets(
@@ -83,10 +97,13 @@ def evaluate_sets(
         for name, d in res["datasets"].items():
             out["sets"][name] = {"kind": "av2", "scenes": d["samples"], "predictors": d["predictors"]}
             if n_boot > 0:
-                out["sets"][name]["bootstrap"] = _bootstrap(d.pop("_accumulators"), n_boot, seed)
+                groups = [av2_group(n) for n in d.pop("_sample_names")]
+                out["sets"][name]["bootstrap"] = _bootstrap(d.pop("_accumulators"), groups, n_boot, seed)
     jobs = [(Path(p), False) for p in recordings] + [(Path(p), True) for p in validation_recordings]
     for path, split in jobs:
-        cases = []
+        from service.occupancy.bootstrap import scene_group
+
+        cases, groups = [], []
         name = f"{path.name}-validation" if split else path.name
         views = recording_views(Path(path), limit=None, with_map=True)
         for rec, t0, ego in tqdm(views, desc=f"evaluate {name}", unit="scene", disable=not progress):
@@ -96,6 +113,7 @@ def evaluate_sets(
                 cases.append(recording_case(rec, t0, ego, g))
             except ValueError:
                 continue
+            groups.append(scene_group(rec.recording_id.split("@")[0], t0))  # "<recording>@<t0>" for views
             if limit is not None and len(cases) >= limit:
                 break
         accs = score(cases, predictors, g, keep_samples=n_boot > 0)
@@ -109,7 +127,7 @@ def evaluate_sets(
             "predictors": {n: a.summary() for n, a in accs.items()},
         }
         if n_boot > 0:
-            out["sets"][name]["bootstrap"] = _bootstrap(accs, n_boot, seed)
+            out["sets"][name]["bootstrap"] = _bootstrap(accs, groups, n_boot, seed)
     return out
 
 
@@ -143,8 +161,11 @@ def _interval_lines(s: Mapping[str, Any], t_last: float) -> list[str]:
         return []
     pct = round(100 * b["level"])
     if not b["intervals"]:
-        return [f"  ({b['scenes']} scene(s): no bootstrap interval)"]
-    lines = [f"  {pct} % bootstrap intervals over {b['scenes']} scenes ({b['n_boot']} resamples):"]
+        return [f"  ({b['scenes']} scene(s) in {b['groups']} cluster(s): no bootstrap interval)"]
+    lines = [
+        f"  {pct} % bootstrap intervals over {b['scenes']} scenes in {b['groups']} clusters"
+        f" ({b['n_boot']} resamples of the clusters):"
+    ]
     for m in INTERVAL_METRICS:
         for p, iv in b["intervals"].items():
             mean = s["predictors"][p]["mean"][m]

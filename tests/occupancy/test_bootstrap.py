@@ -75,3 +75,42 @@ def test_bad_input_is_named() -> None:
     one = MetricAccumulator(3, keep_samples=True)
     one.add(ps[0], ys[0])
     assert bootstrap_metrics({"a": one})["intervals"] == {}  # one scene: nothing to resample
+
+
+def test_groups_are_resampled_whole() -> None:
+    """Copies of one scene in a group add no evidence: the grouped interval is that of the distinct
+    scenes, while treating the copies as independent narrows it."""
+    ps, ys = _scenes(12, 4, 0.7)
+    distinct = MetricAccumulator(3, keep_samples=True)
+    copied = MetricAccumulator(3, keep_samples=True)
+    for p, y in zip(ps, ys, strict=True):
+        distinct.add(p, y)
+        for _ in range(4):
+            copied.add(p, y)
+    labels = [f"s{i:02d}" for i in range(12) for _ in range(4)]  # sorted as the scenes are
+    a = bootstrap_metrics({"x": distinct}, n_boot=500, seed=1)["intervals"]["x"]["soft_iou"]["mean"]
+    g = bootstrap_metrics({"x": copied}, n_boot=500, seed=1, groups=labels)
+    naive = bootstrap_metrics({"x": copied}, n_boot=500, seed=1)["intervals"]["x"]["soft_iou"]["mean"]
+    assert g["groups"] == 12 and g["scenes"] == 48
+    np.testing.assert_allclose(g["intervals"]["x"]["soft_iou"]["mean"], a, rtol=1e-9)  # same draws of 12 units
+    assert naive[1] - naive[0] < 0.75 * (a[1] - a[0])
+    with pytest.raises(ValueError, match="one label per scene"):
+        bootstrap_metrics({"x": copied}, groups=labels[:-1])
+
+
+def test_scene_group_blocks() -> None:
+    from service.occupancy.bootstrap import scene_group
+
+    assert scene_group("rec", 0.0) == scene_group("rec", 5.9) != scene_group("rec", 6.0)
+    assert scene_group("a", 1.0) != scene_group("b", 1.0)
+
+
+def test_a_simulation_samples_cluster_is_its_run_and_moment() -> None:
+    from service.training.evaluation_report import av2_group
+
+    a = av2_group("gen-onramp-merge-congested-s1-t0000710-v24")
+    assert a == av2_group("gen-onramp-merge-congested-s1-t0000710-v3")  # another focal car, same moment
+    assert a == av2_group("gen-onramp-merge-congested-s1-t0000670-v9")  # 4 s before, in the same 6 s block
+    assert a != av2_group("gen-onramp-merge-congested-s1-t0000870-v65")  # 16 s later
+    assert a != av2_group("gen-onramp-merge-free-s1-t0000710-v24")  # another run
+    assert av2_group("austin-0a1e6f0a") == "austin-0a1e6f0a"

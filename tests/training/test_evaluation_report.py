@@ -44,15 +44,18 @@ def test_evaluate_prints_every_predictor_and_metric(tmp_path: Path, capsys: pyte
     assert set(res["sets"]) == {"heldout-mini", "commonroad"}
     cr = res["sets"]["commonroad"]
     assert cr["scenes"] == 2 and cr["kind"] == "recordings"
-    # every set carries its bootstrap over scenes, with item 7's comparisons paired
-    assert "bootstrap intervals over 2 scenes" in text
-    for s in res["sets"].values():
-        b = s["bootstrap"]
-        assert b["scenes"] == 2 and b["n_boot"] == 1000
-        assert set(b["differences"]) == {"learned - fitted-prior", "learned - cv-footprint", "fitted-prior - kinematic"}
-        for p, iv in b["intervals"].items():
-            lo, hi = iv["pr_auc"]["mean"]
-            assert lo - 1e-12 <= s["predictors"][p]["mean"]["pr_auc"] <= hi + 1e-12 or not np.isfinite(lo)
+    # every set carries its bootstrap over clusters of overlapping scenes, with item 7's comparisons paired:
+    # the two heldout-mini samples (one run, 16 s apart) are two clusters; the two CommonRoad scenes
+    # (t0 1 s and 2 s of one recording) overlap, one cluster, so no interval
+    assert "bootstrap intervals over 2 scenes in 2 clusters" in text
+    b = res["sets"]["heldout-mini"]["bootstrap"]
+    assert b["scenes"] == 2 and b["groups"] == 2 and b["n_boot"] == 1000
+    assert set(b["differences"]) == {"learned - fitted-prior", "learned - cv-footprint", "fitted-prior - kinematic"}
+    for p, iv in b["intervals"].items():
+        lo, hi = iv["pr_auc"]["mean"]
+        assert lo - 1e-12 <= res["sets"]["heldout-mini"]["predictors"][p]["mean"]["pr_auc"] <= hi + 1e-12
+    assert cr["bootstrap"]["groups"] == 1 and cr["bootstrap"]["intervals"] == {}
+    assert "2 scene(s) in 1 cluster(s): no bootstrap interval" in text
     # the Argoverse 2 set's figures are evaluate_predictors' own
     ref = evaluate_predictors(
         {
