@@ -225,7 +225,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from service.occupancy.kinematic import KinematicPredictor
     from service.occupancy.predictor import Predictor
     from service.occupancy.prior_eval import ConstantVelocityFootprint
-    from service.training.evaluation_report import evaluate_sets, format_tables
+    from service.training.evaluation_report import evaluate_sets, format_markdown, format_tables
 
     if not args.data and not args.recordings and not args.validation_recordings:
         raise BadInput("--data: give at least one --data or --recordings set")
@@ -254,6 +254,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     )
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+    if args.markdown:
+        Path(args.markdown).write_text(format_markdown(res))
     print(format_tables(res))
     return 0
 
@@ -449,6 +451,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "fitted prior, learned - constant velocity, fitted prior - kinematic); 0 for none (default 1000)",
     )
     q.add_argument("--seed", type=int, default=0, help="the bootstrap's seed (default 0)")
+    q.add_argument(
+        "--markdown", type=Path, default=None, help="also write the intervals and paired differences as markdown tables"
+    )
     q.add_argument("--json", type=Path, default=None, help="also write the result here")
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(func=_evaluate)

@@ -23,7 +23,7 @@ from typing import Any
 from service.occupancy.grid import GridSpec
 from service.occupancy.predictor import Predictor
 
-__all__ = ["COMPARISONS", "METRICS", "evaluate_sets", "format_tables"]
+__all__ = ["COMPARISONS", "METRICS", "evaluate_sets", "format_markdown", "format_tables"]
 
 METRICS = ("pr_auc", "soft_iou", "brier", "ece", "non_drivable_share")
 COMPARISONS = (("learned", "fitted-prior"), ("learned", "cv-footprint"), ("fitted-prior", "kinematic"))
@@ -184,3 +184,31 @@ def _interval_lines(s: Mapping[str, Any], t_last: float) -> list[str]:
                 f" (share of resamples <= 0: {d[m]['p_not_above']:.3f})"
             )
     return lines
+
+
+def format_markdown(res: Mapping[str, Any]) -> str:
+    """Two markdown tables: each set's mean PR-AUC and soft-IoU per predictor with its 95 % interval
+    (over clusters of scenes), and item 7's paired differences with their intervals and verdicts."""
+
+    def cell(v: float, iv: Sequence[float] | None) -> str:
+        return f"{v:.3f}" + (f" [{iv[0]:.3f}, {iv[1]:.3f}]" if iv else "")
+
+    preds = list(next(iter(res["sets"].values()))["predictors"]) if res["sets"] else []
+    head = "| set (scenes / clusters) | metric | " + " | ".join(preds) + " |"
+    lines = [head, "| --- | --- |" + " --- |" * len(preds)]
+    for name, s in res["sets"].items():
+        b = s.get("bootstrap") or {}
+        iv = b.get("intervals", {})
+        for m in INTERVAL_METRICS:
+            cells = [cell(s["predictors"][p]["mean"][m], iv.get(p, {}).get(m, {}).get("mean")) for p in preds]
+            lines.append(f"| {name} ({s['scenes']} / {b.get('groups', '-')}) | {m} | " + " | ".join(cells) + " |")
+    lines += ["", "| set | comparison | metric | mean difference [95 %] | verdict |", "| --- | --- | --- | --- | --- |"]
+    for name, s in res["sets"].items():
+        for pair, d in (s.get("bootstrap") or {}).get("differences", {}).items():
+            for m in INTERVAL_METRICS:
+                a, b_ = pair.split(" - ")
+                point = s["predictors"][a]["mean"][m] - s["predictors"][b_]["mean"][m]
+                lo, hi = d[m]["mean"]
+                verdict = "ahead" if lo > 0 else "behind" if hi < 0 else "not separated"
+                lines.append(f"| {name} | {pair} | {m} | {point:+.4f} [{lo:+.4f}, {hi:+.4f}] | {verdict} |")
+    return "\n".join(lines) + "\n"

@@ -16,7 +16,7 @@ from service.occupancy.fitted_prior import FittedPriorParams, FittedPriorPredict
 from service.occupancy.kinematic import KinematicPredictor
 from service.occupancy.prior_eval import ConstantVelocityFootprint
 from service.training.evaluate import evaluate_predictors
-from service.training.evaluation_report import METRICS
+from service.training.evaluation_report import METRICS, format_markdown
 from sim_client.scenarios import default_data_dir
 from tests.occupancy.test_fitted_prior import _params
 
@@ -56,6 +56,9 @@ def test_evaluate_prints_every_predictor_and_metric(tmp_path: Path, capsys: pyte
         assert lo - 1e-12 <= res["sets"]["heldout-mini"]["predictors"][p]["mean"]["pr_auc"] <= hi + 1e-12
     assert cr["bootstrap"]["groups"] == 1 and cr["bootstrap"]["intervals"] == {}
     assert "2 scene(s) in 1 cluster(s): no bootstrap interval" in text
+    md = format_markdown(res)
+    assert "| heldout-mini (2 / 2) | pr_auc |" in md and "| commonroad (2 / 1) | soft_iou |" in md
+    assert md.count("| heldout-mini | ") == 6  # three comparisons x two metrics, each with a verdict
     # the Argoverse 2 set's figures are evaluate_predictors' own
     ref = evaluate_predictors(
         {
