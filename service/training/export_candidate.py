@@ -66,8 +66,8 @@ def export_candidate(
     targets = check_targets(evaluation, real_sets, stopped, ratio)
     init = config.get("init")
     manifest: dict[str, Any] = {
-        "description": "PORA occupancy predictor /2: attention encoder + gated decoder on the fitted kinematic prior "
-        "(logit = prior + g * correction, starting at the prior; docs/model.md, issue 15)",
+        "description": f"PORA occupancy predictor {name}/{version}: attention encoder + gated decoder on the fitted "
+        "kinematic prior (logit = prior + g * correction, starting at the prior; docs/model.md, issue 15)",
         "architecture": {
             "kind": "occupancy-net",
             "config": cfg.to_dict(),
@@ -90,6 +90,7 @@ def export_candidate(
         "evaluation": {
             "sets": {
                 n: {"kind": s["kind"], "scenes": s["scenes"], "predictors": s["predictors"]}
+                | ({"bootstrap": s["bootstrap"]} if "bootstrap" in s else {})
                 for n, s in evaluation["sets"].items()
             },
             "times_s": evaluation.get("times_s"),
@@ -102,7 +103,7 @@ def export_candidate(
         },
         "targets": targets,
         "notes": notes or {},
-        "calibrated_params": {"beta": 1.0, "calibrated": False, "note": "SPEC default; not calibrated for /2"},
+        "calibrated_params": {"beta": 1.0, "calibrated": False, "note": f"SPEC default; not calibrated for /{version}"},
         "trained_on": {"torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine()},
     }
     stored = store.add(name, version, predictor.net.state_dict(), manifest, overwrite=overwrite)

@@ -55,11 +55,13 @@ def test_reproduces_its_recorded_check_set_metrics() -> None:
         assert got["predictors"]["learned"]["mean"][k] == pytest.approx(v, rel=1e-3, abs=1e-4), k
 
 
-def test_the_v2_candidate_verifies_reproduces_its_stopped_car_and_is_production_only_if_it_met_item_7() -> None:
-    """pora-occupancy/2 (issue 15): stored with its fitted prior and item-7 verdict; never production unmet."""
+@pytest.mark.parametrize("spec", ["pora-occupancy/2", "pora-occupancy/3"])
+def test_a_gated_candidate_verifies_reproduces_its_stopped_car_and_is_production_only_if_it_met_item_7(
+    spec: str,
+) -> None:
+    """pora-occupancy/2 and /3 (issue 15): stored with the fitted prior and item-7 verdict; never production unmet."""
     from service.training.targets import stopped_car_centre
 
-    spec = "pora-occupancy/2"
     assert spec in STORE.models()
     assert STORE.verify(spec).ok
     m = STORE.manifest(spec)
