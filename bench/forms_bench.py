@@ -57,7 +57,7 @@ def main(args: argparse.Namespace) -> int:
         assert got.scene is not None and ref.scene is not None
         ta, tb = scene_tracks(got.scene), scene_tracks(ref.scene)
         assert np.array_equal(ta.x, tb.x, equal_nan=True) and np.array_equal(ta.heading, tb.heading, equal_nan=True)
-        ca, cb = _candidate_arrays(got.candidates)[0], _candidate_arrays(ref.candidates)[0]
+        ca, cb = _candidate_arrays(got)[0], _candidate_arrays(ref)[0]
         assert np.array_equal(ca.states, cb.states, equal_nan=True), form
 
     samples: dict[str, list[float]] = {f: [] for f in wire}

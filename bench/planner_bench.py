@@ -39,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _request_build(lat: Any) -> dict[str, float]:
-    """Candidates as generated message objects (the obvious way) against `wire` bytes."""
+    """Candidates as generated message objects (the obvious way: packed columns per candidate) against the
+    planner's `wire` bytes (one block)."""
     from service.contract.grpc_stubs import pora_pb2 as pb
     from sim_client.planner import wire
     from sim_client.planner.transport import candidates_pb
@@ -48,9 +49,15 @@ def _request_build(lat: Any) -> dict[str, float]:
         return bytes(pb.PoraRequest(candidates=candidates_pb(lat.ids, lat.states)).SerializeToString())
 
     def fast() -> bytes:
-        return wire.candidates_field(7, lat.ids, lat.states)
+        return wire.candidates_block_field(12, lat.ids, lat.states)
 
-    assert pb.PoraRequest.FromString(fast()) == pb.PoraRequest.FromString(obvious())
+    # The same candidates: the block's ids, and its values are the packed columns' states, row by row.
+    block = pb.PoraRequest.FromString(fast()).candidates_block
+    cands = pb.PoraRequest.FromString(obvious()).candidates
+    assert list(block.ids) == [c.id for c in cands]
+    cols = ("t_s", "x", "y", "vx", "vy", "heading")
+    rows = np.stack([np.column_stack([list(getattr(c.states_columns, n)) for n in cols]) for c in cands])
+    assert np.array_equal(np.frombuffer(block.raw_data, "<f8").reshape(rows.shape), rows)
     return {"obvious_ms": time_call(obvious, 20, 3)["median_ms"], "wire_ms": time_call(fast, 20, 3)["median_ms"]}
 
 

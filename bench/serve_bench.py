@@ -45,7 +45,15 @@ import numpy as np
 from bench.common import CpuClock, machine, print_table, process_tree, tree_cpu_s, tree_memory_mib, write_results
 
 READY = re.compile(r"ready: REST on (http://\S+), gRPC on (\S+) ")
-TARGETS = {"overhead_p50_ms": 2.0, "throughput_c32_over_c1": 2.0, "rss_mib": 1024.0, "rest_c1_alone_p50_ms": 25.0}
+TARGETS = {
+    "overhead_p50_ms": 2.0,
+    "throughput_c32_over_c1": 2.0,
+    "rss_mib": 1024.0,
+    "rest_c1_alone_p50_ms": 25.0,
+    # Issue 19 item 1, paired over in-process: REST without per-state objects, gRPC packed (columns or block).
+    "rest_columnar_overhead_p50_ms": 1.5,
+    "grpc_packed_overhead_p50_ms": 1.0,
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -424,7 +432,7 @@ def _paired_c1(
     from service.contract.grpc_stubs import pora_pb2 as pb
     from service.contract.grpc_stubs import pora_pb2_grpc
     from service.contract.proto_convert import request_from_proto, to_proto
-    from service.contract.schemas import PoraRequest
+    from service.contract.schemas import PoraRequest, in_block_form
 
     # The server's torch threads per process (one by default now: one process per CPU), so the reference
     # does the same work the same way; all CPUs here would be the two spinning threads the server gave up.
@@ -440,6 +448,14 @@ def _paired_c1(
     same = [r.model_dump() for r in engine.pora(req).results] == [r.model_dump() for r in engine.pora(col_req).results]
     if not same:
         raise AssertionError("the columnar request does not give the object form's numbers")
+    # And as blocks (one tensor for the tracks, one for the candidates): REST's binary form, gRPC's raw_data.
+    blk_req = in_block_form(req)
+    blk_bin, blk_headers = binary.raw_request(blk_req)
+    blk_header_length = blk_headers[binary.HEADER_LENGTH]
+    blk_msg = to_proto(blk_req, pb.PoraRequest)
+    blk_wire = blk_msg.SerializeToString()
+    if [r.model_dump() for r in engine.pora(blk_req).results] != [r.model_dump() for r in engine.pora(req).results]:
+        raise AssertionError("the block request does not give the object form's numbers")
     # The same candidates scored on precomputed heatmaps (the scene's own), the heatmaps in each form: base64
     # JSON and REST's binary form (a JSON header, then the raw float32 bytes); gRPC's packed floats and raw bytes.
     hm_req = _on_heatmaps(engine, col_req)
@@ -475,6 +491,12 @@ def _paired_c1(
             done.append(parsed)
             return engine.pora(parsed).model_dump_json()
 
+    def via_binary(body: bytes = blk_bin) -> str:
+        with gate.held():
+            parsed = binary.parse(PoraRequest, body, blk_header_length)
+            done.append(parsed)
+            return engine.pora(parsed).model_dump_json()
+
     def via_proto(message: bytes = wire) -> bytes:
         with gate.held():
             parsed = request_from_proto(pb.PoraRequest.FromString(message), PoraRequest)
@@ -492,6 +514,12 @@ def _paired_c1(
         "in-process+proto-packed": lambda: via_proto(col_wire),
         "rest-columnar": rest_columnar,
         "grpc-packed": lambda: stub.ScorePora(col_msg, timeout=60),
+        # The block form, and the engine on the block request (no objects or columns to convert into arrays).
+        "in-process (block)": lambda: engine.pora(blk_req),
+        "in-process+binary-block": via_binary,
+        "in-process+proto-block": lambda: via_proto(blk_wire),
+        "rest-block": lambda: http.post("/pora", content=blk_bin, headers=blk_headers).raise_for_status(),
+        "grpc-block": lambda: stub.ScorePora(blk_msg, timeout=60),
         "in-process (heatmaps given)": lambda: engine.pora(hm_req),
         "rest heatmaps base64": lambda: http.post("/pora", content=hm_raw, headers=headers).raise_for_status(),
         "rest heatmaps binary": lambda: http.post("/pora", content=hm_bin, headers=hm_bin_headers).raise_for_status(),
@@ -520,6 +548,7 @@ def _paired_c1(
         channel.close()
     rows = []
     sizes = {"rest": len(raw), "grpc": len(wire), "rest-columnar": len(col_raw), "grpc-packed": len(col_wire)}
+    sizes |= {"rest-block": len(blk_bin), "grpc-block": len(blk_wire)}
     sizes |= {"rest heatmaps base64": len(hm_raw), "rest heatmaps binary": len(hm_bin)}
     sizes |= {"grpc heatmaps packed floats": hm_packed_msg.ByteSize(), "grpc heatmaps raw bytes": hm_raw_msg.ByteSize()}
     for name, xs in samples.items():
@@ -884,6 +913,22 @@ def main(args: argparse.Namespace) -> int:
                 "wire_bytes": same["wire_bytes"],
             }
     if paired:
+        inproc, inblock = level("in-process", 1, "paired"), level("in-process (block)", 1, "paired")
+        for t, conv in (("rest-block", "in-process+binary-block"), ("grpc-block", "in-process+proto-block")):
+            same = level(t, 1, "paired")
+            summary[t] = {
+                # Over the issue's reference, the engine on the parsed object-form request (as every form above)...
+                "overhead_p50_ms": same["p50_ms"] - inproc["p50_ms"],
+                "overhead_ratio_p50": same["p50_ms"] / inproc["p50_ms"],
+                # ... and over the engine on the block request itself, which has no states to convert into
+                # arrays: what the transport alone adds to the very work the server does.
+                "overhead_over_block_p50_ms": same["p50_ms"] - inblock["p50_ms"],
+                "conversion_reference": conv,
+                "conversion_p50_ms": level(conv, 1, "paired")["p50_ms"] - inproc["p50_ms"],
+                "overhead_beyond_conversion_p50_ms": same["p50_ms"] - level(conv, 1, "paired")["p50_ms"],
+                "wire_bytes": same["wire_bytes"],
+            }
+    if paired:
         given = level("in-process (heatmaps given)", 1, "paired")
         for t in (
             "rest heatmaps base64",
@@ -939,11 +984,17 @@ def main(args: argparse.Namespace) -> int:
                 f"{s['wire_bytes'] / 1024:.0f} KiB)"
             )
             continue
-        if f"p50_c{c_lo}_alone_ms" not in s:  # the column forms: measured paired only
+        if f"p50_c{c_lo}_alone_ms" not in s:  # the column and block forms: measured paired only
+            over_block = (
+                f"; {s['overhead_over_block_p50_ms']:.2f} ms over in-process on the block request"
+                if "overhead_over_block_p50_ms" in s
+                else ""
+            )
             print(
                 f"{t}: overhead p50 {s['overhead_p50_ms']:.2f} ms (paired, x{s['overhead_ratio_p50']:.2f} of "
                 f"in-process; converting {s['conversion_p50_ms']:.2f} ms of it, "
-                f"{s['overhead_beyond_conversion_p50_ms']:.2f} ms beyond; {s['wire_bytes'] / 1024:.0f} KiB)"
+                f"{s['overhead_beyond_conversion_p50_ms']:.2f} ms beyond{over_block}; "
+                f"{s['wire_bytes'] / 1024:.0f} KiB)"
             )
             continue
         line = f"{t}: p50 at c={c_lo} alone {s[f'p50_c{c_lo}_alone_ms']:.2f} ms"

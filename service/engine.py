@@ -7,12 +7,9 @@ each request its own heatmaps (`pora(..., heatmaps=...)`).
 
 from __future__ import annotations
 
-import math
-import operator
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from itertools import chain
 
 import numpy as np
 import torch
@@ -20,7 +17,6 @@ from pydantic import TypeAdapter
 
 from service.contract.errors import RequestError
 from service.contract.schemas import (
-    Candidate,
     CandidateResult,
     DensityValue,
     GridParams,
@@ -36,7 +32,6 @@ from service.contract.schemas import (
     SurrogatesResponse,
     ttc_value,
 )
-from service.contract.state_columns import CandidateColumns, stack
 from service.occupancy.grid import GridSpec
 from service.occupancy.kinematic import KinematicPredictor
 from service.occupancy.motion import constant_velocity, propagate_ctra_each
@@ -61,41 +56,18 @@ def _grid_spec(grid: GridParams | None) -> GridSpec:
     return GridSpec(g.resolution_m, g.rows, g.cols, g.x_min, g.y_min)
 
 
-_KINEMATICS = operator.itemgetter("t_s", "x", "y", "vx", "vy")
-_HEADING = operator.methodcaller("get", "heading", math.nan)  # absent, or given as null: NaN
 _RESULTS = TypeAdapter(list[CandidateResult])
 
 
-def _candidate_rows(c: Candidate) -> np.ndarray:
-    """One candidate's states given as objects: [n, 6] as `CandidateColumns.matrix()` lays them out."""
-    rows = [(*_KINEMATICS(s), s.get("heading")) for s in c.states]
-    return np.array(rows, dtype=np.float64).reshape(-1, 6)
+def _candidate_arrays(req: PoraRequest | SurrogatesRequest) -> tuple[CandidateStates, list[str]]:
+    """The candidates' states, padded (`CandidateStates`), and their ids: from the request's block, the one
+    representation every form of candidates is converted into (service/contract/state_block.py)."""
+    block = req.candidate_block()
+    return CandidateStates.from_flat(block.states(), np.asarray(block.lengths)), list(block.ids)
 
 
-def _candidate_arrays(cands: Sequence[Candidate]) -> tuple[CandidateStates, list[str]]:
-    """The candidates' states, padded (`CandidateStates`), and their ids."""
-    # One conversion for every state of every candidate, then a gather into rows: a planner request
-    # carries thousands of states, and a flat stream of floats converts faster than an array per
-    # candidate or a list of rows.
-    if any(isinstance(c.states, CandidateColumns) for c in cands):
-        lengths = np.array([len(c.states) for c in cands])
-        cols = [c.states for c in cands if isinstance(c.states, CandidateColumns)]
-        if len(cols) == len(cands):  # all columns: one conversion per column name (t_s, x, y, vx, vy, heading)
-            flat = stack(cols, CandidateColumns.COLUMNS)
-        else:  # both forms: a block per candidate in that layout
-            flat = np.concatenate(
-                [c.states.matrix() if isinstance(c.states, CandidateColumns) else _candidate_rows(c) for c in cands]
-            )
-        return CandidateStates.from_flat(flat, lengths), [c.id for c in cands]
-    every = [s for c in cands for s in c.states]
-    n = len(every)
-    kin = np.fromiter(chain.from_iterable(map(_KINEMATICS, every)), dtype=np.float64, count=5 * n)
-    try:
-        heading = np.fromiter(map(_HEADING, every), dtype=np.float64, count=n)
-    except TypeError:  # a heading given as null: the slower conversion turns None into NaN
-        heading = np.array([s.get("heading") for s in every], dtype=np.float64)
-    flat = np.column_stack([kin.reshape(-1, 5), heading])
-    return CandidateStates.from_flat(flat, np.array([len(c.states) for c in cands])), [c.id for c in cands]
+def _candidate_field(req: PoraRequest, index: int) -> str:
+    return f"candidates[{index}].states" if req.candidates_block is None else f"candidates_block.ids[{index}]"
 
 
 @dataclass
@@ -166,11 +138,11 @@ class Engine:
 
         av, parts = self._dimensions(req)
         t_pora = time.perf_counter()
-        cands, ids = _candidate_arrays(req.candidates)
+        cands, ids = _candidate_arrays(req)
         try:
             sampled = sample_candidates(cands, np.asarray(times), ids, initial_heading)
         except CandidateSpanError as exc:
-            raise RequestError(f"candidates[{exc.index}].states", str(exc)) from None
+            raise RequestError(_candidate_field(req, exc.index), str(exc)) from None
         params = req.params
         cfg = PoraConfig(
             beta=self.default_beta if params.beta is None else params.beta,
@@ -233,7 +205,7 @@ class Engine:
         scene = req.scene
         arr = scene_arrays(scene)
         av_size = (req.av.length_m, req.av.width_m) if req.av else scene.ego.footprint
-        cands, ids = _candidate_arrays(req.candidates)
+        cands, ids = _candidate_arrays(req)
         ego = arr.ego
         start = np.array([ego.x[0], ego.y[0], arr.ego_velocity[0], arr.ego_velocity[1]])
         h_s = req.horizon_s

@@ -48,13 +48,13 @@ from service.contract.proto_convert import from_proto, to_proto
 from service.contract.schemas import (
     EncodeRequest,
     EncodeResponse,
-    HeatmapSet,
     HeatmapsRequest,
     HeatmapsResponse,
     PoraRequest,
     PoraResponse,
     SurrogatesRequest,
     SurrogatesResponse,
+    in_block_form,
 )
 
 __all__ = [
@@ -145,15 +145,17 @@ def _error(status: int, content: bytes) -> PoraError:
 
 
 def _body(req: BaseModel) -> tuple[bytes, dict[str, str]]:
-    """A request's REST body and content type, in its fast form: heatmaps as raw bytes (the binary form).
+    """A request's REST body and content type, in its fast form: the scene's tracks and the candidates as
+    blocks and heatmaps as raw bytes, in the binary form (a JSON header, then the raw tensors).
 
     A `HeatmapsRequest` that leaves `encoding` unset asks for raw float32 (the answer in the binary form:
     one frombuffer, no base64); its answer's `array()` is the same, its `data` is None.
     """
-    if isinstance(getattr(req, "heatmaps", None), HeatmapSet):
-        return binary.raw_request(req)
     if isinstance(req, HeatmapsRequest) and "encoding" not in req.model_fields_set:
         req = req.model_copy(update={"encoding": "raw-f32"})
+    req = in_block_form(req)
+    if binary.has_raw(req):
+        return binary.raw_request(req)
     return req.model_dump_json(exclude_none=True).encode(), {"content-type": "application/json"}
 
 
@@ -572,20 +574,20 @@ class PoraGrpcClient:
         raise AssertionError("unreachable")
 
     def pora(self, req: PoraRequest) -> PoraResponse:
-        return from_proto(self._call("ScorePora", to_proto(req, pb.PoraRequest)), PoraResponse)
+        return from_proto(self._call("ScorePora", to_proto(in_block_form(req), pb.PoraRequest)), PoraResponse)
 
     def surrogates(self, req: SurrogatesRequest) -> SurrogatesResponse:
-        msg = self._call("ScoreSurrogates", to_proto(req, pb.SurrogatesRequest))
+        msg = self._call("ScoreSurrogates", to_proto(in_block_form(req), pb.SurrogatesRequest))
         return from_proto(msg, SurrogatesResponse)
 
     def heatmaps(self, req: HeatmapsRequest) -> HeatmapsResponse:
         if "encoding" not in req.model_fields_set:  # the fast form: the answer's values as raw bytes
             req = req.model_copy(update={"encoding": "raw-f32"})
-        msg = self._call("PredictHeatmaps", to_proto(req, pb.HeatmapsRequest))
+        msg = self._call("PredictHeatmaps", to_proto(in_block_form(req), pb.HeatmapsRequest))
         return from_proto(msg, HeatmapsResponse)
 
     def encode(self, req: EncodeRequest) -> EncodeResponse:
-        return from_proto(self._call("Encode", to_proto(req, pb.EncodeRequest)), EncodeResponse)
+        return from_proto(self._call("Encode", to_proto(in_block_form(req), pb.EncodeRequest)), EncodeResponse)
 
     def stream(
         self, frames: Iterable[tuple[int, PoraRequest]], *, latest_only: bool = False, timeout_s: float | None = None
@@ -597,7 +599,9 @@ class PoraGrpcClient:
 
         def messages() -> Iterator[pb.StreamFrame]:
             for frame_id, req in frames:
-                yield pb.StreamFrame(frame_id=frame_id, request=to_proto(req, pb.PoraRequest), latest_only=latest_only)
+                yield pb.StreamFrame(
+                    frame_id=frame_id, request=to_proto(in_block_form(req), pb.PoraRequest), latest_only=latest_only
+                )
 
         try:
             for reply in self._stub.StreamScores(messages(), timeout=timeout_s, metadata=self._metadata):

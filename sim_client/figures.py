@@ -84,7 +84,7 @@ def plot_sample(sample: Path, out: Path) -> Path:
             alpha=0.9,
         )
         for p in scene.participants:  # the observed history, in the ego frame
-            xy = grid.world_to_frame(np.array([[s["x"], s["y"]] for s in p.track]))
+            xy = grid.world_to_frame(np.array([[s["x"], s["y"]] for s in p.track_states]))
             ax.plot(xy[:, 0], xy[:, 1], lw=0.8, color="tab:blue" if p.id != scene.ego_id else "black")
         ax.plot([0], [0], marker=">", color="black", ms=8)
         ax.set_title(f"t0 + {0.5 * (k + 1):.1f} s", fontsize=9)

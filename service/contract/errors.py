@@ -3,6 +3,7 @@ and the one naming of a validation error's field that REST, gRPC and the CLI all
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -10,6 +11,7 @@ __all__ = ["BadInput", "EncoderUnavailable", "LimitExceeded", "RequestError", "f
 
 # Steps of pydantic's error location that are validators and union branches, not fields.
 _NOT_FIELDS = {"str", "list[any]", "records", "columns"}  # union tags of the two state forms
+_SUB_PATH = re.compile(r"[A-Za-z_]\w*(\[\d+\])*(\.[A-Za-z_]\w*(\[\d+\])*)*")
 
 
 class BadInput(ValueError):
@@ -66,9 +68,10 @@ def field_errors(errors: Iterable[Mapping[str, Any]]) -> list[dict[str, str]]:
     for err in errors:
         msg = str(err.get("msg", "invalid value")).removeprefix("Value error, ")
         field = field_path(err.get("loc", ()))
-        # Model-level checks name their sub-field as a "name: reason" prefix; fold it into the path.
+        # Model-level checks name their sub-field as a "name: reason" prefix (or a path below the model,
+        # "participants[2].track: reason"); fold it into the path.
         head, sep, rest = msg.partition(": ")
-        if sep and head.isidentifier():
+        if sep and _SUB_PATH.fullmatch(head):
             field, msg = f"{field}.{head}" if field != "body" else head, rest
         out.append({"field": field, "message": msg})
     return out

@@ -6,7 +6,15 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from service.contract.errors import LimitExceeded
-from service.contract.schemas import Candidate, HeatmapsRequest, MapData, PoraRequest, Scene, SurrogatesRequest
+from service.contract.schemas import (
+    Candidate,
+    HeatmapsRequest,
+    MapData,
+    PoraRequest,
+    Scene,
+    StateBlock,
+    SurrogatesRequest,
+)
 
 T = TypeVar("T")
 
@@ -31,8 +39,10 @@ def _check_scene(scene: Scene, limits: Limits, prefix: str) -> None:
         raise LimitExceeded(
             f"{prefix}.participants", "max_participants", len(scene.participants), limits.max_participants
         )
+    if scene.tracks_block is not None:
+        _check_block(scene.tracks_block, f"{prefix}.tracks_block", "max_participants", limits.max_participants, limits)
     for i, p in enumerate(scene.participants):
-        if len(p.track) > limits.max_track_states:
+        if p.track is not None and len(p.track) > limits.max_track_states:
             raise LimitExceeded(
                 f"{prefix}.participants[{i}].track", "max_track_states", len(p.track), limits.max_track_states
             )
@@ -54,6 +64,15 @@ def _check_candidates(cands: list[Candidate], limits: Limits) -> None:
             raise LimitExceeded(f"candidates[{i}].states", "max_track_states", len(c.states), limits.max_track_states)
 
 
+def _check_block(block: StateBlock, field: str, count_limit: str, max_count: int, limits: Limits) -> None:
+    if len(block.ids) > max_count:
+        raise LimitExceeded(f"{field}.ids", count_limit, len(block.ids), max_count)
+    longest = max(block.lengths)
+    if longest > limits.max_track_states:
+        i = block.lengths.index(longest)
+        raise LimitExceeded(f"{field}.lengths[{i}]", "max_track_states", longest, limits.max_track_states)
+
+
 def map_points(m: MapData) -> int:
     """Every point of every polyline and polygon of the map (what `max_map_points` bounds)."""
     n = sum(len(a.polygon) for a in m.drivable_areas) + sum(len(c.polygon) for c in m.crosswalks)
@@ -70,3 +89,5 @@ def check_limits(request: object, limits: Limits | None = None) -> None:
         _check_scene(scene, lim, "scene")
     if isinstance(request, PoraRequest | SurrogatesRequest | HeatmapsRequest):
         _check_candidates(request.candidates, lim)
+    if isinstance(request, PoraRequest | SurrogatesRequest) and request.candidates_block is not None:
+        _check_block(request.candidates_block, "candidates_block", "max_candidates", lim.max_candidates, lim)

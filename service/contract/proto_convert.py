@@ -9,7 +9,9 @@ vs `repeated Point`) and heatmap data (base64 or nested JSON vs packed floats, c
 numpy arrays, never as Python lists, or raw little-endian bytes in `raw_data`: float32 or float16,
 read with one frombuffer), and states as columns (JSON `"track": {"t_s": [...]}`,
 proto `StateColumns` in `track_columns`): packed doubles, read as `numpy.frombuffer` views over the
-message's bytes and written from the arrays' bytes, never a Python object per state.
+message's bytes and written from the arrays' bytes, never a Python object per state; and states as
+one block (`tracks_block`, `candidates_block`: JSON's base64 `data` or binary-form bytes, proto's
+`raw_data`), whose bytes go to the model as they are and are read with one `frombuffer`.
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ class _Field:
     points: bool  # repeated Point: JSON [[x, y], ...]
     leaf: bool  # a message field whose type has scalar fields only (states, params, ...)
     columns: bool  # a StateColumns field `<name>_columns`: JSON's `<name>` given as columns
+    block: bool  # a StateBlock field (tracks_block, candidates_block): its values as raw float64 bytes
+    absent_when_empty: bool  # a repeated field whose emptiness means "not given" (a track left to the block)
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,10 @@ class _Plan:
 _PLANS: dict[str, _Plan] = {}
 _OPTIONAL_POLYLINES = ("left_boundary", "right_boundary")
 _COLUMNS = "pora.v1.StateColumns"
+_BLOCK = "pora.v1.StateBlock"
+# A participant's `track` may be left out of the body (the tracks are in the scene's `tracks_block`); proto has
+# no absent repeated field, so empty is absent here (an empty list would be refused as a list of no states).
+_ABSENT_WHEN_EMPTY = {"pora.v1.Participant.track"}
 _COLUMN_NUMBERS = {f.name: f.number for f in pb.StateColumns.DESCRIPTOR.fields}
 _COLUMN_NAMES = {n: name for name, n in _COLUMN_NUMBERS.items()}
 
@@ -168,7 +176,7 @@ def _direct(desc: Descriptor) -> bool:
             or f.message_type.GetOptions().map_entry
             or (
                 not f.message_type.full_name.endswith(".Point")
-                and f.message_type.full_name != _COLUMNS
+                and f.message_type.full_name not in (_COLUMNS, _BLOCK)
                 and f.message_type.full_name != "pora.v1.HeatmapSet"
                 and _direct(f.message_type)
             )
@@ -193,7 +201,21 @@ def _plan(desc: Descriptor) -> _Plan:
             points = repeated and is_msg and f.message_type.full_name.endswith(".Point")
             leaf = is_msg and not is_map and _is_leaf(f.message_type)
             columns = is_msg and f.message_type.full_name == _COLUMNS and f.name.endswith("_columns")
-            fields.append(_Field(f.name, is_msg, is_map, repeated, f.has_presence, points, leaf, columns))
+            block = is_msg and f.message_type.full_name == _BLOCK
+            fields.append(
+                _Field(
+                    f.name,
+                    is_msg,
+                    is_map,
+                    repeated,
+                    f.has_presence,
+                    points,
+                    leaf,
+                    columns,
+                    block,
+                    f.full_name in _ABSENT_WHEN_EMPTY,
+                )
+            )
         # Fields without presence are always in the JSON shape; proto3 `optional` ones only when set.
         plain = tuple(f.name for f in fields if not f.presence)
         optional = tuple(f.name for f in fields if f.presence)
@@ -243,6 +265,17 @@ def _message_to_dict(msg: Message) -> dict[str, Any]:
         if f.columns:
             if msg.HasField(f.name):  # the states as columns: JSON's field of that name holds them
                 out[f.name.removesuffix("_columns")] = columns_from_proto(value)
+            continue
+        if f.block:
+            if msg.HasField(f.name):  # the bytes as they came: one frombuffer at validation (schemas.StateBlock)
+                out[f.name] = {
+                    "ids": list(value.ids),
+                    "lengths": list(value.lengths),
+                    "encoding": "raw-f64",
+                    "data": value.raw_data,
+                }
+            continue
+        if f.absent_when_empty and not value:
             continue
         if f.points:
             if value or f.name not in _OPTIONAL_POLYLINES:  # an empty boundary is an absent one

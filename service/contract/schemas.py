@@ -11,7 +11,8 @@ from __future__ import annotations
 import base64
 import math
 import operator
-from typing import Annotated, Any, Literal, NotRequired, Self
+from collections.abc import Sequence
+from typing import Annotated, Any, ClassVar, Literal, NotRequired, Self, TypeVar
 
 import numpy as np
 from pydantic import (
@@ -20,15 +21,21 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
+    GetCoreSchemaHandler,
     PrivateAttr,
+    SerializationInfo,
     Tag,
     ValidationInfo,
     field_validator,
+    model_serializer,
     model_validator,
     with_config,
 )
+from pydantic_core import core_schema as cs
 from typing_extensions import TypedDict  # pydantic refuses typing.TypedDict before Python 3.12
 
+from service.contract import state_block
+from service.contract.state_block import RawTensors
 from service.contract.state_columns import CandidateColumns, TrackColumns, is_columns, states_form
 
 __all__ = [
@@ -41,6 +48,7 @@ __all__ = [
     "CalibrationRequest",
     "CalibrationResponse",
     "Candidate",
+    "CandidateBlock",
     "CandidateColumns",
     "CandidateResult",
     "CandidateState",
@@ -66,14 +74,17 @@ __all__ = [
     "PoraRequest",
     "PoraResponse",
     "Scene",
+    "StateBlock",
     "SurrogateMetric",
     "SurrogateResult",
     "SurrogatesRequest",
     "SurrogatesResponse",
     "TTCStatus",
     "TTCValue",
+    "TrackBlock",
     "TrackColumns",
     "TrackState",
+    "in_block_form",
 ]
 
 
@@ -82,6 +93,15 @@ def _integral(v: object) -> object:
     # strict int refuses 2.0. This keeps lax (2.0 -> 2, 2.5 refused) without the string and bool forms.
     if isinstance(v, bool | str | bytes):
         raise ValueError("must be an integer")
+    return v
+
+
+def _integral_items(v: object) -> object:
+    # `_integral` for every item of a list in one call (a block's lengths: one per set, ~100 a request);
+    # a list of ints, the usual case, is passed on after one type test per item, in C.
+    if isinstance(v, list) and not (all(map(int.__instancecheck__, v)) and not any(map(bool.__instancecheck__, v))):
+        for x in v:
+            _integral(x)
     return v
 
 
@@ -168,18 +188,187 @@ def _times(states: Any) -> list[float]:
     return states.times() if is_columns(states) else [s["t_s"] for s in states]
 
 
+# ----------------------------------------------------------------------------- states as one block
+
+
+def _block_data(v: Any) -> Any:
+    # Python callers may hand the values over as they hold them: gRPC's raw_data bytes, or an array.
+    if isinstance(v, str | bytes | bytearray | memoryview | np.ndarray):
+        return v
+    raise ValueError("must be a base64 string (or, from Python, raw bytes or a [states, 6] float64 array)")
+
+
+class _BlockDataType:
+    """A block's values: base64 text in JSON; from Python also raw bytes or an array (never serialised)."""
+
+    @classmethod
+    def __get_pydantic_core_schema__(cls, source: Any, handler: GetCoreSchemaHandler) -> cs.CoreSchema:
+        return cs.json_or_python_schema(
+            json_schema=cs.str_schema(strict=True),
+            python_schema=cs.no_info_plain_validator_function(_block_data),
+        )
+
+    @classmethod
+    def __get_pydantic_json_schema__(cls, core: cs.CoreSchema, handler: Any) -> dict[str, Any]:
+        return {"type": "string", "contentEncoding": "base64"}
+
+
+class StateBlock(_Model):
+    """Every set of states (a scene's tracks, a request's candidates) in one [N, 6] float64 tensor.
+
+    `ids[i]` owns `lengths[i]` states, the sets one after another, each state the 6 values of
+    `COLUMNS` (little-endian float64, row-major; NaN in an optional column: absent). `encoding`
+    `base64-f64` carries them in `data` (plain JSON); `raw-f64` beside the JSON (REST's binary form,
+    gRPC's `raw_data`). Checked with a few numpy calls over all sets at once
+    (service/contract/state_block.py), never a Python object per set or per state.
+    """
+
+    COLUMNS: ClassVar[tuple[str, ...]] = ()
+    OPTIONAL: ClassVar[frozenset[str]] = frozenset()
+    KIND: ClassVar[str] = "set"
+
+    ids: list[Annotated[str, Field(min_length=1)]] = Field(min_length=1)
+    lengths: Annotated[list[Annotated[int, Field(gt=0)]], BeforeValidator(_integral_items)] = Field(min_length=1)
+    encoding: Literal["base64-f64", "raw-f64"] = "base64-f64"
+    data: Annotated[Any, _BlockDataType] = None
+
+    _states: np.ndarray | None = PrivateAttr(default=None)
+
+    @model_validator(mode="after")
+    def _decode_and_check(self, info: ValidationInfo) -> Self:
+        if self._states is not None:
+            return self  # an instance already checked (pydantic runs after-validators on instances too)
+        if len(self.lengths) != len(self.ids):
+            raise ValueError(f"lengths: {len(self.lengths)} lengths for {len(self.ids)} ids; give one per id")
+        raw = info.context.get(RAW_DATA) if isinstance(info.context, dict) else None
+        rows = sum(self.lengths)
+        width = len(self.COLUMNS)
+        data = self.data
+        if self.encoding == "base64-f64":
+            if not isinstance(data, str):
+                raise ValueError("data: encoding 'base64-f64' needs the values as a base64 string")
+            try:
+                data = base64.b64decode(data, validate=True)
+            except ValueError:
+                raise ValueError("data: not valid base64") from None
+        elif isinstance(data, str):
+            raise ValueError("data: encoding 'raw-f64' carries the values as raw bytes beside the JSON, not in it")
+        states = state_block.decode(data, width, rows, raw if isinstance(raw, RawTensors) else None)
+        lengths = np.asarray(self.lengths, dtype=np.int64)
+        state_block.check_states(states, lengths, self.ids, self.COLUMNS, self.OPTIONAL, self.KIND)
+        self._states = states
+        if self.encoding == "raw-f64":
+            self.__dict__["data"] = None  # the bytes live on in `states()`; a dump carries none (as heatmaps)
+        return self
+
+    @model_serializer(mode="wrap")
+    def _serialise(self, handler: Any, info: SerializationInfo) -> Any:
+        # `context={"arrays": True}` (proto_convert): the values as gRPC's raw_data, whatever the encoding.
+        if isinstance(info.context, dict) and info.context.get("arrays"):
+            return {"ids": list(self.ids), "lengths": list(self.lengths), "raw_data": self.raw_bytes()}
+        return handler(self)
+
+    @classmethod
+    def of(cls, ids: Sequence[str], lengths: Sequence[int] | np.ndarray, states: np.ndarray) -> Self:
+        """A block from arrays (a client's, or the object and column forms' conversion), checked, `raw-f64`."""
+        fields = {"ids": list(ids), "lengths": [int(n) for n in lengths], "encoding": "raw-f64", "data": states}
+        return cls.model_validate(fields)
+
+    def states(self) -> np.ndarray:
+        """[sum(lengths), 6] float64 in `COLUMNS` order; NaN where an optional value is absent."""
+        assert self._states is not None
+        return self._states
+
+    def raw_bytes(self) -> bytes:
+        return np.ascontiguousarray(self.states(), dtype="<f8").tobytes()
+
+    def as_raw(self) -> Self:
+        """The same block with the values beside the JSON (`raw-f64`): REST's binary form, gRPC's raw_data."""
+        if self.encoding == "raw-f64":
+            return self
+        out = self.model_copy(update={"encoding": "raw-f64", "data": None})
+        out._states = self._states
+        return out
+
+    def as_base64(self) -> Self:
+        """The same block with its values as base64 text in the JSON (a plain JSON body, `pora score FILE`)."""
+        text = base64.b64encode(self.raw_bytes()).decode("ascii")
+        out = self.model_copy(update={"encoding": "base64-f64", "data": text})
+        out._states = self._states
+        return out
+
+
+class TrackBlock(StateBlock):
+    """A scene's tracks as one block, in the order of its participants; `heading`, `vx`, `vy` optional."""
+
+    COLUMNS: ClassVar[tuple[str, ...]] = TrackColumns.COLUMNS  # t_s, x, y, heading, vx, vy: TrackState's order
+    OPTIONAL: ClassVar[frozenset[str]] = TrackColumns.OPTIONAL
+    KIND: ClassVar[str] = "track"
+
+
+class CandidateBlock(StateBlock):
+    """A request's candidates as one block; `heading` optional (used only below 0.1 m/s)."""
+
+    COLUMNS: ClassVar[tuple[str, ...]] = CandidateColumns.COLUMNS  # t_s, x, y, vx, vy, heading: CandidateState's
+    OPTIONAL: ClassVar[frozenset[str]] = CandidateColumns.OPTIONAL
+    KIND: ClassVar[str] = "candidate"
+
+    @model_validator(mode="after")
+    def _unique(self) -> Self:
+        if len(set(self.ids)) != len(self.ids):
+            raise ValueError("ids: candidate ids must be unique")
+        return self
+
+
+def _block_of(cls: type[B], ids: Sequence[str], sets: Sequence[Any]) -> B:
+    """The object or column form's sets converted into the block form: the internal representation."""
+    flat, lengths = state_block.flat_states(sets, cls.COLUMNS, cls.OPTIONAL)
+    out = cls.model_construct(ids=list(ids), lengths=lengths.tolist(), encoding="raw-f64", data=None)
+    out._states = flat  # already checked: the object and column forms' own validation made these rules
+    return out
+
+
+B = TypeVar("B", bound=StateBlock)
+
+
 class Participant(_Model):
+    # Not fields: where a scene carries every track in its `tracks_block`, this participant's rows of it (set by
+    # the scene's validation, a slice: no copy) and the view `track_states` makes of them on first use.
+    # Slots, not private attributes: pydantic sets those up per instance, a cost every participant would pay.
+    __slots__ = ("_rows", "_view")
+
     id: str = Field(min_length=1)
     type: ParticipantType = "vehicle"
     length_m: Positive | None = None
     width_m: Positive | None = None
-    track: TrackStates
+    # The states as objects or columns; absent when the scene carries every track in `tracks_block` (then this
+    # is filled, after validation, with a view of the participant's rows: every reader works on either).
+    track: TrackStates | None = None
 
     @field_validator("track")
     @classmethod
-    def _times_increase(cls, v: list[TrackState] | TrackColumns) -> list[TrackState] | TrackColumns:
-        _strictly_increasing(_times(v), "track timestamps")
+    def _times_increase(cls, v: list[TrackState] | TrackColumns | None) -> list[TrackState] | TrackColumns | None:
+        if v is not None:
+            _strictly_increasing(_times(v), "track timestamps")
         return v
+
+    @property
+    def track_states(self) -> list[TrackState] | TrackColumns:
+        """The track, whichever form it came in: a view of its rows of the scene's `tracks_block` when it came there.
+
+        Made on first use, not at validation: the hot paths read the block itself (`Scene.track_block`), and a
+        view per participant cost a third of a block request's conversion.
+        """
+        if self.track is not None:
+            return self.track
+        view: TrackColumns | None = getattr(self, "_view", None)
+        if view is None:
+            rows: np.ndarray | None = getattr(self, "_rows", None)
+            if rows is None:
+                raise ValueError(f"participant {self.id!r} has no track (nor a scene's tracks_block)")
+            view = TrackColumns.trusted({name: rows[:, j] for j, name in enumerate(TrackColumns.COLUMNS)})
+            object.__setattr__(self, "_view", view)
+        return view
 
     @property
     def footprint(self) -> tuple[float, float]:
@@ -216,11 +405,35 @@ class MapData(_Model):
         return n
 
 
+def _tracks_schema(schema: dict[str, Any]) -> None:
+    """State `_tracks_given` in the JSON schema: every participant's track, or `tracks_block`, not both."""
+    block = next(b for b in schema["properties"]["tracks_block"]["anyOf"] if b.get("type") != "null")
+    null = {"type": "null"}
+    schema["oneOf"] = [
+        {
+            "title": "tracks per participant",
+            "properties": {
+                "participants": {"items": {"required": ["track"], "properties": {"track": {"not": null}}}},
+                "tracks_block": null,
+            },
+        },
+        {
+            "title": "tracks as one block",
+            "required": ["tracks_block"],
+            "properties": {"participants": {"items": {"properties": {"track": null}}}, "tracks_block": block},
+        },
+    ]
+
+
 class Scene(_Model):
+    model_config = ConfigDict(json_schema_extra=_tracks_schema)
+
     scene_id: str | None = None
     ego_id: str = Field(min_length=1)
     participants: list[Participant] = Field(min_length=1)
     map: MapData | None = None
+    # Every participant's track in one tensor, in the participants' order (`ids` their ids): instead of `track`.
+    tracks_block: TrackBlock | None = None
 
     @model_validator(mode="after")
     def _ego_present(self) -> Self:
@@ -230,7 +443,53 @@ class Scene(_Model):
         if len(set(ids)) != len(ids):
             dup = sorted({i for i in ids if ids.count(i) > 1})
             raise ValueError(f"participant ids must be unique; repeated: {dup}")
+        self._tracks_given(ids)
         return self
+
+    def _tracks_given(self, ids: list[str]) -> None:
+        block = self.tracks_block
+        given = [i for i, p in enumerate(self.participants) if p.track is not None]
+        if block is None:
+            if len(given) < len(ids):
+                i = next(i for i, p in enumerate(self.participants) if p.track is None)
+                raise ValueError(f"participants[{i}].track: missing; give every track here, or all in tracks_block")
+            return
+        if given:
+            raise ValueError(
+                f"participants[{given[0]}].track: the tracks are in tracks_block; give them there or here, not both"
+            )
+        if block.ids != ids:
+            i = next(
+                (i for i, (a, b) in enumerate(zip(block.ids, ids, strict=False)) if a != b),
+                min(len(ids), len(block.ids)),
+            )
+            what = (
+                f"ids[{i}] is {block.ids[i]!r} where participants[{i}].id is {ids[i]!r}"
+                if i < min(len(ids), len(block.ids))
+                else f"{len(block.ids)} ids for {len(ids)} participants"
+            )
+            raise ValueError(f"tracks_block.ids: must be the participants' ids in their order; {what}")
+        st = block.states()
+        off = state_block.offsets(np.asarray(block.lengths, dtype=np.int64)).tolist()
+        for p, a, b in zip(self.participants, off[:-1], off[1:], strict=True):
+            object.__setattr__(p, "_rows", st[a:b])  # for code that walks one track's states (`track_states`)
+
+    def in_block_form(self) -> Scene:
+        """The same scene with every track in `tracks_block` (itself if they already are)."""
+        if self.tracks_block is not None:
+            return self
+        parts = [p.model_copy(update={"track": None}) for p in self.participants]
+        return Scene.model_validate({**dict(self), "participants": parts, "tracks_block": self.track_block()})
+
+    def track_block(self) -> TrackBlock:
+        """Every participant's track as one block, whichever form they came in.
+
+        Converted on each call, not kept: a server parses each request once, and an in-process caller
+        scoring one request repeatedly (the benchmark's reference) pays what a fresh request pays.
+        """
+        if self.tracks_block is not None:
+            return self.tracks_block
+        return _block_of(TrackBlock, [p.id for p in self.participants], [p.track for p in self.participants])
 
     @property
     def ego(self) -> Participant:
@@ -243,7 +502,7 @@ class Scene(_Model):
     @property
     def t0(self) -> float:
         """The scene's present: the last timestamp of the ego's track."""
-        return self.ego.track[-1]["t_s"]
+        return self.ego.track_states[-1]["t_s"]
 
 
 # ----------------------------------------------------------------------------- heatmaps
@@ -359,7 +618,7 @@ class HeatmapSet(_Model):
         return obj
 
 
-def _decode_heatmaps(h: HeatmapSet, raw_data: bytes | np.ndarray | None = None) -> np.ndarray:
+def _decode_heatmaps(h: HeatmapSet, raw_data: bytes | np.ndarray | RawTensors | None = None) -> np.ndarray:
     k = len(h.times_s)
     expected = k * h.rows * h.cols
     if h.encoding in RAW_ENCODINGS:
@@ -378,14 +637,16 @@ def _decode_heatmaps(h: HeatmapSet, raw_data: bytes | np.ndarray | None = None) 
                 raise ValueError(f"data: shape {list(arr.shape)} does not match [{k}, {h.rows}, {h.cols}]")
         else:
             width = 4 if h.encoding == "raw-f32" else 2
-            if len(raw_data) != expected * width:
+            # REST's binary form: this set's share of the bytes after the header; gRPC: raw_data itself.
+            buf = raw_data.take(expected * width) if isinstance(raw_data, RawTensors) else raw_data
+            if len(buf) != expected * width:
                 raise ValueError(
-                    f"data: {len(raw_data)} bytes of binary data, expected K x rows x cols x {width} = "
+                    f"data: {len(buf)} bytes of binary data, expected K x rows x cols x {width} = "
                     f"{k} x {h.rows} x {h.cols} x {width} = {expected * width}"
                 )
             dtype = "<f4" if width == 4 else "<f2"
             # A copy (astype): the bytes may be a read-only view of the request, and torch wants to own its input.
-            arr = np.frombuffer(raw_data, dtype=dtype).astype(np.float32).reshape(k, h.rows, h.cols)
+            arr = np.frombuffer(buf, dtype=dtype).astype(np.float32).reshape(k, h.rows, h.cols)
     elif h.encoding == "nested":
         if not isinstance(h.data, list):
             raise ValueError("data: encoding 'nested' needs a [K][rows][cols] JSON array")
@@ -501,7 +762,7 @@ def _one_source_schema(schema: dict[str, Any]) -> None:
         return next(s for s in props[name]["anyOf"] if s.get("type") != "null")
 
     absent = {"type": "null"}
-    schema["oneOf"] = [
+    source = [
         {
             "title": "scored on a scene",
             "required": ["scene"],
@@ -518,6 +779,50 @@ def _one_source_schema(schema: dict[str, Any]) -> None:
             },
         },
     ]
+    schema.pop("oneOf", None)
+    schema["allOf"] = [{"oneOf": source}, {"oneOf": _candidates_branches(schema)}]
+
+
+def _candidates_branches(schema: dict[str, Any]) -> list[dict[str, Any]]:
+    """`_candidates_given` in the JSON schema: candidates as a list, or as one block, exactly one of them."""
+    props = schema["properties"]
+    block = next(b for b in props["candidates_block"]["anyOf"] if b.get("type") != "null")
+    return [
+        {
+            "title": "candidates as a list",
+            "required": ["candidates"],
+            "properties": {"candidates": {"minItems": 1}, "candidates_block": {"type": "null"}},
+        },
+        {
+            "title": "candidates as one block",
+            "required": ["candidates_block"],
+            "properties": {"candidates": {"maxItems": 0}, "candidates_block": block},
+        },
+    ]
+
+
+def _candidates_schema(schema: dict[str, Any]) -> None:
+    schema["oneOf"] = _candidates_branches(schema)
+
+
+def _candidates_given(req: PoraRequest | SurrogatesRequest) -> None:
+    """Exactly one of `candidates` (a list, each with its states) and `candidates_block` (all in one tensor)."""
+    if req.candidates_block is None:
+        if not req.candidates:
+            raise ValueError("candidates: give at least one candidate (or all of them in candidates_block)")
+        ids = [c.id for c in req.candidates]
+        if len(set(ids)) != len(ids):
+            raise ValueError("candidate ids must be unique")
+    elif req.candidates:
+        raise ValueError("candidates: the candidates are in candidates_block; give them there or here, not both")
+
+
+def _candidate_block(req: PoraRequest | SurrogatesRequest) -> CandidateBlock:
+    """The candidates as one block, whichever form they came in."""
+    if req.candidates_block is not None:
+        return req.candidates_block
+    # Converted on each call, not kept (see `Scene.track_block`).
+    return _block_of(CandidateBlock, [c.id for c in req.candidates], [c.states for c in req.candidates])
 
 
 class PoraRequest(_Model):
@@ -529,11 +834,14 @@ class PoraRequest(_Model):
     heatmaps: HeatmapSet | None = None
     av: AVDimensions | None = None
     participants: ParticipantDimensions | None = None
-    candidates: list[Candidate] = Field(min_length=1)
+    candidates: list[Candidate] = Field(default_factory=list)
     params: PoraParams = Field(default_factory=PoraParams)
     steps: Steps | None = None  # K when heatmaps are predicted
     dt_s: Positive | None = None
     grid: GridParams | None = None
+    # Every candidate in one tensor, instead of `candidates` (declared last: in REST's binary form its bytes
+    # come after the scene's tracks block and the heatmaps', the order the fields are validated in).
+    candidates_block: CandidateBlock | None = None
 
     @model_validator(mode="after")
     def _exactly_one_source(self) -> Self:
@@ -543,10 +851,11 @@ class PoraRequest(_Model):
             missing = [n for n in ("av", "participants") if getattr(self, n) is None]
             if missing:
                 raise ValueError(f"with 'heatmaps', {' and '.join(repr(m) for m in missing)} are required")
-        ids = [c.id for c in self.candidates]
-        if len(set(ids)) != len(ids):
-            raise ValueError("candidate ids must be unique")
+        _candidates_given(self)
         return self
+
+    def candidate_block(self) -> CandidateBlock:
+        return _candidate_block(self)
 
 
 class Peak(_Model):
@@ -621,20 +930,24 @@ class EncodeResponse(_Model):
 
 
 class SurrogatesRequest(_Model):
+    model_config = ConfigDict(json_schema_extra=_candidates_schema)
+
     request_id: str | None = None
     scene: Scene
-    candidates: list[Candidate] = Field(min_length=1)
+    candidates: list[Candidate] = Field(default_factory=list)
     metrics: list[SurrogateMetric] = Field(default_factory=lambda: list(ALL_SURROGATES), min_length=1)
     horizon_s: Positive = 5.0
     predictor: str | None = None
     av: AVDimensions | None = None
+    candidates_block: CandidateBlock | None = None  # every candidate in one tensor, instead of `candidates`
 
     @model_validator(mode="after")
     def _unique(self) -> Self:
-        ids = [c.id for c in self.candidates]
-        if len(set(ids)) != len(ids):
-            raise ValueError("candidate ids must be unique")
+        _candidates_given(self)
         return self
+
+    def candidate_block(self) -> CandidateBlock:
+        return _candidate_block(self)
 
 
 class TTCValue(_Model):
@@ -705,3 +1018,20 @@ class CalibrationResponse(_Model):
     mean_risk_at_collision: float
     episodes: int
     curve: dict[str, list[float]]  # beta, satisfied_share, mean_risk over the search grid
+
+
+R = TypeVar("R", bound=BaseModel)
+
+
+def in_block_form(req: R) -> R:
+    """The same request with its scene's tracks and its candidates as blocks (the form that costs the server
+    least); other requests, and parts already in block form, as they are. The same numbers by construction:
+    the server converts the object and column forms into these very blocks."""
+    update: dict[str, Any] = {}
+    scene = getattr(req, "scene", None)
+    if isinstance(scene, Scene) and scene.tracks_block is None:
+        update["scene"] = scene.in_block_form()
+    if isinstance(req, PoraRequest | SurrogatesRequest) and req.candidates_block is None:
+        update["candidates_block"] = req.candidate_block()
+        update["candidates"] = []
+    return req.model_copy(update=update) if update else req

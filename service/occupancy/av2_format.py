@@ -392,7 +392,7 @@ def to_scene(
             )
         )
     ego = next((p for p in participants if p.id == ego_id), None)
-    if ego is None or round(ego.track[-1]["t_s"] / STEP_S) != t0_index:
+    if ego is None or round(ego.track_states[-1]["t_s"] / STEP_S) != t0_index:
         raise ValueError(f"scenario {s.scenario_id}: the ego track {ego_id!r} has no state at timestep {t0_index}")
     return Scene(
         scene_id=f"{s.scenario_id}@{t0_index}",

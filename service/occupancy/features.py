@@ -85,17 +85,17 @@ def _track_tensor(
     steps = cfg.history_steps
     out = np.zeros((steps, F_TRACK), dtype=np.float32)
     mask = np.zeros(steps, dtype=bool)
-    ts = np.array([s["t_s"] for s in p.track])
+    ts = np.array([s["t_s"] for s in p.track_states])
     idx = np.rint((t0 - ts) / cfg.step_s).astype(np.int64)  # 0 = t0
     keep = (idx >= 0) & (idx < steps) & (np.abs(t0 - ts - idx * cfg.step_s) < 0.5 * cfg.step_s)
     if not keep.any():
         return out, mask
     sel = np.flatnonzero(keep)
-    xy = np.array([[p.track[i]["x"], p.track[i]["y"]] for i in sel])
+    xy = np.array([[p.track_states[i]["x"], p.track_states[i]["y"]] for i in sel])
     loc = world_to_frame(xy, origin, yaw)
-    hd = np.array([p.track[i].get("heading") for i in sel], dtype=object)
-    vx = np.array([p.track[i].get("vx") for i in sel], dtype=object)
-    vy = np.array([p.track[i].get("vy") for i in sel], dtype=object)
+    hd = np.array([p.track_states[i].get("heading") for i in sel], dtype=object)
+    vx = np.array([p.track_states[i].get("vx") for i in sel], dtype=object)
+    vy = np.array([p.track_states[i].get("vy") for i in sel], dtype=object)
     # Headings and velocities where absent: from positions (central differences on the kept states).
     if any(h is None for h in hd) or any(v is None for v in vx) or any(v is None for v in vy):
         tt = ts[sel]

@@ -1,7 +1,7 @@
 """A scene (the pydantic contract) as arrays for the domain core: no I/O, no globals.
 
-`scene_tracks` reads every participant's track out of the pydantic objects once (the costly
-part: attribute access per state); `scene_arrays` and the learned model's features both work
+`scene_tracks` reads every participant's track out of the scene's track block once (the object
+and column forms convert into one: `Scene.track_block`); `scene_arrays` and the learned model's features both work
 from that one copy, so a request pays for it once.
 """
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.contract.schemas import Participant, Scene
-from service.contract.state_columns import TrackColumns, stack
+from service.contract.state_block import select_sets
 from service.occupancy.grid import GridSpec
 from service.occupancy.motion import (
     ACCEL_LIMITS_MPS2,
@@ -38,7 +38,7 @@ _POSITION = operator.itemgetter("t_s", "x", "y")
 
 def participant_state(p: Participant) -> tuple[float, float, float, float, float, float]:
     """(x, y, heading, speed, accel, yaw_rate) at the participant's last observed state."""
-    tr = p.track
+    tr = p.track_states
     t = np.array([s["t_s"] for s in tr])
     x = np.array([s["x"] for s in tr])
     y = np.array([s["y"] for s in tr])
@@ -84,29 +84,16 @@ class SceneTracks:
     complete: np.ndarray  # [M] every state gives heading, vx and vy (the vectorised paths need them)
 
 
-def _track_matrix(p: Participant) -> np.ndarray:
-    """[n, 6] t_s, x, y, heading, vx, vy; NaN where absent (the same numbers from either form of states)."""
-    if isinstance(p.track, TrackColumns):
-        return p.track.matrix()
-    rows = [(*_POSITION(s), s.get("heading"), s.get("vx"), s.get("vy")) for s in p.track]
-    return np.array(rows, dtype=np.float64).reshape(-1, 6)
-
-
 def scene_tracks(scene: Scene) -> SceneTracks:
     ego = scene.ego
     parts = [ego, *scene.others]
-    count = np.array([len(p.track) for p in parts], dtype=np.int64)
-    tracks = [p.track for p in parts if isinstance(p.track, TrackColumns)]
-    if len(tracks) == len(parts):  # all columns, in this very order: one conversion per column name
-        flat = stack(tracks, TrackColumns.COLUMNS)
-    elif tracks:  # both forms: a block per participant
-        flat = np.concatenate([_track_matrix(p) for p in parts])
-    else:
-        # One pass over the states; None (or an absent key) becomes NaN in the float conversion.
-        flat = np.array(
-            [(*_POSITION(s), s.get("heading"), s.get("vx"), s.get("vy")) for p in parts for s in p.track],
-            dtype=np.float64,
-        ).reshape(-1, 6)
+    # Every track as one block (the form every form of tracks converts into), its sets put ego first.
+    block = scene.track_block()
+    lengths = np.asarray(block.lengths, dtype=np.int64)
+    ego_index = block.ids.index(scene.ego_id)
+    order = [ego_index, *(i for i in range(len(lengths)) if i != ego_index)]
+    flat = block.states() if ego_index == 0 else select_sets(block.states(), lengths, order)
+    count = lengths[order]
     m, width = len(parts), int(count.max())
     valid = np.arange(width)[None, :] < count[:, None]
     padded = np.full((m, width, 6), np.nan)

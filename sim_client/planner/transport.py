@@ -34,13 +34,15 @@ _CLOSE = object()
 
 
 def scene_bytes(scene_json: bytes) -> bytes:
-    """The serialised Scene message of a scene JSON body (validated by the schema, then converted)."""
-    return bytes(to_proto(Scene.model_validate_json(scene_json), pb.Scene).SerializeToString())
+    """The serialised Scene message of a scene JSON body (validated by the schema, then converted), its tracks
+    as one block (`tracks_block`: the server reads them with one frombuffer)."""
+    scene = Scene.model_validate_json(scene_json).in_block_form()
+    return bytes(to_proto(scene, pb.Scene).SerializeToString())
 
 
 def candidates_pb(ids: list[str], states: np.ndarray) -> list[Any]:
-    """Candidate messages from states [C, T, 6] (t, x, y, vx, vy, heading), built the obvious way,
-    as packed columns (the reference `wire.candidates_field` is tested against; the picture uses it too)."""
+    """Candidate messages from states [C, T, 6] (t, x, y, vx, vy, heading), built the obvious way, as packed
+    columns (the form the picture sends; the reference the planner's block of the same states must score as)."""
     out = []
     for cid, traj in zip(ids, states, strict=True):
         t, x, y, vx, vy, heading = (traj[:, k].tolist() for k in range(6))
@@ -150,7 +152,7 @@ class PlannerTransport:
         if self._frames is None:
             self._open_stream()
         assert self._frames is not None
-        req = wire.pora_request(scene, wire.candidates_field(7, ids, states), beta, self.predictor)
+        req = wire.pora_request(scene, wire.candidates_block_field(12, ids, states), beta, self.predictor)
         self._frames.put(wire.frame_bytes(frame_id, req, latest_only=True))
         while True:
             left = deadline - time.perf_counter()
@@ -177,7 +179,7 @@ class PlannerTransport:
         self, scene: bytes, ids: list[str], states: np.ndarray, metrics: list[str], timeout_s: float
     ) -> Any:
         req = wire.surrogates_request(
-            scene, wire.candidates_field(3, ids, states), metrics, self.horizon_s, self.predictor
+            scene, wire.candidates_block_field(8, ids, states), metrics, self.horizon_s, self.predictor
         )
         return self._surrogates[self._next()].future(req, timeout=timeout_s, metadata=self._metadata)
 

@@ -1,9 +1,9 @@
 """Protobuf wire bytes of the planner's requests, written straight from the lattice's arrays.
 
 A lattice is ~60 candidates of 30 states; building them as message objects one state at a time
-took a fifth of the 100 ms cycle. The candidates go as packed columns (`states_columns`, the form
-the server reads with no Python object per state): each column is a tag, a length and the raw
-doubles, written by numpy for all candidates at once; a request is then its
+took a fifth of the 100 ms cycle. The candidates go as one block (`candidates_block`, the form the
+server reads with one frombuffer and no Python object per candidate or per state): their ids, their
+lengths and the raw doubles of every state, written by numpy at once; a request is then its
 fields' bytes concatenated (the wire format allows fields in any order and a message is the
 concatenation of its fields). Tests parse these bytes with the generated classes and compare
 them with messages built the obvious way.
@@ -17,39 +17,27 @@ import numpy as np
 
 from service.contract.proto_convert import encode_varint, length_delimited
 
-__all__ = ["candidates_field", "frame_bytes", "pora_request", "surrogates_request"]
-
-# Candidate: id = 1, states_columns = 3 (a StateColumns: t_s=1, x=2, y=3, heading=4, vx=5, vy=6, each a
-# packed repeated double). The planner's states are (t, x, y, vx, vy, heading): their column fields.
-_COLUMN_FIELDS = (1, 2, 3, 5, 6, 4)
+__all__ = ["candidates_block_field", "frame_bytes", "pora_request", "surrogates_request"]
 
 
-def candidates_field(field: int, ids: list[str], states: np.ndarray) -> bytes:
-    """The repeated Candidate field `field` of a request, for states [C, T, 6], as packed columns.
+def candidates_block_field(field: int, ids: list[str], states: np.ndarray) -> bytes:
+    """The `candidates_block` field `field` of a request (a StateBlock), for states [C, T, 6] (t, x, y, vx, vy,
+    heading: CandidateState's field order, the block's column order).
 
-    A packed column is its tag and byte length, then the raw little-endian doubles: for T states
-    the same header for every candidate, so one structured array holds every candidate's six
-    columns and numpy writes all of them at once (the server reads each as a frombuffer view).
+    A StateBlock is ids = 1 (a string each), lengths = 2 (packed uint32: T for every candidate) and
+    raw_data = 3 (the C x T x 6 float64 values, little-endian, row-major): numpy writes all the values at
+    once, and the server reads them with one frombuffer.
     """
     c, t, _ = states.shape
-    layout = []
-    for k, number in enumerate(_COLUMN_FIELDS):
-        head = encode_varint((number << 3) | 2) + encode_varint(8 * t)
-        layout += [(f"h{k}", "u1", (len(head),)), (f"v{k}", "<f8", (t,))]
-    rec = np.empty(c, dtype=np.dtype(layout))
-    for k, number in enumerate(_COLUMN_FIELDS):
-        rec[f"h{k}"] = np.frombuffer(encode_varint((number << 3) | 2) + encode_varint(8 * t), dtype=np.uint8)
-        rec[f"v{k}"] = states[..., k]
-    out = []
-    for i, cid in enumerate(ids):
-        body = length_delimited(1, cid.encode()) + length_delimited(3, rec[i].tobytes())
-        out.append(length_delimited(field, body))
-    return b"".join(out)
+    body = b"".join(length_delimited(1, cid.encode()) for cid in ids)
+    body += length_delimited(2, encode_varint(t) * c)
+    body += length_delimited(3, np.ascontiguousarray(states, dtype="<f8").tobytes())
+    return length_delimited(field, body)
 
 
 def pora_request(scene: bytes, candidates: bytes, beta: float | None = None, predictor: str | None = None) -> bytes:
     """PoraRequest: scene = 2 (serialised Scene), predictor = 3 when given (else the served default),
-    candidates = 7 (from candidates_field(7, ...)), params = 8 with PoraParams.beta = 1 (double)
+    candidates_block = 12 (from candidates_block_field(12, ...)), params = 8 with PoraParams.beta = 1 (double)
     when `beta` is given (else the served default)."""
     out = length_delimited(2, scene)
     if predictor is not None:
@@ -63,8 +51,8 @@ def pora_request(scene: bytes, candidates: bytes, beta: float | None = None, pre
 def surrogates_request(
     scene: bytes, candidates: bytes, metrics: list[str], horizon_s: float, predictor: str | None = None
 ) -> bytes:
-    """SurrogatesRequest: scene = 2, candidates = 3, metrics = 4, horizon_s = 5, predictor = 6 when
-    given (density's heatmaps; else the served default)."""
+    """SurrogatesRequest: scene = 2, candidates_block = 8 (from candidates_block_field(8, ...)), metrics = 4,
+    horizon_s = 5, predictor = 6 when given (density's heatmaps; else the served default)."""
     out = length_delimited(2, scene) + candidates
     for m in metrics:
         out += length_delimited(4, m.encode())

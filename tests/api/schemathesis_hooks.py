@@ -31,6 +31,9 @@ INEXPRESSIBLE = [
         r"ego_id .* is not among the participants' ids",
         r"(participant|candidate) ids must be unique",
         r"^heatmaps\.data: ",  # base64 that decodes to K x rows x cols values in [0, 1]
+        # A block's base64 decoding to sum(lengths) x 6 finite float64, one length per id (state_block.py).
+        r"^(scene\.tracks_block|candidates_block)\.(data|lengths): ",
+        r"tracks_block\.ids: must be the participants' ids in their order",
         r"brake_threshold .* must not be below abort_threshold",
         r"exceeds the limit max_",  # deployment limits, configurable per server
         r"^predictor: unknown predictor ",  # the loaded model's predictors

@@ -26,7 +26,7 @@ def test_candidate_states_convert_with_headings_absent_null_and_given() -> None:
 
     import numpy as np
 
-    from service.contract.schemas import Candidate
+    from service.contract.schemas import Candidate, SurrogatesRequest
     from service.engine import _candidate_arrays
 
     def state(k: int, **heading: float | None) -> dict[str, float | None]:
@@ -36,7 +36,8 @@ def test_candidate_states_convert_with_headings_absent_null_and_given() -> None:
     absent = [state(k) for k in range(5)]
     for mixed in ([state(0, heading=None), state(1)], [state(0), state(1, heading=1.0)]):
         cands = [Candidate.model_validate({"id": str(i), "states": s}) for i, s in enumerate((given, absent, mixed))]
-        padded, ids = _candidate_arrays(cands)
+        scene = {"ego_id": "av", "participants": [{"id": "av", "track": [state(0)]}]}
+        padded, ids = _candidate_arrays(SurrogatesRequest(scene=scene, candidates=cands))
         assert ids == ["0", "1", "2"] and padded.lengths.tolist() == [3, 5, 2]
         for i, c in enumerate(cands):
             for j in range(5):

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import struct
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,7 +19,6 @@ from sim_client.planner.lattice import (
     reference_line,
     to_frenet,
 )
-from sim_client.planner.transport import candidates_pb
 from tests.planner import reference_planner as ref_impl
 
 CFG = LatticeConfig()
@@ -145,34 +146,39 @@ def test_cost_matches_the_slow_reference_and_its_constraints() -> None:
     assert (more[fin] > got[fin]).all()
 
 
+def _block_pb(ids: list[str], states: np.ndarray) -> Any:
+    """The StateBlock of states [C, T, 6] built the obvious way: the generated class, a double at a time."""
+    raw = b"".join(struct.pack("<d", float(v)) for v in states.reshape(-1))
+    return pb.StateBlock(ids=ids, lengths=[states.shape[1]] * states.shape[0], raw_data=raw)
+
+
 def test_wire_bytes_parse_as_the_messages_built_the_obvious_way() -> None:
     rng = np.random.default_rng(0)
     states = rng.normal(size=(7, 30, 6)) * 100
     ids = [f"cand-{i}" for i in range(7)]
     scene = pb.Scene(ego_id="av", participants=[pb.Participant(id="av", track=[pb.TrackState(t_s=0.1, x=1, y=2)])])
     sb = scene.SerializeToString()
+    block = _block_pb(ids, states)
     sur = pb.SurrogatesRequest.FromString(
-        wire.surrogates_request(sb, wire.candidates_field(3, ids, states), ["ttc2", "density"], 5.0)
+        wire.surrogates_request(sb, wire.candidates_block_field(8, ids, states), ["ttc2", "density"], 5.0)
     )
-    assert sur == pb.SurrogatesRequest(
-        scene=scene, candidates=candidates_pb(ids, states), metrics=["ttc2", "density"], horizon_s=5.0
-    )
+    assert sur == pb.SurrogatesRequest(scene=scene, candidates_block=block, metrics=["ttc2", "density"], horizon_s=5.0)
     frame = pb.StreamFrame.FromString(
-        wire.frame_bytes(2**40 + 3, wire.pora_request(sb, wire.candidates_field(7, ids, states)), True)
+        wire.frame_bytes(2**40 + 3, wire.pora_request(sb, wire.candidates_block_field(12, ids, states)), True)
     )
     assert frame == pb.StreamFrame(
-        frame_id=2**40 + 3, latest_only=True, request=pb.PoraRequest(scene=scene, candidates=candidates_pb(ids, states))
+        frame_id=2**40 + 3, latest_only=True, request=pb.PoraRequest(scene=scene, candidates_block=block)
     )
     # With a beta the request carries PoraParams.beta, and nothing else of the params.
-    with_beta = pb.PoraRequest.FromString(wire.pora_request(sb, wire.candidates_field(7, ids, states), 2.5))
-    assert with_beta == pb.PoraRequest(
-        scene=scene, candidates=candidates_pb(ids, states), params=pb.PoraParams(beta=2.5)
-    )
+    with_beta = pb.PoraRequest.FromString(wire.pora_request(sb, wire.candidates_block_field(12, ids, states), 2.5))
+    assert with_beta == pb.PoraRequest(scene=scene, candidates_block=block, params=pb.PoraParams(beta=2.5))
     assert not pb.PoraRequest.FromString(wire.pora_request(sb, b"")).HasField("params")
     # A predictor by name rides in both requests' predictor fields, and only when given.
-    named = pb.PoraRequest.FromString(wire.pora_request(sb, wire.candidates_field(7, ids, states), 2.5, "fitted-prior"))
+    named = pb.PoraRequest.FromString(
+        wire.pora_request(sb, wire.candidates_block_field(12, ids, states), 2.5, "fitted-prior")
+    )
     assert named == pb.PoraRequest(
-        scene=scene, predictor="fitted-prior", candidates=candidates_pb(ids, states), params=pb.PoraParams(beta=2.5)
+        scene=scene, predictor="fitted-prior", candidates_block=block, params=pb.PoraParams(beta=2.5)
     )
     sur_named = wire.surrogates_request(sb, b"", ["density"], 5.0, "kinematic")
     assert pb.SurrogatesRequest.FromString(sur_named).predictor == "kinematic"

@@ -88,7 +88,7 @@ def to_scene(rec: Recording, t0: float, ego_id: str | None = None, history_s: fl
             Participant(id=tr.track_id, type=tr.type, length_m=tr.length_m, width_m=tr.width_m, track=states)  # type: ignore[arg-type]
         )
     found = next((p for p in parts if p.id == ego), None)
-    if found is None or abs(found.track[-1]["t_s"] - t0) > TIME_TOL_S:
+    if found is None or abs(found.track_states[-1]["t_s"] - t0) > TIME_TOL_S:
         raise ValueError(f"recording {rec.recording_id}: the ego {ego!r} has no state at t0={t0}")
     return Scene(scene_id=f"{rec.source}:{rec.recording_id}@{t0:.2f}", ego_id=ego, participants=parts, map=rec.map)
 
