@@ -85,6 +85,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stream-seconds", type=float, default=10.0, help="length of the 20 Hz planner stream")
     p.add_argument("--stream-hz", type=float, default=20.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--paired-cases",
+        nargs="+",
+        default=None,
+        metavar="CASE",
+        help="run only these cases in the paired c=1 rounds, beside 'in-process' (more rounds in the same time on "
+        "a loaded machine; e.g. rest-block grpc-block 'in-process (block)'); default: every case",
+    )
 
 
 # ----------------------------------------------------------------------------- the work
@@ -249,6 +257,19 @@ def _server_quantiles(before: list[tuple[float, float]], after: list[tuple[float
 
 REFUSED = ("429", "RESOURCE_EXHAUSTED")
 FORMS = ("rest", "grpc", "rest-columnar", "grpc-packed")  # the layout comparison's request forms
+# The paired c=1 summaries: (case, its reference, the conversion reference, a second reference or None).
+PAIRED_FORMS: list[tuple[str, str, str | None, str | None]] = [
+    ("rest", "in-process", "in-process+json", None),
+    ("grpc", "in-process", "in-process+proto", None),
+    ("rest-columnar", "in-process", "in-process+json-columnar", None),
+    ("grpc-packed", "in-process", "in-process+proto-packed", None),
+    ("rest-block", "in-process", "in-process+binary-block", "in-process (block)"),
+    ("grpc-block", "in-process", "in-process+proto-block", "in-process (block)"),
+    ("rest heatmaps base64", "in-process (heatmaps given)", None, None),
+    ("rest heatmaps binary", "in-process (heatmaps given)", None, None),
+    ("grpc heatmaps packed floats", "in-process (heatmaps given)", None, None),
+    ("grpc heatmaps raw bytes", "in-process (heatmaps given)", None, None),
+]
 
 
 async def _closed_loop(call: Any, concurrency: int, seconds: float, backoff_s: float = 0.0) -> dict[str, Any]:
@@ -526,6 +547,11 @@ def _paired_c1(
         "grpc heatmaps packed floats": lambda: stub.ScorePora(hm_packed_msg, timeout=60),
         "grpc heatmaps raw bytes": lambda: stub.ScorePora(hm_raw_msg, timeout=60),
     }
+    if args.paired_cases:
+        unknown = set(args.paired_cases) - set(cases)
+        if unknown:
+            raise SystemExit(f"--paired-cases: no such case(s) {sorted(unknown)}; known: {list(cases)}")
+        cases = {n: f for n, f in cases.items() if n == "in-process" or n in args.paired_cases}
     samples: dict[str, list[float]] = {name: [] for name in cases}
     rng = np.random.default_rng(args.seed)
     names = list(cases)
@@ -553,6 +579,12 @@ def _paired_c1(
     sizes |= {"grpc heatmaps packed floats": hm_packed_msg.ByteSize(), "grpc heatmaps raw bytes": hm_raw_msg.ByteSize()}
     for name, xs in samples.items():
         row = _stats(xs, sum(xs) / 1e3, {"OK": len(xs)})  # closed loop at c=1: throughput is 1 / latency
+        # Each round made one call of every case, so sample i of every case is round i: the median of the
+        # round-by-round differences is the overhead with the machine's drift taken out round by round.
+        ref = samples["in-process"]
+        row["paired_diff_p50_ms"] = float(np.median(np.subtract(xs, ref[: len(xs)])))
+        row["rounds"] = len(xs)
+        row["samples_ms"] = [round(x, 4) for x in xs]
         if name in sizes:
             # No server-side quantiles here: its histogram mixes the object and column forms' calls.
             row["wire_bytes"] = sizes[name]
@@ -877,7 +909,7 @@ def main(args: argparse.Namespace) -> int:
     summary: dict[str, Any] = {}
     c_lo, c_hi = min(args.concurrency), max(args.concurrency)
     paired = 1 in args.concurrency
-    for t, conv in (("rest", "in-process+json"), ("grpc", "in-process+proto")):
+    for t in ("rest", "grpc"):
         lo, hi = level(t, c_lo), level(t, c_hi)
         cores = os.cpu_count() or 1
         summary[t] = {
@@ -889,60 +921,42 @@ def main(args: argparse.Namespace) -> int:
             # only work saved per request (batching) or more cores raise it.
             f"throughput_ratio_bound_at_c{c_lo}_cpu": cores / (lo["client_cores_busy"] + lo["server_cores_busy"]),
         }
-        if paired:
-            inproc, same = level("in-process", 1, "paired"), level(t, 1, "paired")
-            summary[t] |= {
+    if paired:
+        paired_rows = {r["transport"]: r for r in rows if r["mode"] == "paired"}
+
+        def diff(a: str, b: str) -> float:
+            # The median of round-by-round differences: each round called every case once.
+            xs, ys = paired_rows[a]["samples_ms"], paired_rows[b]["samples_ms"]
+            return float(np.median(np.subtract(xs[: len(ys)], ys[: len(xs)])))
+
+        for t, ref, conv, second in PAIRED_FORMS:
+            if t not in paired_rows or ref not in paired_rows:
+                continue  # left out by --paired-cases
+            same, base = paired_rows[t], paired_rows[ref]
+            out: dict[str, Any] = {
                 # The headline: everything the transport adds over the engine's work on a parsed request.
-                "overhead_p50_ms": same["p50_ms"] - inproc["p50_ms"],
-                "overhead_ratio_p50": same["p50_ms"] / inproc["p50_ms"],
+                "reference": ref,
+                "overhead_p50_ms": same["p50_ms"] - base["p50_ms"],
+                "overhead_ratio_p50": same["p50_ms"] / base["p50_ms"],
+                "overhead_paired_median_ms": diff(t, ref),
+                "rounds": same["rounds"],
+            }
+            if "wire_bytes" in same:
+                out["wire_bytes"] = same["wire_bytes"]
+            if conv is not None and conv in paired_rows:
                 # What is left once converting the body and the answer (parse, validate, render) counts as work.
-                "conversion_reference": conv,
-                "conversion_p50_ms": level(conv, 1, "paired")["p50_ms"] - inproc["p50_ms"],
-                "overhead_beyond_conversion_p50_ms": same["p50_ms"] - level(conv, 1, "paired")["p50_ms"],
-            }
-    if paired:
-        inproc = level("in-process", 1, "paired")
-        for t, conv in (("rest-columnar", "in-process+json-columnar"), ("grpc-packed", "in-process+proto-packed")):
-            same = level(t, 1, "paired")
-            summary[t] = {
-                "overhead_p50_ms": same["p50_ms"] - inproc["p50_ms"],
-                "overhead_ratio_p50": same["p50_ms"] / inproc["p50_ms"],
-                "conversion_reference": conv,
-                "conversion_p50_ms": level(conv, 1, "paired")["p50_ms"] - inproc["p50_ms"],
-                "overhead_beyond_conversion_p50_ms": same["p50_ms"] - level(conv, 1, "paired")["p50_ms"],
-                "wire_bytes": same["wire_bytes"],
-            }
-    if paired:
-        inproc, inblock = level("in-process", 1, "paired"), level("in-process (block)", 1, "paired")
-        for t, conv in (("rest-block", "in-process+binary-block"), ("grpc-block", "in-process+proto-block")):
-            same = level(t, 1, "paired")
-            summary[t] = {
-                # Over the issue's reference, the engine on the parsed object-form request (as every form above)...
-                "overhead_p50_ms": same["p50_ms"] - inproc["p50_ms"],
-                "overhead_ratio_p50": same["p50_ms"] / inproc["p50_ms"],
-                # ... and over the engine on the block request itself, which has no states to convert into
-                # arrays: what the transport alone adds to the very work the server does.
-                "overhead_over_block_p50_ms": same["p50_ms"] - inblock["p50_ms"],
-                "conversion_reference": conv,
-                "conversion_p50_ms": level(conv, 1, "paired")["p50_ms"] - inproc["p50_ms"],
-                "overhead_beyond_conversion_p50_ms": same["p50_ms"] - level(conv, 1, "paired")["p50_ms"],
-                "wire_bytes": same["wire_bytes"],
-            }
-    if paired:
-        given = level("in-process (heatmaps given)", 1, "paired")
-        for t in (
-            "rest heatmaps base64",
-            "rest heatmaps binary",
-            "grpc heatmaps packed floats",
-            "grpc heatmaps raw bytes",
-        ):
-            same = level(t, 1, "paired")
-            summary[t] = {
-                "overhead_p50_ms": same["p50_ms"] - given["p50_ms"],
-                "overhead_ratio_p50": same["p50_ms"] / given["p50_ms"],
-                "reference": "in-process (heatmaps given)",
-                "wire_bytes": same["wire_bytes"],
-            }
+                out |= {
+                    "conversion_reference": conv,
+                    "conversion_p50_ms": paired_rows[conv]["p50_ms"] - base["p50_ms"],
+                    "overhead_beyond_conversion_p50_ms": same["p50_ms"] - paired_rows[conv]["p50_ms"],
+                }
+            if second is not None and second in paired_rows:
+                # Over the engine on the block request itself, which has no states to convert into arrays:
+                # what the transport alone adds to the very work the server does.
+                out["second_reference"] = second
+                out["overhead_over_second_p50_ms"] = same["p50_ms"] - paired_rows[second]["p50_ms"]
+                out["overhead_over_second_paired_median_ms"] = diff(t, second)
+            summary.setdefault(t, {}).update(out)
     machine_info: dict[str, Any] = {
         **machine(),
         "server_torch_threads": server_threads,
@@ -978,38 +992,32 @@ def main(args: argparse.Namespace) -> int:
     )
     print()
     for t, s in summary.items():
-        if "reference" in s:  # the heatmap forms: over the in-process call on the same parsed request
+        if "reference" in s:  # paired at c=1: over the in-process call
+            line = (
+                f"{t}: overhead p50 {s['overhead_p50_ms']:.2f} ms over {s['reference']} "
+                f"(median of round-by-round differences {s['overhead_paired_median_ms']:.2f} ms, {s['rounds']} rounds)"
+            )
+            if "conversion_p50_ms" in s:
+                line += (
+                    f"; converting {s['conversion_p50_ms']:.2f} ms of it, "
+                    f"{s['overhead_beyond_conversion_p50_ms']:.2f} ms beyond"
+                )
+            if "second_reference" in s:
+                line += (
+                    f"; over {s['second_reference']} {s['overhead_over_second_p50_ms']:.2f} ms "
+                    f"(round by round {s['overhead_over_second_paired_median_ms']:.2f})"
+                )
+            if "wire_bytes" in s:
+                line += f"; {s['wire_bytes'] / 1024:.0f} KiB"
+            print(line)
+        if f"p50_c{c_lo}_alone_ms" in s:
+            bound = s[f"throughput_ratio_bound_at_c{c_lo}_cpu"]
             print(
-                f"{t}: overhead p50 {s['overhead_p50_ms']:.2f} ms (paired, over {s['reference']}; "
-                f"{s['wire_bytes'] / 1024:.0f} KiB)"
+                f"{t}: p50 at c={c_lo} alone {s[f'p50_c{c_lo}_alone_ms']:.2f} ms; "
+                f"throughput c{c_hi}/c{c_lo} x{s[f'throughput_c{c_hi}_over_c{c_lo}']:.2f} "
+                f"(cores busy {s[f'cores_busy_c{c_lo}']:.2f} at c={c_lo}, {s[f'cores_busy_c{c_hi}']:.2f} at "
+                f"c={c_hi}: at c={c_lo}'s CPU per request this machine allows at most x{bound:.2f})"
             )
-            continue
-        if f"p50_c{c_lo}_alone_ms" not in s:  # the column and block forms: measured paired only
-            over_block = (
-                f"; {s['overhead_over_block_p50_ms']:.2f} ms over in-process on the block request"
-                if "overhead_over_block_p50_ms" in s
-                else ""
-            )
-            print(
-                f"{t}: overhead p50 {s['overhead_p50_ms']:.2f} ms (paired, x{s['overhead_ratio_p50']:.2f} of "
-                f"in-process; converting {s['conversion_p50_ms']:.2f} ms of it, "
-                f"{s['overhead_beyond_conversion_p50_ms']:.2f} ms beyond{over_block}; "
-                f"{s['wire_bytes'] / 1024:.0f} KiB)"
-            )
-            continue
-        line = f"{t}: p50 at c={c_lo} alone {s[f'p50_c{c_lo}_alone_ms']:.2f} ms"
-        if "overhead_p50_ms" in s:
-            line += (
-                f"; overhead p50 {s['overhead_p50_ms']:.2f} ms (paired, x{s['overhead_ratio_p50']:.2f} of in-process; "
-                f"converting body and answer {s['conversion_p50_ms']:.2f} ms of it, "
-                f"{s['overhead_beyond_conversion_p50_ms']:.2f} ms beyond)"
-            )
-        bound = s[f"throughput_ratio_bound_at_c{c_lo}_cpu"]
-        print(
-            f"{line}; throughput c{c_hi}/c{c_lo} x{s[f'throughput_c{c_hi}_over_c{c_lo}']:.2f} "
-            f"(cores busy {s[f'cores_busy_c{c_lo}']:.2f} at c={c_lo}, {s[f'cores_busy_c{c_hi}']:.2f} at c={c_hi}: "
-            f"at c={c_lo}'s CPU per request this machine allows at most x{bound:.2f})"
-        )
     over = [r for r in rows if r.get("overload")]
     for r in over:
         print(f"{r['transport']} overload c={r['concurrency']}: p99 {r['p99_ms']:.0f} ms, codes {r['codes']}")

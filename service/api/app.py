@@ -290,7 +290,7 @@ def _body(model: type[B]) -> Callable[[Request], Awaitable[B]]:
         headers = request.headers
         header_length = headers.get(binary.HEADER_LENGTH)
         if binary.is_binary(headers.get("content-type"), header_length):
-            # The binary form: a JSON header, then the heatmaps' raw bytes (service/contract/binary.py).
+            # The binary form: a JSON header, then its raw tensors' bytes (service/contract/binary.py).
             body = await rt.convert(binary.parse, len(raw), model, raw, header_length)
         else:
             body = await rt.convert(_parse, len(raw), model, raw)
@@ -411,9 +411,10 @@ def create_app(rt: Runtime) -> FastAPI:
     async def pora(rt: RuntimeDep, timeout: Guarded, body: PoraBody) -> Response:
         """Score candidate trajectories with PORA (scene or precomputed heatmaps).
 
-        Precomputed heatmaps may also come in the binary form: Content-Type application/octet-stream, a
-        JSON header of `Inference-Header-Content-Length` bytes (this body, its heatmaps with `encoding`
-        raw-f32 or raw-f16 and no `data`), then the values as raw little-endian bytes, row-major.
+        The body may also come in the binary form: Content-Type application/octet-stream, a JSON header of
+        `Inference-Header-Content-Length` bytes (this body, its raw tensors without `data`: blocks with
+        `encoding` raw-f64, heatmaps with raw-f32 or raw-f16), then their values as raw little-endian bytes,
+        one after another in the order `scene.tracks_block`, `heatmaps`, `candidates_block`.
         """
         return Response(await rt.execute(body, _json, timeout), media_type="application/json")
 
