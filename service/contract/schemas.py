@@ -341,8 +341,8 @@ class Participant(_Model):
     type: ParticipantType = "vehicle"
     length_m: Positive | None = None
     width_m: Positive | None = None
-    # The states as objects or columns; absent when the scene carries every track in `tracks_block` (then this
-    # is filled, after validation, with a view of the participant's rows: every reader works on either).
+    # The states as objects or columns; absent when the scene carries every track in `tracks_block` (readers
+    # that walk one track's states use `track_states`, which reads either).
     track: TrackStates | None = None
 
     @field_validator("track")

@@ -198,8 +198,8 @@ def test_a_car_can_always_speed_up_towards_the_limit(v0: float) -> None:
         assert (np.abs(end_speed[lat.feasible] - 25.0) < 1e-6).any()
 
 
-def test_packed_candidates_give_the_states_the_object_form_gives() -> None:
-    """The planner's packed columns read back into the very states one CandidateState message each would give."""
+def test_the_planners_block_gives_the_states_the_object_form_gives() -> None:
+    """The planner's candidates block reads back into the very states one CandidateState message each would give."""
     from service.contract.proto_convert import request_from_proto
     from service.contract.schemas import PoraRequest
 
@@ -208,13 +208,14 @@ def test_packed_candidates_give_the_states_the_object_form_gives() -> None:
     ids = [f"c{i}" for i in range(5)]
     track = [pb.TrackState(t_s=0.1 * i, x=float(i), y=0.0) for i in range(3)]
     scene = pb.Scene(ego_id="av", participants=[pb.Participant(id="av", track=track)])
-    packed = pb.PoraRequest.FromString(
-        wire.pora_request(scene.SerializeToString(), wire.candidates_field(7, ids, states))
+    block = pb.PoraRequest.FromString(
+        wire.pora_request(scene.SerializeToString(), wire.candidates_block_field(12, ids, states))
     )
-    assert all(c.HasField("states_columns") and not c.states for c in packed.candidates)
+    assert block.HasField("candidates_block") and not block.candidates
     objects = pb.PoraRequest(scene=scene)
     for cid, traj in zip(ids, states.tolist(), strict=True):
         rows = [pb.CandidateState(t_s=s[0], x=s[1], y=s[2], vx=s[3], vy=s[4], heading=s[5]) for s in traj]
         objects.candidates.add(id=cid, states=rows)
-    a, b = request_from_proto(packed, PoraRequest), request_from_proto(objects, PoraRequest)
-    assert [list(c.states) for c in a.candidates] == [list(c.states) for c in b.candidates]
+    a, b = request_from_proto(block, PoraRequest), request_from_proto(objects, PoraRequest)
+    assert a.candidate_block().ids == b.candidate_block().ids
+    assert a.candidate_block().raw_bytes() == b.candidate_block().raw_bytes()
