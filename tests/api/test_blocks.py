@@ -317,3 +317,26 @@ def test_the_server_reads_a_block_as_one_view_over_its_bytes() -> None:
     assert req.candidates_block is not None and req.candidates_block.data is None  # no copy kept in the body
     states = req.candidates_block.states()
     assert not states.flags.owndata and not states.flags.writeable  # a frombuffer view, no float per state
+
+
+def test_blocks_and_heatmaps_share_one_binary_body_in_field_order(http: httpx.Client) -> None:
+    """The binary form's tensors follow the header in the order the fields are declared (heatmaps, then the
+    candidates block), whatever the order of the header's keys."""
+    from tests.api.test_binary import _on_heatmaps
+
+    body = _on_heatmaps(http, "base64-f32")
+    want = _numbers(PoraResponse.model_validate_json(http.post("/pora", json=body).content))
+    req = in_block_form(PoraRequest.model_validate(body))
+    assert req.candidates_block is not None and req.heatmaps is not None
+    content, headers = binary.raw_request(req)
+    n = int(headers[binary.HEADER_LENGTH])
+    header = json.loads(content[:n])
+    assert list(header).index("heatmaps") < list(header).index("candidates_block")
+    hm_bytes = len(req.heatmaps.as_raw().raw_bytes())
+    assert len(content) - n == hm_bytes + len(req.candidates_block.raw_bytes())
+    assert content[n + hm_bytes :] == req.candidates_block.raw_bytes()  # the heatmaps' bytes first
+    reordered = json.dumps(dict(reversed(list(header.items())))).encode()
+    for head in (content[:n], reordered):
+        r = http.post("/pora", content=head + content[n:], headers={**headers, binary.HEADER_LENGTH: str(len(head))})
+        assert r.status_code == 200, r.text
+        assert _numbers(PoraResponse.model_validate_json(r.content)) == want
