@@ -32,7 +32,6 @@ import numpy as np
 from service.contract.state_columns import StateColumns, stack
 
 __all__ = [
-    "BLOCK_ENCODINGS",
     "BYTES_PER_VALUE",
     "RawTensors",
     "check_states",
@@ -41,7 +40,6 @@ __all__ = [
     "select_sets",
 ]
 
-BLOCK_ENCODINGS = ("base64-f64", "raw-f64")
 BYTES_PER_VALUE = 8  # little-endian float64
 
 
