@@ -16,7 +16,7 @@ from service.occupancy.fitted_prior import FittedPriorParams, FittedPriorPredict
 from service.occupancy.kinematic import KinematicPredictor
 from service.occupancy.prior_eval import ConstantVelocityFootprint
 from service.training.evaluate import evaluate_predictors
-from service.training.evaluation_report import METRICS
+from service.training.evaluation_report import METRICS, format_markdown
 from sim_client.scenarios import default_data_dir
 from tests.occupancy.test_fitted_prior import _params
 
@@ -44,6 +44,21 @@ def test_evaluate_prints_every_predictor_and_metric(tmp_path: Path, capsys: pyte
     assert set(res["sets"]) == {"heldout-mini", "commonroad"}
     cr = res["sets"]["commonroad"]
     assert cr["scenes"] == 2 and cr["kind"] == "recordings"
+    # every set carries its bootstrap over clusters of overlapping scenes, with item 7's comparisons paired:
+    # the two heldout-mini samples (one run, 16 s apart) are two clusters; the two CommonRoad scenes
+    # (t0 1 s and 2 s of one recording) overlap, one cluster, so no interval
+    assert "bootstrap intervals over 2 scenes in 2 clusters" in text
+    b = res["sets"]["heldout-mini"]["bootstrap"]
+    assert b["scenes"] == 2 and b["groups"] == 2 and b["n_boot"] == 1000
+    assert set(b["differences"]) == {"learned - fitted-prior", "learned - cv-footprint", "fitted-prior - kinematic"}
+    for p, iv in b["intervals"].items():
+        lo, hi = iv["pr_auc"]["mean"]
+        assert lo - 1e-12 <= res["sets"]["heldout-mini"]["predictors"][p]["mean"]["pr_auc"] <= hi + 1e-12
+    assert cr["bootstrap"]["groups"] == 1 and cr["bootstrap"]["intervals"] == {}
+    assert "2 scene(s) in 1 cluster(s): no bootstrap interval" in text
+    md = format_markdown(res)
+    assert "| heldout-mini (2 / 2) | pr_auc |" in md and "| commonroad (2 / 1) | soft_iou |" in md
+    assert md.count("| heldout-mini | ") == 6  # three comparisons x two metrics, each with a verdict
     # the Argoverse 2 set's figures are evaluate_predictors' own
     ref = evaluate_predictors(
         {
@@ -64,3 +79,6 @@ def test_evaluate_prints_every_predictor_and_metric(tmp_path: Path, capsys: pyte
 def test_evaluate_without_sets_is_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["train", "evaluate", "--prior", "none"]) == 2
     assert "--data" in capsys.readouterr().err
+    mini = str(FIXTURES / "heldout-mini")
+    assert main(["train", "evaluate", "--prior", "none", "--data", mini, "--bootstrap", "1"]) == 2
+    assert "--bootstrap" in capsys.readouterr().err
