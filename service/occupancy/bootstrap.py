@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from service.occupancy.metrics import METRIC_NAMES, MetricAccumulator, metrics_from_sums
+from service.occupancy.metrics import METRIC_NAMES, MetricAccumulator, metrics_from_sums, step_mean
 
 __all__ = ["BLOCK_S", "bootstrap_metrics", "scene_group"]
 
@@ -39,13 +39,7 @@ def scene_group(source: str, t0_s: float) -> str:
 def _per_step_and_mean(sums: np.ndarray, metrics: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """[B, K, WIDTH] -> {metric: ([B, K] per waypoint, [B] mean over the defined waypoints)}."""
     vals = metrics_from_sums(sums)
-    out = {}
-    for m in metrics:
-        v = vals[m]
-        defined = np.isfinite(v)
-        mean = np.where(defined.any(axis=-1), np.nansum(v, axis=-1) / np.maximum(defined.sum(axis=-1), 1), np.nan)
-        out[m] = (v, mean)
-    return out
+    return {m: (vals[m], step_mean(vals[m])) for m in metrics}
 
 
 def _interval(v: np.ndarray, level: float) -> list[list[float]] | list[float]:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["METRIC_NAMES", "MetricAccumulator", "metrics_from_sums", "occupancy_metrics"]
+__all__ = ["METRIC_NAMES", "MetricAccumulator", "metrics_from_sums", "occupancy_metrics", "step_mean"]
 
 METRIC_NAMES = ("bce", "pr_auc", "soft_iou", "brier", "ece", "non_drivable_share")
 PR_BINS = 200
@@ -117,6 +117,13 @@ def metrics_from_sums(sums: np.ndarray) -> dict[str, np.ndarray]:
         }
 
 
+def step_mean(v: np.ndarray) -> np.ndarray:
+    """[..., K] per-waypoint values -> [...] their mean over the defined (finite) waypoints; NaN if none is."""
+    defined = np.isfinite(v)
+    total = np.where(defined, v, 0.0).sum(axis=-1)
+    return np.where(defined.any(axis=-1), total / np.maximum(defined.sum(axis=-1), 1), np.nan)
+
+
 class MetricAccumulator:
     """Pools the metrics over samples of K heatmaps each; `keep_samples` keeps each sample's sums."""
 
@@ -160,10 +167,7 @@ class MetricAccumulator:
     def summary(self) -> dict[str, object]:
         """{'per_step': {...}, 'mean': {...}}: the mean skips undefined (NaN) steps."""
         ps = self.per_step()
-        mean = {}
-        for k, v in ps.items():
-            arr = np.asarray(v, dtype=np.float64)
-            mean[k] = float(np.nanmean(arr)) if np.isfinite(arr).any() else float("nan")
+        mean = {k: float(step_mean(np.asarray(v, dtype=np.float64))) for k, v in ps.items()}
         return {"per_step": ps, "mean": mean}
 
 

@@ -154,6 +154,11 @@ def format_tables(res: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _verdict(lo: float, hi: float) -> str:
+    """A paired difference's 95 % interval read as a verdict: clear of 0 above, below, or across it."""
+    return "ahead" if lo > 0 else "behind" if hi < 0 else "not separated"
+
+
 def _interval_lines(s: Mapping[str, Any], t_last: float) -> list[str]:
     """The set's bootstrap: each predictor's mean and 3 s figure with its interval, then the paired differences."""
     b = s.get("bootstrap")
@@ -178,7 +183,7 @@ def _interval_lines(s: Mapping[str, Any], t_last: float) -> list[str]:
     for pair, d in b["differences"].items():
         for m in INTERVAL_METRICS:
             lo, hi = d[m]["mean"]
-            verdict = "ahead" if lo > 0 else "behind" if hi < 0 else "not separated"
+            verdict = _verdict(lo, hi)
             lines.append(
                 f"    {pair:30s} {m:9s} mean difference [{lo:+.4f}, {hi:+.4f}] {verdict}"
                 f" (share of resamples <= 0: {d[m]['p_not_above']:.3f})"
@@ -209,6 +214,6 @@ def format_markdown(res: Mapping[str, Any]) -> str:
                 a, b_ = pair.split(" - ")
                 point = s["predictors"][a]["mean"][m] - s["predictors"][b_]["mean"][m]
                 lo, hi = d[m]["mean"]
-                verdict = "ahead" if lo > 0 else "behind" if hi < 0 else "not separated"
+                verdict = _verdict(lo, hi)
                 lines.append(f"| {name} | {pair} | {m} | {point:+.4f} [{lo:+.4f}, {hi:+.4f}] | {verdict} |")
     return "\n".join(lines) + "\n"
