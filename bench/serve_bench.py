@@ -262,7 +262,7 @@ def _server_quantiles(before: list[tuple[float, float]], after: list[tuple[float
 
 
 REFUSED = ("429", "RESOURCE_EXHAUSTED")
-FORMS = ("rest", "grpc", "rest-columnar", "grpc-packed")  # the layout comparison's request forms
+FORMS = ("rest", "grpc", "rest-columnar", "grpc-packed", "rest-block", "grpc-block")  # the layout comparison's forms
 # The paired c=1 summaries: (case, its reference, the conversion reference, a second reference or None).
 PAIRED_FORMS: list[tuple[str, str, str | None, str | None]] = [
     ("rest", "in-process", "in-process+json", None),
@@ -271,6 +271,7 @@ PAIRED_FORMS: list[tuple[str, str, str | None, str | None]] = [
     ("grpc-packed", "in-process", "in-process+proto-packed", None),
     ("rest-block", "in-process", "in-process+binary-block", "in-process (block)"),
     ("grpc-block", "in-process", "in-process+proto-block", "in-process (block)"),
+    ("rest-block (httpx)", "in-process", None, "in-process (block)"),
     ("rest heatmaps base64", "in-process (heatmaps given)", None, None),
     ("rest heatmaps binary", "in-process (heatmaps given)", None, None),
     ("grpc heatmaps packed floats", "in-process (heatmaps given)", None, None),
@@ -352,12 +353,19 @@ def _one_client(transport: str, server: _Server, body: bytes, msg: Any, seconds:
     return _stats(samples, seconds, codes)
 
 
-async def _rest_level(url: str, body: bytes, concurrency: int, seconds: float, backoff_s: float) -> dict[str, Any]:
+async def _rest_level(
+    url: str,
+    body: bytes,
+    concurrency: int,
+    seconds: float,
+    backoff_s: float,
+    headers: dict[str, str] | None = None,
+) -> dict[str, Any]:
     import httpx
 
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as c:
-        headers = {"content-type": "application/json"}
+        headers = headers or {"content-type": "application/json"}
 
         async def call() -> str:
             try:
@@ -529,7 +537,8 @@ def _paired_c1(
     from service.contract.grpc_stubs import pora_pb2 as pb
     from service.contract.grpc_stubs import pora_pb2_grpc
     from service.contract.proto_convert import request_from_proto, to_proto
-    from service.contract.schemas import PoraRequest, in_block_form
+    from service.contract.schemas import PoraRequest, PoraResponse, in_block_form
+    from sim_client.clients import PoraClient
 
     # The server's torch threads per process (one by default now: one process per CPU), so the reference
     # does the same work the same way; all CPUs here would be the two spinning threads the server gave up.
@@ -565,16 +574,22 @@ def _paired_c1(
     hm_packed_msg.heatmaps.ClearField("encoding")
     assert hm_req.heatmaps is not None
     hm_packed_msg.heatmaps.data.extend(hm_req.heatmaps.array().ravel())  # the form before raw bytes
+    # REST through the project's client (sim_client.clients.PoraClient: a kept-alive stdlib connection, what
+    # the planner and RL clients use), the answer's bytes read but not parsed, as gRPC's stub leaves a proto
+    # message; and the block request once more through httpx, to show what a heavier client adds.
+    client = PoraClient(server.url, timeout_s=60)
     http = httpx.Client(base_url=server.url, timeout=60)
     channel = grpc.insecure_channel(server.target)
     stub = pora_pb2_grpc.PoraServiceStub(channel)
-    headers = {"content-type": "application/json"}
+
+    def post(body: bytes, headers: dict[str, str] | None = None) -> None:
+        client.start_json("/pora", body, PoraResponse, headers).content()
 
     def rest() -> None:
-        http.post("/pora", content=raw, headers=headers).raise_for_status()
+        post(raw)
 
     def rest_columnar() -> None:
-        http.post("/pora", content=col_raw, headers=headers).raise_for_status()
+        post(col_raw)
 
     # The converting references handle garbage as the server does: the collector held off while the
     # request lives (service/api/collector.py), and the parsed request freed after the answer is out,
@@ -615,11 +630,12 @@ def _paired_c1(
         "in-process (block)": lambda: engine.pora(blk_req),
         "in-process+binary-block": via_binary,
         "in-process+proto-block": lambda: via_proto(blk_wire),
-        "rest-block": lambda: http.post("/pora", content=blk_bin, headers=blk_headers).raise_for_status(),
+        "rest-block": lambda: post(blk_bin, blk_headers),
+        "rest-block (httpx)": lambda: http.post("/pora", content=blk_bin, headers=blk_headers).raise_for_status(),
         "grpc-block": lambda: stub.ScorePora(blk_msg, timeout=60),
         "in-process (heatmaps given)": lambda: engine.pora(hm_req),
-        "rest heatmaps base64": lambda: http.post("/pora", content=hm_raw, headers=headers).raise_for_status(),
-        "rest heatmaps binary": lambda: http.post("/pora", content=hm_bin, headers=hm_bin_headers).raise_for_status(),
+        "rest heatmaps base64": lambda: post(hm_raw),
+        "rest heatmaps binary": lambda: post(hm_bin, hm_bin_headers),
         "grpc heatmaps packed floats": lambda: stub.ScorePora(hm_packed_msg, timeout=60),
         "grpc heatmaps raw bytes": lambda: stub.ScorePora(hm_raw_msg, timeout=60),
     }
@@ -646,11 +662,12 @@ def _paired_c1(
                 with gate.held():
                     done.clear()
     finally:
+        client.close()
         http.close()
         channel.close()
     rows = []
     sizes = {"rest": len(raw), "grpc": len(wire), "rest-columnar": len(col_raw), "grpc-packed": len(col_wire)}
-    sizes |= {"rest-block": len(blk_bin), "grpc-block": len(blk_wire)}
+    sizes |= {"rest-block": len(blk_bin), "rest-block (httpx)": len(blk_bin), "grpc-block": len(blk_wire)}
     sizes |= {"rest heatmaps base64": len(hm_raw), "rest heatmaps binary": len(hm_bin)}
     sizes |= {"grpc heatmaps packed floats": hm_packed_msg.ByteSize(), "grpc heatmaps raw bytes": hm_raw_msg.ByteSize()}
     for name, xs in samples.items():
@@ -702,7 +719,9 @@ def _in_process_cpu_ms(engine: Any, req: Any, raw: bytes, seconds: float) -> dic
     return out
 
 
-def _c1_cpu(transport: str, server: _Server, body: bytes, msg: Any, seconds: float) -> dict[str, float]:
+def _c1_cpu(
+    transport: str, server: _Server, body: bytes, msg: Any, seconds: float, headers: dict[str, str] | None = None
+) -> dict[str, float]:
     """One blocking client for `seconds` (after 0.5 s of warm-up): p50, and the server tree's CPU per request."""
     import grpc
     import httpx
@@ -712,7 +731,7 @@ def _c1_cpu(transport: str, server: _Server, body: bytes, msg: Any, seconds: flo
     http = httpx.Client(base_url=server.url, timeout=60)
     channel = grpc.insecure_channel(server.target)
     stub = pora_pb2_grpc.PoraServiceStub(channel)
-    headers = {"content-type": "application/json"}
+    headers = headers or {"content-type": "application/json"}
 
     def call() -> None:
         if transport.startswith("rest"):
@@ -765,19 +784,25 @@ def _layouts(args: argparse.Namespace, body: dict[str, Any], raw: bytes, msg: An
     over one client's), requests per process, and the tree's RSS and PSS after the load.
     """
     from service.api.model_loader import load_model
+    from service.contract import binary
     from service.contract.grpc_stubs import pora_pb2 as pb
     from service.contract.proto_convert import to_proto
-    from service.contract.schemas import PoraRequest
+    from service.contract.schemas import PoraRequest, in_block_form
 
     engine = load_model(args.model).engine
     req = PoraRequest.model_validate(body)
-    # The object forms (the issue's request) and the column forms the clients send (sim_client/clients.py).
+    # The object forms (the issue's request), the column forms, and the block forms the clients send
+    # (sim_client/clients.py): the binary form over REST, raw_data over gRPC.
     col_req = PoraRequest.model_validate(_columnar(body))
-    forms: dict[str, tuple[bytes, Any]] = {
-        "rest": (raw, None),
-        "grpc": (b"", msg),
-        "rest-columnar": (col_req.model_dump_json(exclude_none=True).encode(), None),
-        "grpc-packed": (b"", to_proto(col_req, pb.PoraRequest)),
+    blk_req = in_block_form(req)
+    blk_bin, blk_headers = binary.raw_request(blk_req)
+    forms: dict[str, tuple[bytes, Any, dict[str, str] | None]] = {
+        "rest": (raw, None, None),
+        "grpc": (b"", msg, None),
+        "rest-columnar": (col_req.model_dump_json(exclude_none=True).encode(), None, None),
+        "grpc-packed": (b"", to_proto(col_req, pb.PoraRequest), None),
+        "rest-block": (blk_bin, None, dict(blk_headers)),
+        "grpc-block": (b"", to_proto(blk_req, pb.PoraRequest), None),
     }
     layouts = [tuple(int(x) for x in name.lower().split("x")) for name in args.layouts]
     runs: list[dict[str, Any]] = []
@@ -793,13 +818,13 @@ def _layouts(args: argparse.Namespace, body: dict[str, Any], raw: bytes, msg: An
             run: dict[str, Any] = {"round": rnd, "layout": f"{procs}x{threads}", "load_1m": load, **ref}
             try:
                 run["server_says"] = server.layout()
-                for t, (data, message) in forms.items():
-                    one = _c1_cpu(t, server, data, message, args.seconds)
+                for t, (data, message, hdrs) in forms.items():
+                    one = _c1_cpu(t, server, data, message, args.seconds, hdrs)
                     c = args.layout_clients
                     backoff = args.refusal_backoff_ms / 1e3
                     cpu0, client0 = tree_cpu_s(server.proc.pid), time.process_time()
                     if t.startswith("rest"):
-                        many = asyncio.run(_rest_level(server.url, data, c, args.seconds, backoff))
+                        many = asyncio.run(_rest_level(server.url, data, c, args.seconds, backoff, hdrs))
                     else:
                         many = asyncio.run(_grpc_level(server.target, message, c, args.seconds, backoff))
                     n = max(many["answered_with_warmup"], 1)

@@ -350,9 +350,11 @@ class PoraClient:
         raise AssertionError("unreachable")
 
     def _post(self, path: str, body: BaseModel, model: type[M]) -> M:
+        # On a kept-alive stdlib connection (`start_json`), falling back to httpx's retrying path on a refusal or a
+        # lost connection: httpx's own work was 1.4 ms of client CPU per 32 x 64 block request, http.client's
+        # 0.5 ms (docs/server.md, "The event loop and the client").
         content, headers = _body(body)
-        resp = self._request("POST", path, content=content, headers={**self._json(), **headers})
-        return _answer(model, resp.content, resp.headers.get("content-type"), resp.headers.get(binary.HEADER_LENGTH))
+        return self.start_json(path, content, model, headers).result()
 
     def _json(self) -> dict[str, str]:
         return {"content-type": "application/json", "x-request-timeout-ms": str(self.timeout_s * 1e3)}

@@ -29,7 +29,6 @@ A child dies with its parent (PR_SET_PDEATHSIG), so a killed parent leaves no or
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import ctypes
 import gc
@@ -115,7 +114,7 @@ def _die_with_parent() -> None:
 def _child_main(
     index: int, settings: ServerSettings, loaded: LoadedModel, rest: socket.socket, ready_w: int, parent: int
 ) -> int:
-    from service.api.server import serve
+    from service.api.server import run_on_loop, serve
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, signal.SIG_DFL)  # until the child's own loop handles them
@@ -127,8 +126,8 @@ def _child_main(
         os.write(ready_w, b"r")
         os.close(ready_w)
 
-    return asyncio.run(
-        serve(settings, loaded=loaded, on_ready=ready, handle_signals=True, sock=rest, process_index=index)
+    return run_on_loop(
+        settings, serve(settings, loaded=loaded, on_ready=ready, handle_signals=True, sock=rest, process_index=index)
     )
 
 

@@ -16,8 +16,9 @@ import logging
 import signal
 import socket
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Coroutine, Iterator
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import uvicorn
 
@@ -27,9 +28,10 @@ from service.api.model_loader import LoadedModel, load_model
 from service.api.runtime import Runtime, warmup_request
 from service.api.settings import ServerSettings
 
-__all__ = ["BackgroundServer", "Ports", "serve"]
+__all__ = ["BackgroundServer", "Ports", "run_on_loop", "serve"]
 
 log = logging.getLogger("pora.server")
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,16 @@ class Ports:
     @property
     def grpc_target(self) -> str:
         return f"{self.host}:{self.grpc}"
+
+
+def run_on_loop(settings: ServerSettings, main: Coroutine[Any, Any, T]) -> T:
+    """Run `main` to completion on a new event loop of the kind `settings.event_loop` names."""
+    if settings.event_loop == "uvloop":
+        import uvloop
+
+        with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+            return runner.run(main)
+    return asyncio.run(main)
 
 
 class _Uvicorn(uvicorn.Server):
@@ -197,7 +209,7 @@ class BackgroundServer:
             await serve(self.settings, loaded=self.loaded, stop=self._stop, on_ready=ready)
 
         try:
-            asyncio.run(main())
+            run_on_loop(self.settings, main())
         except BaseException as exc:
             self._error = exc
             self._ready.set()

@@ -6,6 +6,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -89,6 +90,9 @@ class ServerSettings(BaseSettings):
     max_map_points: int = Field(default=Limits().max_map_points, gt=0)
     max_candidates: int = Field(default=Limits().max_candidates, gt=0)
     log_level: str = "info"
+    # The event loop REST and gRPC share. uvloop (libuv): the loop's share of a request, its socket reads and
+    # the inference thread's hand-back, cost less than asyncio's selector loop (docs/server.md, "The event loop").
+    event_loop: Literal["uvloop", "asyncio"] = "uvloop"
 
     def layout(self) -> Layout:
         """Processes and torch threads: as given, else from the CPUs available.

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import logging
 import sys
 from pathlib import Path
@@ -66,6 +65,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tls-cert", type=Path, help="gRPC TLS certificate chain (PEM)")
     p.add_argument("--tls-key", type=Path, help="gRPC TLS private key (PEM)")
     p.add_argument("--drain-s", type=float, help="on SIGTERM, stay NOT_SERVING this long before closing (default 0)")
+    p.add_argument(
+        "--event-loop",
+        choices=["uvloop", "asyncio"],
+        help="the event loop REST and gRPC share (default uvloop: less per request than asyncio's own)",
+    )
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
     p.set_defaults(func=_run)
 
@@ -74,7 +78,7 @@ def _run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from service.api.model_loader import load_model
-    from service.api.server import serve
+    from service.api.server import run_on_loop, serve
     from service.api.settings import ServerSettings
     from service.contract.errors import BadInput
 
@@ -99,7 +103,7 @@ def _run(args: argparse.Namespace) -> int:
             return serve_processes(settings, loaded, layout)
         logging.getLogger("pora.server").info(layout.describe())
         settings = settings.model_copy(update={"threads": layout.threads})
-        return asyncio.run(serve(settings, loaded=loaded, handle_signals=True))
+        return run_on_loop(settings, serve(settings, loaded=loaded, handle_signals=True))
     except (OSError, RuntimeError) as exc:  # a port in use (grpc raises RuntimeError), a bad address
         print(f"pora serve: error: {exc}", file=sys.stderr)
         return 1

@@ -116,6 +116,12 @@ def stack(models: Sequence[StateColumns], names: Sequence[str]) -> np.ndarray:
     out = np.empty((n, len(names)))
     for j, name in enumerate(names):
         cols = [getattr(m, name) for m in models]
+        if cols and all(c is None or isinstance(c, np.ndarray) for c in cols):
+            # Arrays (packed gRPC columns, frombuffer views): one copy of each; `fromiter` would walk them
+            # element by element as numpy scalars, 1.6 ms of a packed planner request's conversion.
+            parts = [c if c is not None else np.full(len(m), math.nan) for c, m in zip(cols, models, strict=True)]
+            np.concatenate(parts, out=out[:, j])
+            continue
         values = chain.from_iterable(
             c if c is not None else repeat(math.nan, len(m)) for c, m in zip(cols, models, strict=True)
         )

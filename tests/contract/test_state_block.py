@@ -50,12 +50,22 @@ def _as_columns(states: list[dict[str, float | None]]) -> TrackColumns:
     return TrackColumns.model_validate({c: v for c, v in cols.items() if any(x is not None for x in v)})
 
 
-@pytest.mark.parametrize("form", ["objects", "columns", "mixed"])
+def _as_arrays(states: list[dict[str, float | None]]) -> TrackColumns:
+    """As gRPC's packed columns arrive: float64 arrays, NaN where an optional value is absent, a column no state
+    has left out."""
+    cols = {c: [s.get(c) for s in states] for c in TRACK}
+    given = {c: v for c, v in cols.items() if any(x is not None for x in v)}
+    return TrackColumns.trusted({c: np.array([math.nan if x is None else x for x in v]) for c, v in given.items()})
+
+
+@pytest.mark.parametrize("form", ["objects", "columns", "mixed", "arrays", "arrays and lists"])
 def test_flat_states_is_the_loop_per_state(form: str) -> None:
     rng = np.random.default_rng(1)
     sets: list[Any] = _random_sets(rng, 12)
-    if form != "objects":
+    if form in ("columns", "mixed"):
         sets = [_as_columns(s) if form == "columns" or i % 2 else s for i, s in enumerate(sets)]
+    elif form != "objects":  # every set as arrays, or every other one (the column fast path, then the slow one)
+        sets = [_as_arrays(s) if form == "arrays" or i % 2 else _as_columns(s) for i, s in enumerate(sets)]
     flat, lengths = state_block.flat_states(sets, TRACK, OPTIONAL)
     assert lengths.tolist() == [len(s) for s in sets]
     assert np.array_equal(flat, _reference_rows(sets, TRACK), equal_nan=True)
