@@ -182,51 +182,77 @@ def write_cache(
                 return npz
     out.parent.mkdir(parents=True, exist_ok=True)
     bits = (g.rows * g.cols + 7) // 8
-    feats: dict[str, list[np.ndarray]] = {k: [] for k in FEATURE_NAMES}
-    targets: list[np.ndarray] = []
-    drivables: list[np.ndarray] = []
     ids, ego_types = [], []
     times = _times(steps, dt_s)
-    raw = out.with_suffix(".prior.raw")
-    # The priors go to disk as they come (a few hundred KB per sample), then into the .npy.
-    with raw.open("wb") as fh:
+    # Every array goes to disk as it comes, in the dtype it is stored in, and is read back memory-mapped:
+    # a 50,000-sample set holds ~200 KB a sample in float32 features before stacking, 10 GB and twice
+    # that with the stack's copy, where this keeps one sample in memory.
+    spools = {k: _Spool(out.with_suffix(f".{k}.raw")) for k in (*ARRAY_NAMES,)}
+    try:
         for item in tqdm(items, desc=f"cache {label}", unit="sample", disable=not progress):
             scene = item.scene
             f = scene_features(scene, fcfg)
             for k in FEATURE_NAMES:
-                feats[k].append(getattr(f, k))
-            fh.write(np.ascontiguousarray(kinematic_prior(scene, g, times, source=prior)).tobytes())
-            targets.append(np.packbits(item.target.reshape(steps, -1) > 0.5, axis=-1))
-            drivables.append(drivable_channel(scene, g).astype(np.int8))
+                spools[k].add(np.asarray(getattr(f, k), dtype=bool if k.endswith("mask") else np.float16))
+            spools["prior"].add(np.asarray(kinematic_prior(scene, g, times, source=prior), dtype=np.uint8))
+            spools["target"].add(np.packbits(item.target.reshape(steps, -1) > 0.5, axis=-1))
+            spools["drivable"].add(drivable_channel(scene, g).astype(np.int8))
             ids.append(item.sample_id)
             ego_types.append(scene.ego.type)
-    n = len(ids)
-    if not n:
-        raw.unlink()
-        raise FileNotFoundError(f"{label}: no samples to cache")
-    src = np.memmap(raw, np.uint8, "r", shape=(n, steps, g.rows, g.cols))
-    dst = np.lib.format.open_memmap(out.with_suffix(".prior.npy"), "w+", np.uint8, (n, steps, g.rows, g.cols))
-    for i in range(0, n, 256):
-        dst[i : i + 256] = src[i : i + 256]
-    dst.flush()
-    del dst, src
-    raw.unlink()
-    arrays = {k: np.stack(v).astype(np.float16 if not k.endswith("mask") else bool) for k, v in feats.items()}
-    target = np.stack(targets) if targets else np.zeros((0, steps, bits), np.uint8)
-    cfg_json = {"features": fcfg.to_dict(), "grid": g.__dict__, "steps": steps, "dt_s": dt_s}
-    cfg_json["prior_sha256"] = prior_digest or "kinematic"
-    payload: dict[str, np.ndarray] = {
-        "key": np.array(key),
-        "ids": np.array(ids),
-        "ego_types": np.array(ego_types),
-        "target": target,
-        "drivable": np.stack(drivables),
-        "info": np.array(json.dumps(info)),
-        "config": np.array(json.dumps(cfg_json)),
-        **arrays,
-    }
-    np.savez(npz, **payload)  # type: ignore[arg-type]
+        n = len(ids)
+        if not n:
+            raise FileNotFoundError(f"{label}: no samples to cache")
+        prior_src = spools["prior"].array(n)
+        dst = np.lib.format.open_memmap(out.with_suffix(".prior.npy"), "w+", np.uint8, prior_src.shape)
+        for i in range(0, n, 256):
+            dst[i : i + 256] = prior_src[i : i + 256]
+        dst.flush()
+        del dst, prior_src
+        cfg_json = {"features": fcfg.to_dict(), "grid": g.__dict__, "steps": steps, "dt_s": dt_s}
+        cfg_json["prior_sha256"] = prior_digest or "kinematic"
+        payload: dict[str, np.ndarray] = {
+            "key": np.array(key),
+            "ids": np.array(ids),
+            "ego_types": np.array(ego_types),
+            "target": spools["target"].array(n),
+            "drivable": spools["drivable"].array(n),
+            "info": np.array(json.dumps(info)),
+            "config": np.array(json.dumps(cfg_json)),
+            **{k: spools[k].array(n) for k in FEATURE_NAMES},
+        }
+        # The memory-mapped arrays are written in chunks (numpy's format writer), never whole in memory.
+        np.savez(npz, **payload)  # type: ignore[arg-type]
+        assert payload["target"].shape[1:] == (steps, bits)
+    finally:
+        for sp in spools.values():
+            sp.close()
     return npz
+
+
+class _Spool:
+    """Equal-shaped arrays appended to a raw file, read back as one memory-mapped [n, ...] array; removed on close."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.fh = path.open("wb")
+        self.shape: tuple[int, ...] | None = None
+        self.dtype: np.dtype[Any] | None = None
+
+    def add(self, a: np.ndarray) -> None:
+        if self.shape is None:
+            self.shape, self.dtype = a.shape, a.dtype
+        elif a.shape != self.shape or a.dtype != self.dtype:
+            raise ValueError(f"{self.path.name}: a sample of shape {a.shape} {a.dtype} after {self.shape} {self.dtype}")
+        self.fh.write(np.ascontiguousarray(a).tobytes())
+
+    def array(self, n: int) -> np.ndarray:
+        self.fh.flush()
+        assert self.shape is not None and self.dtype is not None
+        return np.memmap(self.path, self.dtype, "r", shape=(n, *self.shape))
+
+    def close(self) -> None:
+        self.fh.close()
+        self.path.unlink(missing_ok=True)
 
 
 @dataclass
