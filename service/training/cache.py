@@ -34,7 +34,16 @@ from service.occupancy.features import FeatureConfig, scene_features
 from service.occupancy.grid import GridSpec
 from service.occupancy.ground_truth import load_sample
 
-__all__ = ["CacheItem", "CachedDataset", "build_cache", "cache_key", "dataset_info", "sample_dirs", "write_cache"]
+__all__ = [
+    "CacheItem",
+    "CachedDataset",
+    "build_cache",
+    "cache_key",
+    "dataset_info",
+    "sample_dirs",
+    "sample_scenarios",
+    "write_cache",
+]
 
 FEATURE_NAMES = ("ego", "ego_mask", "agents", "agent_mask", "polylines", "polyline_mask")
 ARRAY_NAMES = (*FEATURE_NAMES, "prior", "target", "drivable")
@@ -78,6 +87,16 @@ def dataset_info(root: Path) -> dict[str, Any]:
         "holdout": False,
         "seed": None,
     }
+
+
+def sample_scenarios(info: dict[str, Any]) -> dict[str, str]:
+    """Sample id -> its scenario (network), from the manifest of the dataset `info` describes; {} without one
+    (the real recordings' caches, a folder of samples with no manifest)."""
+    manifest = Path(str(info.get("path", ""))) / "manifest.json"
+    if not info.get("path") or not manifest.is_file():
+        return {}
+    samples = json.loads(manifest.read_text()).get("samples", [])
+    return {str(s["id"]): str(s["scenario"]) for s in samples if "id" in s and "scenario" in s}
 
 
 def _times(steps: int, dt_s: float) -> list[float]:

@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from service.occupancy.networks.model import prior_logits
-from service.training.cache import CachedDataset
+from service.training.cache import CachedDataset, sample_scenarios
 
-__all__ = ["Batch", "Pool", "to_batch"]
+__all__ = ["Batch", "Pool", "held_out_ids", "to_batch"]
 
 
 @dataclass
@@ -39,6 +40,18 @@ def to_batch(b: dict[str, np.ndarray], clip: float, use_prior: bool, device: tor
     )
 
 
+def held_out_ids(train: Sequence[CachedDataset], held: Sequence[CachedDataset]) -> tuple[list[str], set[str]]:
+    """The networks of the `held` sets (early stopping on "a held-out network") and the ids of the `train`
+    samples simulated on them, by the datasets' manifests: those samples must not be trained on, or the
+    stopping set (and an evaluation on it) is not held out."""
+    networks = sorted({str(s) for d in held for s in d.info.get("scenarios", [])})
+    ids: set[str] = set()
+    if networks:
+        for d in train:
+            ids |= {sid for sid, scen in sample_scenarios(d.info).items() if scen in networks}
+    return networks, ids
+
+
 def _is_val(sample_id: str, fraction: float) -> bool:
     return (zlib.crc32(sample_id.encode()) % 10_000) < fraction * 10_000
 
@@ -46,16 +59,25 @@ def _is_val(sample_id: str, fraction: float) -> bool:
 class Pool:
     """Samples from several caches; `train` / `val` are (cache, index) lists split by sample-id hash.
 
-    `vehicle_only` filters the training samples only; validation always uses the whole split.
+    `vehicle_only` filters the training samples only; validation always uses the whole split. `drop_ids`
+    leaves samples out of both (`held_out_ids`: the stopping sets' networks).
     """
 
-    def __init__(self, caches: Sequence[CachedDataset], val_fraction: float, vehicle_only: bool = False):
+    def __init__(
+        self,
+        caches: Sequence[CachedDataset],
+        val_fraction: float,
+        vehicle_only: bool = False,
+        drop_ids: AbstractSet[str] = frozenset(),
+    ):
         self.caches = list(caches)
         self.train: list[tuple[int, int]] = []
         self.val: list[tuple[int, int]] = []
         for ci, c in enumerate(self.caches):
             allowed = set(c.vehicle_targets().tolist()) if vehicle_only else set(range(len(c)))
             for i, sid in enumerate(c.ids):
+                if sid in drop_ids:  # neither trained nor validated on (a held-out network's sample)
+                    continue
                 # The validation split is the same whatever the filter, so every phase's curve is comparable.
                 if _is_val(sid, val_fraction):
                     self.val.append((ci, i))

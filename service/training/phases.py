@@ -29,7 +29,7 @@ from service.occupancy.networks import Discriminator, ModelConfig, OccupancyNet
 from service.training.augment import augment
 from service.training.cache import CachedDataset
 from service.training.config import PHASES, PhaseConfig
-from service.training.data import Batch, Pool, to_batch
+from service.training.data import Batch, Pool, held_out_ids, to_batch
 from service.training.early_stop import EarlyStop as _EarlyStop
 from service.training.rundir import RunDir
 from service.training.transfer import transfer_weights
@@ -243,6 +243,9 @@ def run_phase(
         raise ValueError(f"stop_on must be 'loss' or 'metrics', got {cfg.stop_on!r}")
     datasets = [CachedDataset.open(p) for p in caches]
     stop_sets = {n: [CachedDataset.open(p) for p in ps] for n, ps in (stop_caches or {}).items()}
+    # A stopping set's networks are held out of the training data, whatever the training sets hold.
+    held_networks, held_ids = held_out_ids(datasets, [d for ds in stop_sets.values() for d in ds])
+    held_out = {"networks": held_networks, "samples_left_out": len(held_ids)} if held_ids else None
     run = RunDir(
         out,
         {
@@ -253,6 +256,7 @@ def run_phase(
             "init": str(init) if init else None,
             "data": [d.info for d in datasets],
             **({"stop_data": {n: [d.info for d in ds] for n, ds in stop_sets.items()}} if stop_sets else {}),
+            **({"held_out_of_training": held_out} if held_out else {}),
         },
     )
     done = run.done()
@@ -281,7 +285,9 @@ def run_phase(
         disc = Discriminator(mcfg, context=cfg.gan_conditional).to(device).train()
         modules["disc"] = disc
         optimizers["disc"] = torch.optim.AdamW(disc.parameters(), lr=cfg.lr_discriminator, betas=betas)
-    pool = Pool(datasets, cfg.val_fraction, vehicle_only=cfg.vehicle_only)
+    pool = Pool(datasets, cfg.val_fraction, vehicle_only=cfg.vehicle_only, drop_ids=held_ids)
+    if held_ids and progress:
+        tqdm.write(f"held out of training: {len(held_ids)} samples of {', '.join(held_networks)} (the stopping sets')")
     start = run.load_checkpoint(modules, optimizers, rng)
     use_prior = mcfg.uses_prior
     last_val: dict[str, float] = {}

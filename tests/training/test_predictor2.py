@@ -4,8 +4,11 @@ and early stopping keeps the best weights (the start included)."""
 
 from __future__ import annotations
 
+import json
 import math
+import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -25,7 +28,7 @@ from service.occupancy.scene_arrays import scene_arrays, scene_tracks
 from service.training.augment import AugmentConfig, augment, transform_frame
 from service.training.cache import CachedDataset, build_cache, cache_key, dataset_info
 from service.training.config import PhaseConfig
-from service.training.data import Batch, Pool
+from service.training.data import Batch, Pool, held_out_ids
 from service.training.phases import run_phase, supervised_loss
 from service.training.recording_cache import build_recording_cache
 from service.training.transfer import transfer_weights
@@ -350,3 +353,40 @@ def test_item_7_targets_fail_on_the_check_that_fails() -> None:
 
     fading = stopped_car_centre(KinematicPredictor())
     assert fading[0] > 0.8 > fading[-1]  # today's prior fades it (docs/model.md: 0.92 ... 0.16)
+
+
+def _with_manifest(src: Path, dst: Path, extra: Path | None = None) -> Path:
+    """`src`'s samples (and `extra`'s) copied under `dst` with a manifest naming each one's network, as
+    `pora sim dataset` writes it (the fixtures carry none)."""
+    samples = []
+    for root in [src] + ([extra] if extra else []):
+        for d in sorted(p for p in root.iterdir() if p.is_dir()):
+            shutil.copytree(d, dst / d.name)
+            scenario = d.name.split("-congested-")[0].split("-free-")[0].split("-low-")[0]
+            samples.append({"id": d.name, "scenario": scenario})
+    scenarios = {s["scenario"]: {} for s in samples}
+    manifest = {"content_hash": dst.name, "scenarios": scenarios, "samples": samples}
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    return dst
+
+
+def test_a_stopping_sets_networks_are_left_out_of_training(tmp_path: Path, prior: FittedPriorPredictor) -> None:
+    held_mini = FIXTURES / "heldout-mini"
+    train = _with_manifest(TRAIN_MINI, tmp_path / "train", extra=held_mini)  # a training set that leaks
+    held = _with_manifest(held_mini, tmp_path / "held")
+    kw: dict[str, Any] = {"progress": False, "prior": prior, "prior_digest": prior.params.digest()}
+    train_cache = build_cache(train, tmp_path / "c" / "train", **kw)
+    held_cache = build_cache(held, tmp_path / "c" / "held", **kw)
+    networks, ids = held_out_ids([CachedDataset.open(train_cache)], [CachedDataset.open(held_cache)])
+    assert networks == ["gen-onramp-merge", "gen-priority-4way"]
+    assert ids == {d.name for d in held_mini.iterdir() if d.is_dir()} and len(ids) == 12
+    pool = Pool([CachedDataset.open(train_cache)], 0.2, drop_ids=ids)
+    kept = {CachedDataset.open(train_cache).ids[i] for _, i in pool.train + pool.val}
+    assert not kept & ids and len(kept) == len(CachedDataset.open(train_cache)) - 12
+    # The phase does it by itself and records it with the run.
+    cfg = PhaseConfig(steps=1, batch_size=2, eval_every=1, val_samples=2, warmup_steps=0)
+    run_phase(
+        "end-to-end", cfg, _cfg(prior), [train_cache], tmp_path / "r", progress=False, stop_caches={"h": [held_cache]}
+    )
+    recorded = json.loads((tmp_path / "r" / "config.json").read_text())["held_out_of_training"]
+    assert recorded == {"networks": networks, "samples_left_out": 12}
