@@ -5,7 +5,7 @@ converter `service.contract.proto_convert`), never server internals, so the simu
 talks to the server over the network only (SPEC section 2).
 
 Retries: connection failures (refused, reset, a server restarting) and 503 / UNAVAILABLE
-are retried with exponential backoff and jitter up to `retries` times; 429 /
+are retried with exponential backoff and equal jitter up to `retries` times; 429 /
 RESOURCE_EXHAUSTED too, since the server refuses at once and asks the client to come back.
 Anything else (422, 401, 504, ...) is raised at once as `PoraError` with the status and body.
 
@@ -94,8 +94,17 @@ class Retry:
     max_s: float = 2.0
 
     def delay(self, attempt: int) -> float:
-        """Exponential backoff with full jitter (attempt 0 is the first retry)."""
-        return random.uniform(0, min(self.max_s, self.base_s * 2**attempt))
+        """Exponential backoff with equal jitter (attempt 0 is the first retry): half the step, plus up to the
+        other half at random. Full jitter (anything from 0 to the step) made how long `retries` attempts
+        ride out a restart a matter of luck: an RL environment's 8 retries gave up within the 3-6 s a
+        loaded machine took to restart a server now and then; with equal jitter they wait at least half
+        the steps' sum (9.9 s for the environments' Retry(8, 0.25, 4.0)), and refused clients still spread."""
+        step = min(self.max_s, self.base_s * 2**attempt)
+        return step / 2 + random.uniform(0, step / 2)
+
+    def min_total_s(self) -> float:
+        """The shortest time all the retries can take: what a caller can count on riding out."""
+        return sum(min(self.max_s, self.base_s * 2**a) / 2 for a in range(self.retries))
 
 
 def addresses(where: str | Sequence[str]) -> list[str]:

@@ -53,3 +53,13 @@ def test_smoke_entry_point_scores_the_example_over_both_transports(server, capsy
 
     code = main(["--url", server.ports.http_url, "--grpc", server.ports.grpc_target, "docs/examples/pora_request.json"])
     assert code == 0 and "REST and gRPC agree: True" in capsys.readouterr().out
+
+
+def test_each_retry_waits_at_least_half_its_step() -> None:
+    # Equal jitter: a retry budget rides out at least half the steps' sum, whatever the draws.
+    retry = Retry(retries=8, base_s=0.25, max_s=4.0)
+    steps = [min(4.0, 0.25 * 2**a) for a in range(8)]
+    for _ in range(200):
+        delays = [retry.delay(a) for a in range(8)]
+        assert all(s / 2 <= d <= s for d, s in zip(delays, steps, strict=True))
+        assert sum(delays) >= retry.min_total_s() == sum(steps) / 2 == 9.875
