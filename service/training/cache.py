@@ -318,6 +318,18 @@ class CachedDataset:
         """Indices where `keep` (a bool mask over samples) holds."""
         return np.flatnonzero(keep)
 
+    def non_finite(self, chunk: int = 2048) -> np.ndarray:
+        """Indices of samples with a non-finite encoder input: a value past float16's range once scaled (SUMO's
+        invalid-position marker, 2^30 m, in a track: see docs/model.md, "Non-finite samples") or a NaN. One such
+        sample turns a training batch's loss into NaN for good."""
+        bad = np.zeros(len(self), dtype=bool)
+        for k in ("ego", "agents", "polylines"):
+            a = self.arrays[k]
+            for i in range(0, len(self), chunk):  # in chunks: the agents alone are 2 GB at 50,000 samples
+                part = np.asarray(a[i : i + chunk])
+                bad[i : i + chunk] |= ~np.isfinite(part).reshape(len(part), -1).all(axis=1)
+        return np.flatnonzero(bad)
+
     def vehicle_targets(self) -> np.ndarray:
         """Indices of samples whose perspective participant is a vehicle (the paper's D_filtered)."""
         return np.flatnonzero(np.isin(self.ego_types, ["vehicle", "bus", "truck"]))

@@ -13,7 +13,7 @@ import torch
 from service.occupancy.networks.model import prior_logits
 from service.training.cache import CachedDataset, sample_scenarios
 
-__all__ = ["Batch", "Pool", "held_out_ids", "to_batch"]
+__all__ = ["Batch", "Pool", "held_out_ids", "non_finite_ids", "to_batch"]
 
 
 @dataclass
@@ -50,6 +50,11 @@ def held_out_ids(train: Sequence[CachedDataset], held: Sequence[CachedDataset]) 
         for d in train:
             ids |= {sid for sid, scen in sample_scenarios(d.info).items() if scen in networks}
     return networks, ids
+
+
+def non_finite_ids(caches: Sequence[CachedDataset]) -> set[str]:
+    """The ids of the samples with a non-finite encoder input (`CachedDataset.non_finite`)."""
+    return {c.ids[i] for c in caches for i in c.non_finite()}
 
 
 def _is_val(sample_id: str, fraction: float) -> bool:

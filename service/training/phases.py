@@ -29,7 +29,7 @@ from service.occupancy.networks import Discriminator, ModelConfig, OccupancyNet
 from service.training.augment import augment
 from service.training.cache import CachedDataset
 from service.training.config import PHASES, PhaseConfig
-from service.training.data import Batch, Pool, held_out_ids, to_batch
+from service.training.data import Batch, Pool, held_out_ids, non_finite_ids, to_batch
 from service.training.early_stop import EarlyStop as _EarlyStop
 from service.training.rundir import RunDir
 from service.training.transfer import transfer_weights
@@ -246,6 +246,8 @@ def run_phase(
     # A stopping set's networks are held out of the training data, whatever the training sets hold.
     held_networks, held_ids = held_out_ids(datasets, [d for ds in stop_sets.values() for d in ds])
     held_out = {"networks": held_networks, "samples_left_out": len(held_ids)} if held_ids else None
+    # And a sample whose inputs are not finite (one makes the loss NaN for good) is never trained on.
+    broken = non_finite_ids(datasets)
     run = RunDir(
         out,
         {
@@ -257,6 +259,7 @@ def run_phase(
             "data": [d.info for d in datasets],
             **({"stop_data": {n: [d.info for d in ds] for n, ds in stop_sets.items()}} if stop_sets else {}),
             **({"held_out_of_training": held_out} if held_out else {}),
+            **({"non_finite_samples_left_out": sorted(broken)} if broken else {}),
         },
     )
     done = run.done()
@@ -285,9 +288,11 @@ def run_phase(
         disc = Discriminator(mcfg, context=cfg.gan_conditional).to(device).train()
         modules["disc"] = disc
         optimizers["disc"] = torch.optim.AdamW(disc.parameters(), lr=cfg.lr_discriminator, betas=betas)
-    pool = Pool(datasets, cfg.val_fraction, vehicle_only=cfg.vehicle_only, drop_ids=held_ids)
+    pool = Pool(datasets, cfg.val_fraction, vehicle_only=cfg.vehicle_only, drop_ids=held_ids | broken)
     if held_ids and progress:
         tqdm.write(f"held out of training: {len(held_ids)} samples of {', '.join(held_networks)} (the stopping sets')")
+    if broken and progress:
+        tqdm.write(f"left out of training: {len(broken)} samples with non-finite inputs (listed in config.json)")
     start = run.load_checkpoint(modules, optimizers, rng)
     use_prior = mcfg.uses_prior
     last_val: dict[str, float] = {}

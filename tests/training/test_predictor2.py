@@ -28,7 +28,7 @@ from service.occupancy.scene_arrays import scene_arrays, scene_tracks
 from service.training.augment import AugmentConfig, augment, transform_frame
 from service.training.cache import CachedDataset, build_cache, cache_key, dataset_info
 from service.training.config import PhaseConfig
-from service.training.data import Batch, Pool, held_out_ids
+from service.training.data import Batch, Pool, held_out_ids, non_finite_ids
 from service.training.phases import run_phase, supervised_loss
 from service.training.recording_cache import build_recording_cache
 from service.training.transfer import transfer_weights
@@ -390,3 +390,14 @@ def test_a_stopping_sets_networks_are_left_out_of_training(tmp_path: Path, prior
     )
     recorded = json.loads((tmp_path / "r" / "config.json").read_text())["held_out_of_training"]
     assert recorded == {"networks": networks, "samples_left_out": 12}
+
+
+def test_a_sample_with_non_finite_inputs_is_left_out(fitted_cache: Path) -> None:
+    # SUMO's invalid-position marker (2^30 m) in a track scales past float16: inf in the cache.
+    c = CachedDataset.open(fitted_cache)
+    assert c.non_finite().size == 0
+    c.arrays["agents"] = c.arrays["agents"].copy()
+    c.arrays["agents"][2, 0, 5, 0] = np.float16(2**30 / 50)  # overflows float16 to inf
+    assert c.non_finite().tolist() == [2] and non_finite_ids([c]) == {c.ids[2]}
+    pool = Pool([c], 0.2, drop_ids=non_finite_ids([c]))
+    assert 2 not in {i for _, i in pool.train + pool.val}
