@@ -45,6 +45,7 @@ __all__ = [
     "StepStates",
     "SumoSession",
     "footprint_overlaps",
+    "on_network",
     "sumo_angle_to_heading",
 ]
 
@@ -106,6 +107,17 @@ class StepStates:
     def velocity(self) -> np.ndarray:
         # Cached: every scene built over the history reads each step's velocities again.
         return np.stack([self.speed * np.cos(self.heading), self.speed * np.sin(self.heading)], axis=-1)
+
+
+# SUMO reports this position (-2^30 m) for a vehicle or person that is nowhere on the network: one being
+# teleported out of a jam, or not yet inserted. Recorded as a state, it put 66 samples of a 50,000-sample
+# dataset at a billion metres (docs/model.md, "Non-finite samples").
+_INVALID_POSITION = libsumo.constants.INVALID_DOUBLE_VALUE
+
+
+def on_network(position: tuple[float, float]) -> bool:
+    """Whether a subscribed position is a place (not SUMO's invalid-position marker); such a step is not a state."""
+    return position[0] > _INVALID_POSITION / 2 and position[1] > _INVALID_POSITION / 2
 
 
 @dataclass(frozen=True)
@@ -334,7 +346,7 @@ class SumoSession:
             res = {}
         vp, va, vs, vacc, vl, vlp = self._vars
         static = self._static
-        ids = [v for v in res if v in static]
+        ids = [v for v in res if v in static and on_network(res[v][vp])]
         rows = [res[v] for v in ids]
         meta = [static[v] for v in ids]
         # Whole columns at once: one array per variable instead of an element store per vehicle
@@ -360,7 +372,7 @@ class SumoSession:
         """The vehicles' states followed by the persons' (a person's position is its centre)."""
         res = libsumo.person.getAllSubscriptionResults()
         vp, va, vs, vl, vlp = self._person_vars
-        pids = [p for p in res if p in self._person_static]
+        pids = [p for p in res if p in self._person_static and on_network(res[p][vp])]
         rows = [res[p] for p in pids]
         xy = np.array([r[vp] for r in rows], dtype=np.float64).reshape(len(pids), 2)
         heading = sumo_angle_to_heading(np.array([r[va] for r in rows], dtype=np.float64))
