@@ -20,7 +20,7 @@ from scipy import stats
 
 from sim_client.rl import EpisodeRecord
 
-__all__ = ["learning_curves_png", "mean_ci", "summarise", "wilson", "write_tables"]
+__all__ = ["learning_curves_png", "mean_ci", "summarise", "trailing_mean", "wilson", "write_tables"]
 
 
 def mean_ci(x: Sequence[float] | np.ndarray) -> tuple[float, float]:
@@ -197,10 +197,23 @@ def _stress_table(records: Sequence[EpisodeRecord]) -> list[str]:
     return out
 
 
-def learning_curves_png(curves: dict[str, Path], out: Path) -> Path:
+def trailing_mean(t: Sequence[float], values: Sequence[float], weights: Sequence[float], window: float) -> np.ndarray:
+    """At each t[i], the mean of the values with t in (t[i] - window, t[i]], weighted (a rollout by its
+    episodes: the mean over the episodes that ended in the window). t ascending; NaN where no weight."""
+    tt, v, w = (np.asarray(a, dtype=np.float64) for a in (t, values, weights))
+    cw, cwv = np.concatenate([[0.0], np.cumsum(w)]), np.concatenate([[0.0], np.cumsum(w * v)])
+    lo = np.searchsorted(tt, tt - window, side="right")
+    hi = np.arange(1, len(tt) + 1)
+    tot = cw[hi] - cw[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(tot > 0, (cwv[hi] - cwv[lo]) / tot, np.nan)
+
+
+def learning_curves_png(curves: dict[str, Path], out: Path, window_steps: float = 5000.0) -> Path:
     """Average return, minimum return, conflicts and (where the run logged them) route completion
-    and mean speed per epoch (rollout) of each run's curves.csv: a return that rises because the
-    car stopped shows as completion and speed falling to zero."""
+    and mean speed of each run's curves.csv: per rollout (faint) and over the episodes of the last
+    `window_steps` decision steps (bold), one colour per metric and one line style per seed. A
+    return that rises because the car stopped shows as completion and speed falling to zero."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -213,21 +226,30 @@ def learning_curves_png(curves: dict[str, Path], out: Path) -> Path:
         ("route_completion", "route completion"),
         ("mean_speed_mps", "mean speed (m/s)"),
     )
+    groups = sorted({name.rsplit("-seed", 1)[0] for name in curves})
+    colours = {g: f"C{i % 10}" for i, g in enumerate(groups)}
+    styles = ("-", "--", ":", "-.")
     fig, axes = plt.subplots(1, len(panels), figsize=(4.3 * len(panels), 3.6))
     for name, path in curves.items():
         if not path.exists():
             continue
         with path.open() as f:
-            rows = list(csv.DictReader(f))
+            rows = [r for r in csv.DictReader(f) if float(r.get("episodes") or 1) > 0]
         if not rows:
             continue
+        group, _, seed = name.rpartition("-seed")
+        colour = colours[group or name]
+        style = styles[int(seed) % len(styles)] if seed.isdigit() else "-"
         t = [int(r["timesteps"]) for r in rows]
+        episodes = [float(r.get("episodes") or 1) for r in rows]
         for ax, (key, _label) in zip(axes, panels, strict=True):
             if key in rows[0]:  # runs from before the progress reward have no completion or speed
-                ax.plot(t, [float(r[key]) for r in rows], label=name, lw=1.2)
+                v = [float(r[key]) for r in rows]
+                ax.plot(t, v, color=colour, lw=0.5, alpha=0.15)
+                ax.plot(t, trailing_mean(t, v, episodes, window_steps), color=colour, ls=style, lw=1.6, label=name)
     for ax, (_key, label) in zip(axes, panels, strict=True):
         ax.set_xlabel("decision steps")
-        ax.set_title(label, fontsize=10)
+        ax.set_title(f"{label} (bold: last {window_steps:,.0f} steps' episodes)", fontsize=9)
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
