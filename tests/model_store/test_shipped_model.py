@@ -55,11 +55,11 @@ def test_reproduces_its_recorded_check_set_metrics() -> None:
         assert got["predictors"]["learned"]["mean"][k] == pytest.approx(v, rel=1e-3, abs=1e-4), k
 
 
-@pytest.mark.parametrize("spec", ["pora-occupancy/2", "pora-occupancy/3"])
+@pytest.mark.parametrize("spec", ["pora-occupancy/2", "pora-occupancy/3", "pora-occupancy/4"])
 def test_a_gated_candidate_verifies_reproduces_its_stopped_car_and_is_production_only_if_it_met_item_7(
     spec: str,
 ) -> None:
-    """pora-occupancy/2 and /3 (issue 15): stored with the fitted prior and item-7 verdict; never production unmet."""
+    """pora-occupancy/2, /3 and /4 (issue 15): stored with the fitted prior and item-7 verdict; never production unmet."""
     from service.training.targets import stopped_car_centre
 
     assert spec in STORE.models()

@@ -397,7 +397,8 @@ def test_a_sample_with_non_finite_inputs_is_left_out(fitted_cache: Path) -> None
     c = CachedDataset.open(fitted_cache)
     assert c.non_finite().size == 0
     c.arrays["agents"] = c.arrays["agents"].copy()
-    c.arrays["agents"][2, 0, 5, 0] = np.float16(2**30 / 50)  # overflows float16 to inf
+    with np.errstate(over="ignore"):  # the overflow is the point
+        c.arrays["agents"][2, 0, 5, 0] = np.float16(2**30 / 50)  # past float16's range: inf
     assert c.non_finite().tolist() == [2] and non_finite_ids([c]) == {c.ids[2]}
     pool = Pool([c], 0.2, drop_ids=non_finite_ids([c]))
     assert 2 not in {i for _, i in pool.train + pool.val}
