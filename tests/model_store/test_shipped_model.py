@@ -59,7 +59,7 @@ def test_reproduces_its_recorded_check_set_metrics() -> None:
 def test_a_gated_candidate_verifies_reproduces_its_stopped_car_and_is_production_only_if_it_met_item_7(
     spec: str,
 ) -> None:
-    """pora-occupancy/2, /3 and /4 (issue 15): stored with the fitted prior and item-7 verdict; never production unmet."""
+    """pora-occupancy/2, /3, /4 (issue 15): stored with the fitted prior and item-7 verdict; production only if met."""
     from service.training.targets import stopped_car_centre
 
     assert spec in STORE.models()
