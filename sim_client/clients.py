@@ -99,12 +99,15 @@ class Retry:
         ride out a restart a matter of luck: an RL environment's 8 retries gave up within the 3-6 s a
         loaded machine took to restart a server now and then; with equal jitter they wait at least half
         the steps' sum (9.9 s for the environments' Retry(8, 0.25, 4.0)), and refused clients still spread."""
-        step = min(self.max_s, self.base_s * 2**attempt)
+        step = self._step(attempt)
         return step / 2 + random.uniform(0, step / 2)
 
     def min_total_s(self) -> float:
         """The shortest time all the retries can take: what a caller can count on riding out."""
-        return sum(min(self.max_s, self.base_s * 2**a) / 2 for a in range(self.retries))
+        return sum(self._step(a) / 2 for a in range(self.retries))
+
+    def _step(self, attempt: int) -> float:
+        return min(self.max_s, self.base_s * 2**attempt)
 
 
 def addresses(where: str | Sequence[str]) -> list[str]:

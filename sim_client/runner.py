@@ -109,9 +109,9 @@ class StepStates:
         return np.stack([self.speed * np.cos(self.heading), self.speed * np.sin(self.heading)], axis=-1)
 
 
-# SUMO reports this position (-2^30 m) for a vehicle or person that is nowhere on the network: one being
-# teleported out of a jam, or not yet inserted. Recorded as a state, it put 66 samples of a 50,000-sample
-# dataset at a billion metres (docs/model.md, "Non-finite samples").
+# SUMO's invalid-position marker (-2^30 m): a subscribed vehicle or person that is at no place on the network
+# (which SUMO situation reports it for whole seconds was not pinned down). Recorded as a state, it put 66
+# samples of a 50,000-sample dataset at a billion metres (docs/model.md, "Non-finite samples").
 _INVALID_POSITION = libsumo.constants.INVALID_DOUBLE_VALUE
 
 

@@ -92,8 +92,10 @@ def dataset_info(root: Path) -> dict[str, Any]:
 def sample_scenarios(info: dict[str, Any]) -> dict[str, str]:
     """Sample id -> its scenario (network), from the manifest of the dataset `info` describes; {} without one
     (the real recordings' caches, a folder of samples with no manifest)."""
-    manifest = Path(str(info.get("path", ""))) / "manifest.json"
-    if not info.get("path") or not manifest.is_file():
+    if not info.get("path"):
+        return {}
+    manifest = Path(str(info["path"])) / "manifest.json"
+    if not manifest.is_file():
         return {}
     samples = json.loads(manifest.read_text()).get("samples", [])
     return {str(s["id"]): str(s["scenario"]) for s in samples if "id" in s and "scenario" in s}
@@ -206,7 +208,7 @@ def write_cache(
     # Every array goes to disk as it comes, in the dtype it is stored in, and is read back memory-mapped:
     # a 50,000-sample set holds ~200 KB a sample in float32 features before stacking, 10 GB and twice
     # that with the stack's copy, where this keeps one sample in memory.
-    spools = {k: _Spool(out.with_suffix(f".{k}.raw")) for k in (*ARRAY_NAMES,)}
+    spools = {k: _Spool(out.with_suffix(f".{k}.raw")) for k in ARRAY_NAMES}
     try:
         for item in tqdm(items, desc=f"cache {label}", unit="sample", disable=not progress):
             scene = item.scene

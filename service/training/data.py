@@ -44,12 +44,12 @@ def held_out_ids(train: Sequence[CachedDataset], held: Sequence[CachedDataset]) 
     """The networks of the `held` sets (early stopping on "a held-out network") and the ids of the `train`
     samples simulated on them, by the datasets' manifests: those samples must not be trained on, or the
     stopping set (and an evaluation on it) is not held out."""
-    networks = sorted({str(s) for d in held for s in d.info.get("scenarios", [])})
+    networks = {str(s) for d in held for s in d.info.get("scenarios", [])}
     ids: set[str] = set()
     if networks:
         for d in train:
             ids |= {sid for sid, scen in sample_scenarios(d.info).items() if scen in networks}
-    return networks, ids
+    return sorted(networks), ids
 
 
 def non_finite_ids(caches: Sequence[CachedDataset]) -> set[str]:
