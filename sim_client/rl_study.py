@@ -87,6 +87,9 @@ class StudyConfig:
     ray_address: str | None = None
     holdout_data: Path | None = None  # the reference-data folder for the holdout build (default ../shared/data)
     catalogue_duration_s: float = 3600.0  # s of demand in the catalogues the study builds
+    # The tables whose missing episodes this sitting runs (the tables are written from every
+    # finished episode either way): e.g. ("check", "main") to have the main table first.
+    sections: tuple[str, ...] = SECTIONS
 
 
 @dataclass
@@ -285,8 +288,18 @@ def run_study(
     progress: bool = True,
     tables_only: bool = False,
     log: Callable[[str], None] = print,
+    train_missing: bool = True,
 ) -> StudyRun:
-    """Train what is unfinished, evaluate what is missing, write the tables (see the module doc)."""
+    """Train what is unfinished, evaluate what is missing, write the tables (see the module doc).
+
+    `train_missing=False` trains nothing and evaluates only the controllers already trained (and
+    SUMO's driver): a sitting beside another that is still training, so that the finished
+    controllers' tables need not wait for the last training. Both append to the same
+    episodes.jsonl (one line per write, with O_APPEND, so lines do not interleave); an episode
+    both happen to run is kept once (the key is the same)."""
+    bad = [s for s in cfg.sections if s not in SECTIONS]
+    if bad or not cfg.sections:
+        raise ValueError(f"--sections: {', '.join(bad) or 'none given'}: choose from {', '.join(SECTIONS)}")
     from tqdm import tqdm
 
     from sim_client.rl_study_tables import write_study_tables
@@ -295,7 +308,7 @@ def run_study(
     report = StudyRun()
     train_dirs, hold_dirs = prepare_catalogues(cfg)
     trainings = plan_trainings(cfg, train_dirs)
-    if not tables_only:
+    if not tables_only and train_missing:
         for i, tc in enumerate(trainings, 1):
             name = tc.out_dir.name
             if _finished(tc):
@@ -311,7 +324,12 @@ def run_study(
     path = cfg.out / "episodes.jsonl"
     done = load_records(path)
     todo = [i for i, k in enumerate(keys) if k not in done]
-    ready = [i for i in todo if planned[i][1].policy == "sumo" or steps.get(planned[i][1].policy, -1) >= cfg.timesteps]
+    ready = [
+        i
+        for i in todo
+        if planned[i][0] in cfg.sections
+        and (planned[i][1].policy == "sumo" or steps.get(planned[i][1].policy, -1) >= cfg.timesteps)
+    ]
     report.episodes_kept = len(keys) - len(todo)
     if not tables_only and ready:
         bar = tqdm(

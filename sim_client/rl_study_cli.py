@@ -12,6 +12,7 @@ from service.contract.errors import BadInput
 from sim_client.cli_common import positive_float, positive_int, unit
 from sim_client.env import METRICS
 from sim_client.rl import DEFAULT_TRAINING_SCENARIOS
+from sim_client.rl_study import SECTIONS
 from sim_client.stress import FAMILIES
 
 __all__ = ["add_parser"]
@@ -37,7 +38,9 @@ OUT/learning_curves.png.
 Resumable across sittings: rerun the same command. Finished trainings (OUT/runs/*/done.json) are
 skipped, unfinished ones resume from their latest checkpoint, finished episodes
 (OUT/episodes.jsonl) are kept and only the missing ones run; the tables are rewritten from
-everything finished. --tables-only writes them from what is there now.
+everything finished. --tables-only writes them from what is there now. --evaluate-only beside a
+sitting that is still training runs the finished controllers' episodes now (--sections picks the
+tables, e.g. check,main first).
 
 Start the server first (`pora serve`); with --observation latent it must serve a learned model."""
 
@@ -144,6 +147,18 @@ def add_parser(rsub: argparse._SubParsersAction) -> None:
     e.add_argument("--executor", choices=["local", "ray"], default="local", help="where evaluation episodes run")
     e.add_argument("--workers", type=positive_int, default=1, help="evaluation episodes at once")
     e.add_argument("--address", default=None, help="with --executor ray: an existing cluster")
+    e.add_argument(
+        "--sections",
+        type=_names("--sections", SECTIONS),
+        default=SECTIONS,
+        help="the tables whose missing episodes this sitting runs, comma list (default all: %(default)s)",
+    )
+    s.add_argument(
+        "--evaluate-only",
+        action="store_true",
+        help="train nothing: run the episodes of the controllers already trained and SUMO's driver (e.g. beside "
+        "a sitting that is still training; both append to OUT/episodes.jsonl)",
+    )
     s.add_argument("--tables-only", action="store_true", help="write the tables from what is finished; run nothing")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=_study)
@@ -194,10 +209,15 @@ def _study(args: argparse.Namespace) -> int:
         executor=args.executor,
         workers=args.workers,
         ray_address=args.address,
+        sections=tuple(args.sections),
     )
     try:
         run = run_study(
-            cfg, progress=not args.quiet, tables_only=args.tables_only, log=lambda m: print(m, file=sys.stderr)
+            cfg,
+            progress=not args.quiet,
+            tables_only=args.tables_only,
+            log=lambda m: print(m, file=sys.stderr),
+            train_missing=not args.evaluate_only,
         )
     except ValueError as exc:
         raise BadInput(str(exc)) from None

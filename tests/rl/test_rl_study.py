@@ -185,3 +185,21 @@ def test_study_errors_name_the_bad_option(capsys: pytest.CaptureFixture[str], tm
     assert "--levels" in capsys.readouterr().err
     assert main(["rl", "study", str(tmp_path / "s"), "--holdout", str(tmp_path / "none")]) == 2
     assert "--holdout" in capsys.readouterr().err
+
+
+def test_evaluate_only_runs_the_finished_controllers_of_the_chosen_tables(
+    server: Server, catalogue: dict[str, Path], holdout_data: Path, tmp_path: Path
+) -> None:
+    """Beside a sitting still training: nothing is trained, only SUMO's driver (the one finished
+    controller) plays, and only the tables asked for; the full run later keeps those episodes."""
+    cfg = tiny(tmp_path / "study", server, catalogue, holdout_data)
+    cfg = StudyConfig(**{**cfg.__dict__, "metrics": ("ttc2",), "sections": ("check", "main")})
+    early = run_study(cfg, progress=False, log=lambda _m: None, train_missing=False)
+    assert early.trained == [] and not (cfg.out / "runs" / "ttc2-seed0" / "model.zip").exists()
+    rows = [json.loads(line) for line in (cfg.out / "episodes.jsonl").read_text().splitlines()]
+    assert {(r["section"], r["record"]["controller"]) for r in rows} == {("check", "sumo"), ("main", "sumo")}
+    assert "Incomplete" in (cfg.out / "results.md").read_text()
+    full = run_study(cfg, progress=False, log=lambda _m: None)
+    assert full.trained == ["ttc2-seed0"] and full.episodes_kept == 2 and full.episodes_run == 2
+    with pytest.raises(ValueError, match="--sections: mian"):
+        run_study(StudyConfig(**{**cfg.__dict__, "sections": ("mian",)}), progress=False, log=lambda _m: None)
