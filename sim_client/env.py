@@ -65,11 +65,13 @@ from sim_client.stress import ROUTE_ERRORS, StressRuntime, StressSpec, write_str
 from sim_client.sumo_map import NetMap
 
 __all__ = [
+    "EPISODE_ENDS",
     "METRICS",
     "EnvConfig",
     "PoraDrivingEnv",
     "RewardWeights",
     "TrafficHook",
+    "episode_end",
     "expected_travel_time_s",
     "neighbour_features",
 ]
@@ -259,6 +261,22 @@ def expected_travel_time_s(
             waits.append(sum(r * r for r in runs) / (2.0 * cycle) if cycle > 0 else 0.0)
         total += min(waits, default=0.0)
     return total
+
+
+EPISODE_ENDS: tuple[str, ...] = ("arrived", "collision", "off_road", "removed", "time_limit")
+
+
+def episode_end(arrived: bool, collided: bool, off_road: bool, removed: bool) -> str:
+    """Why an episode ended, one of EPISODE_ENDS. `removed`: SUMO took the AV out short of its
+    destination (a teleport out of a jam, or a position it could not map to its route); it counts
+    as neither a collision nor an arrival, so the tables show it on its own."""
+    if arrived:
+        return "arrived"
+    if collided:
+        return "collision"
+    if off_road:
+        return "off_road"
+    return "removed" if removed else "time_limit"
 
 
 class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -740,6 +758,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 "steps": self.steps,
                 "collision": collided or off_road,
                 "arrived": arrived,
+                "end": episode_end(arrived, collided, off_road, removed),
                 "time_s": elapsed,
                 "time_limit_s": self.time_limit_s,
                 "expected_travel_time_s": self.expected_s,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import re
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -340,6 +341,13 @@ class EpisodeRecord:
     penetration: float = -1.0  # share of the cars the policy drove besides the AV (-1: the AV alone)
     candidates: int = 0  # with penetration: passenger cars decided, and of them driven by the policy
     controlled: int = 0
+    # Why it ended (sim_client.env.EPISODE_ENDS; "" in records written before it was kept).
+    end: str = ""
+    # The AV's actions within the episode, as applied (clipped to [-1, 1]): a policy whose actions
+    # hardly move is driving open loop, whatever its scores; NaN for SUMO's driver and older records.
+    throttle_mean: float = math.nan
+    throttle_std: float = math.nan
+    offset_std: float = math.nan
 
 
 def run_episode(task: EpisodeTask) -> EpisodeRecord:
@@ -385,14 +393,17 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
     try:
         obs, _ = env.reset(seed=task.seed)
         info: dict[str, Any] = {}
+        actions: list[np.ndarray] = []
         while True:
             if model is not None:
                 action, _ = model.predict(obs, deterministic=True)
+                actions.append(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:2], -1.0, 1.0))
             else:
                 action = np.zeros(2, dtype=np.float32)
             obs, _r, term, trunc, info = env.step(action)
             if term or trunc:
                 break
+        acts = np.array(actions) if actions else np.full((1, 2), math.nan)
         ep = info["pora_episode"]
         fleet = info.get("penetration", {})
         return EpisodeRecord(
@@ -415,6 +426,10 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
             -1.0 if task.penetration is None else float(task.penetration),
             int(fleet.get("candidates", 0)),
             int(fleet.get("controlled", 0)),
+            str(ep["end"]),
+            float(acts[:, 0].mean()),
+            float(acts[:, 0].std()),
+            float(acts[:, 1].std()),
         )
     finally:
         env.close()

@@ -24,15 +24,21 @@ from typing import Any
 
 import numpy as np
 
+from sim_client.env import EPISODE_ENDS
 from sim_client.evaluation import _bootstrap_min, learning_curves_png, mean_ci, wilson
 from sim_client.rl import EpisodeRecord
 
-__all__ = ["drives", "stats", "write_study_tables"]
+__all__ = ["drives", "reacts", "stats", "write_study_tables"]
 
 # A controller "drives" when its check episodes cover at least half of what SUMO's driver covers
 # on the same seeds (the issue's target) at a mean speed above a walk.
 MIN_COMPLETION_VS_SUMO = 0.5
 MIN_SPEED_MPS = 1.0
+# A controller "reacts" when its actions move within an episode: a standard deviation of at least
+# 5 % of the action range in throttle or lateral offset (one brake from full throttle in 20 steps
+# is already about 0.4). Below it the policy drives open loop: the same action whatever it sees,
+# and its scores say nothing about the risk metric it was trained on.
+MIN_ACTION_STD = 0.05
 
 
 def metric_of(controller: str) -> str:
@@ -66,6 +72,13 @@ def stats(recs: Sequence[EpisodeRecord]) -> dict[str, Any]:
         "collisions_hi": 100.0 * hi,
         "arrived_share": float(np.mean([r.arrived for r in recs])),
     }
+    ended = [r.end for r in recs if r.end]
+    out["ends_recorded"] = len(ended)
+    for end in EPISODE_ENDS:
+        out[f"end_{end}"] = ended.count(end) / len(ended) if ended else math.nan
+    for name in ("throttle_mean", "throttle_std", "offset_std"):
+        vals = [getattr(r, name) for r in recs if math.isfinite(getattr(r, name))]
+        out[name] = float(np.mean(vals)) if vals else math.nan
     cand = sum(r.candidates for r in recs)
     if cand:
         out["cars_driven_share"] = sum(r.controlled for r in recs) / cand
@@ -89,6 +102,22 @@ def drives(metric_check: Mapping[str, Any], sumo_check: Mapping[str, Any] | None
     return bool(
         metric_check["mean_speed_mps"] >= MIN_SPEED_MPS
         and metric_check["route_completion"] >= MIN_COMPLETION_VS_SUMO * ref
+    )
+
+
+def reacts(metric_check: Mapping[str, Any]) -> bool | None:
+    """Whether a controller's actions move within its check episodes (None: not recorded)."""
+    t, o = metric_check["throttle_std"], metric_check["offset_std"]
+    if not (math.isfinite(t) and math.isfinite(o)):
+        return None
+    return bool(max(t, o) >= MIN_ACTION_STD)
+
+
+def _ends(row: Mapping[str, Any]) -> str:
+    if not row["ends_recorded"]:
+        return "n/a"
+    return ", ".join(
+        f"{end.replace('_', ' ')} {row['end_' + end]:.2f}" for end in EPISODE_ENDS if row["end_" + end] > 0
     )
 
 
@@ -163,17 +192,24 @@ def write_study_tables(
     lines += [
         "## Reading it honestly: check episodes",
         "",
-        "| controller | episodes | route completion | mean speed (m/s) | arrived | conflicts / episode | drives? |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | --- |",
+        "| controller | episodes | route completion | mean speed (m/s) | ended | conflicts / episode | "
+        "throttle mean, std | offset std | drives? | reacts? |",
+        "| --- | ---: | ---: | ---: | --- | ---: | ---: | ---: | --- | --- |",
     ]
     verdicts = []
     for r in check:
-        ok = "baseline" if r["controller"] == "sumo" else ("yes" if drives(r, sumo) else "**no: stopped or crawling**")
-        if r["controller"] != "sumo":
+        base = r["controller"] == "sumo"
+        ok = "baseline" if base else ("yes" if drives(r, sumo) else "**no: stopped or crawling**")
+        moves = reacts(r)
+        react = "baseline" if base else ("n/a" if moves is None else "yes" if moves else "**no: open loop**")
+        recorded = not base and math.isfinite(r["throttle_std"])
+        acts = f"{r['throttle_mean']:+.2f}, {r['throttle_std']:.3f}" if recorded else "-"
+        off = "-" if base or not math.isfinite(r["offset_std"]) else f"{r['offset_std']:.3f}"
+        if not base:
             verdicts.append(f"{r['controller']} {r['mean_speed_mps']:.1f} m/s, completion {r['route_completion']:.2f}")
         lines.append(
             f"| {r['controller']} | {r['episodes']} | {_m(r, 'route_completion', 2)} | {_m(r, 'mean_speed_mps', 1)} | "
-            f"{r['arrived_share']:.2f} | {_m(r, 'conflicts', 2)} | {ok} |"
+            f"{_ends(r)} | {_m(r, 'conflicts', 2)} | {acts} | {off} | {ok} | {react} |"
         )
     if check:
         ref = (
@@ -184,7 +220,10 @@ def write_study_tables(
             f"Check episodes: {'; '.join(verdicts)}{' (' + ref + ')' if ref else ''}. A controller 'drives' at "
             f"{MIN_SPEED_MPS:g} m/s or more and at least {MIN_COMPLETION_VS_SUMO:g} x SUMO's driver's route "
             "completion; "
-            "one that does not has its low conflict counts below from standing, not from driving safely.",
+            "one that does not has its low conflict counts below from standing, not from driving safely. "
+            f"It 'reacts' when its throttle or lateral offset varies within an episode by a standard deviation of "
+            f"at least {MIN_ACTION_STD:g} (of the range -1..1); one that does not drives open loop, and its scores "
+            "below tell nothing about the metric it was trained on.",
         ]
     lines.append("")
 
@@ -211,6 +250,21 @@ def write_study_tables(
                 f"| {r['controller']} | {r['episodes']} | {_m(r, 'conflicts')} | {_m(r, 'return', 2)} | {_min(r)} | "
                 f"{_col(r)} | {_m(r, 'route_completion', 2)} | {_m(r, 'mean_speed_mps', 1)} |"
             )
+        lines.append("")
+    mixed = [r for r in main if r["kind"] == "mixed"]
+    if mixed:
+        lines += [
+            "### How the main table's episodes ended (mixed)",
+            "",
+            "Shares of the episodes; a collision includes leaving the road; `removed`: SUMO took the AV out "
+            "short of its destination (neither a collision nor an arrival).",
+            "",
+            "| controller | episodes | " + " | ".join(e.replace("_", " ") for e in EPISODE_ENDS) + " |",
+            "| --- | ---: | " + " | ".join("---:" for _ in EPISODE_ENDS) + " |",
+        ]
+        for r in mixed:
+            cells = [f"{r['end_' + e]:.2f}" if r["ends_recorded"] else "n/a" for e in EPISODE_ENDS]
+            lines.append(f"| {r['controller']} | {r['ends_recorded']} | " + " | ".join(cells) + " |")
         lines.append("")
     seeds = table("main_seeds", sections["main"], lambda r: (r.controller,), ["controller"])
     lines += [

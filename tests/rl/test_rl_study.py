@@ -6,6 +6,7 @@ Zero-shot runs only on holdout cities, and training refuses them."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -17,6 +18,7 @@ import pytest
 from rl_helpers import ROOT, Server
 
 from service.cli.main import main
+from sim_client.env import EPISODE_ENDS, episode_end
 from sim_client.rl import TrainConfig, train
 from sim_client.rl_study import StudyConfig, is_holdout, load_records, prepare_catalogues, run_study
 from sim_client.scenarios import build_holdout_catalogue, default_data_dir
@@ -94,6 +96,20 @@ def test_tiny_study_end_to_end_then_killed_and_resumed(
 
     # Zero-shot ran on the holdout cities only, split by city; nothing else touched them.
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    # Every episode says why it ended, consistently with its flags; a policy's actions are summarised,
+    # SUMO's driver has none; the check table says whether each controller reacts.
+    for r in rows:
+        rec = r["record"]
+        assert rec["end"] in EPISODE_ENDS
+        assert rec["arrived"] == (rec["end"] == "arrived")
+        assert rec["collision"] == (rec["end"] in ("collision", "off_road"))
+        policy = rec["controller"] != "sumo"
+        assert math.isfinite(rec["throttle_std"]) == policy and math.isfinite(rec["offset_std"]) == policy
+        if policy:
+            assert -1.0 <= rec["throttle_mean"] <= 1.0 and rec["throttle_std"] >= 0.0
+    assert "reacts?" in text and "How the main table's episodes ended" in text
+    for row in doc["tables"]["main"]:
+        assert sum(row[f"end_{e}"] for e in EPISODE_ENDS) == pytest.approx(1.0)
     zero_shot = [r["record"] for r in rows if r["section"] == "zero_shot"]
     assert {r["scenario"] for r in zero_shot} == CITIES
     assert all(is_holdout(out / "holdout" / r["scenario"]) for r in zero_shot)
@@ -203,3 +219,16 @@ def test_evaluate_only_runs_the_finished_controllers_of_the_chosen_tables(
     assert full.trained == ["ttc2-seed0"] and full.episodes_kept == 2 and full.episodes_run == 2
     with pytest.raises(ValueError, match="--sections: mian"):
         run_study(StudyConfig(**{**cfg.__dict__, "sections": ("mian",)}), progress=False, log=lambda _m: None)
+
+
+def test_an_episode_has_one_ending_and_an_open_loop_policy_is_named() -> None:
+    from sim_client.rl_study_tables import reacts
+
+    assert episode_end(arrived=True, collided=False, off_road=False, removed=False) == "arrived"
+    assert episode_end(arrived=False, collided=True, off_road=True, removed=False) == "collision"
+    assert episode_end(arrived=False, collided=False, off_road=True, removed=False) == "off_road"
+    assert episode_end(arrived=False, collided=False, off_road=False, removed=True) == "removed"
+    assert episode_end(arrived=False, collided=False, off_road=False, removed=False) == "time_limit"
+    assert reacts({"throttle_std": 0.01, "offset_std": 0.02}) is False
+    assert reacts({"throttle_std": 0.01, "offset_std": 0.3}) is True
+    assert reacts({"throttle_std": math.nan, "offset_std": math.nan}) is None
