@@ -267,9 +267,9 @@ EPISODE_ENDS: tuple[str, ...] = ("arrived", "collision", "off_road", "removed", 
 
 
 def episode_end(arrived: bool, collided: bool, off_road: bool, removed: bool) -> str:
-    """Why an episode ended, one of EPISODE_ENDS. `removed`: SUMO took the AV out short of its
-    destination (a teleport out of a jam, or a position it could not map to its route); it counts
-    as neither a collision nor an arrival, so the tables show it on its own."""
+    """Why an episode ended, one of EPISODE_ENDS. `removed`: SUMO took the AV out of the
+    simulation short of its destination (a teleport out of a jam); it counts as neither a
+    collision nor an arrival, so the tables show it on its own."""
     if arrived:
         return "arrived"
     if collided:

@@ -27,7 +27,7 @@ import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -296,6 +296,12 @@ class SumoSession:
         """The states now (what the last step returned, read again)."""
         return self._states(self.time)
 
+    def _read(self, vid: str) -> dict[int, Any]:
+        """One vehicle's subscribed variables, read one by one (what its subscription would hold)."""
+        v = libsumo.vehicle
+        getters = (v.getPosition, v.getAngle, v.getSpeed, v.getAcceleration, v.getLaneID, v.getLanePosition)
+        return {var: get(vid) for var, get in zip(self._vars, getters, strict=True)}
+
     def _track(self, vid: str) -> None:
         if self.config.states_of == "all":
             libsumo.vehicle.subscribe(vid, self._vars)
@@ -342,6 +348,13 @@ class SumoSession:
         elif self._watched is not None:
             # Empty once the watched vehicle has left (SUMO drops its context subscription then).
             res = libsumo.vehicle.getContextSubscriptionResults(self._watched)
+            w = self._watched
+            if w not in res and w in self._static and w in libsumo.vehicle.getIDList():
+                # SUMO leaves the watched vehicle out of its own context results while it is on no
+                # lane (moveToXY with keepRoute=2 placed it where no lane is: a corner cut through a
+                # junction, the road's end), although it is still driving and its neighbours are
+                # still reported; read it directly, or it would look as if it had left.
+                res = dict(sorted({**res, w: self._read(w)}.items()))
         else:
             res = {}
         vp, va, vs, vacc, vl, vlp = self._vars

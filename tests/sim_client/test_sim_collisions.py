@@ -208,3 +208,33 @@ def test_a_loaded_state_ends_the_watch(catalogue: dict[str, Scenario], tmp_path:
         sess.load_state(tmp_path / "state.xml")
         assert sess.states().ids == [] and sess.step().ids == []
         assert ego in sess.watch(ego, 100.0).ids and ego in sess.step().ids
+
+
+def test_a_watched_vehicle_on_no_lane_is_still_in_the_states(catalogue: dict[str, Scenario]) -> None:
+    """moveToXY with keepRoute=2 may put a vehicle where no lane is (the RL environment's AV cutting
+    a corner); SUMO then leaves it out of its own context results, though it still drives and its
+    neighbours are still reported. The states keep it, read directly, so it does not look gone."""
+    scen = catalogue["gen-highway-3lane"]
+    cfg = SessionConfig(scen.net_file, [scen.route_file("free")], seed=5, states_of="watched")
+    with SumoSession(cfg) as sess:
+        for _ in range(300):
+            sess.step()
+        ego = sorted(libsumo.vehicle.getIDList())[-1]
+        assert ego in sess.watch(ego, 200.0).ids
+        x, y = libsumo.vehicle.getPosition(ego)
+        angle = libsumo.vehicle.getAngle(ego)
+        off = 0
+        for k in range(1, 6):
+            # 60 m beside the road, following it: no lane within SUMO's mapping distance.
+            libsumo.vehicle.moveToXY(ego, "", -1, x + 2.0 * k, y + 60.0, angle, keepRoute=2)
+            st = sess.step()
+            assert ego in libsumo.vehicle.getIDList()
+            if libsumo.vehicle.getLaneID(ego) == "":
+                off += 1
+                assert ego in st.ids, "the watched vehicle vanished from the states while still in SUMO"
+                i = st.ids.index(ego)
+                assert st.lane[i] == "" and st.speed[i] == libsumo.vehicle.getSpeed(ego)
+                front = np.asarray(libsumo.vehicle.getPosition(ego))
+                assert math.dist(front, (x + 2.0 * k, y + 60.0)) < 1e-6
+                assert st.ids == sorted(st.ids)
+        assert off > 0, "SUMO mapped every position to a lane: the case was not reached"
