@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import re
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -344,10 +343,11 @@ class EpisodeRecord:
     # Why it ended (sim_client.env.EPISODE_ENDS; "" in records written before it was kept).
     end: str = ""
     # The AV's actions within the episode, as applied (clipped to [-1, 1]): a policy whose actions
-    # hardly move is driving open loop, whatever its scores; NaN for SUMO's driver and older records.
-    throttle_mean: float = math.nan
-    throttle_std: float = math.nan
-    offset_std: float = math.nan
+    # hardly move is driving open loop, whatever its scores; None for SUMO's driver, the cruise
+    # policy and older records (None, not NaN: records compare equal when their episodes are).
+    throttle_mean: float | None = None
+    throttle_std: float | None = None
+    offset_std: float | None = None
 
 
 def run_episode(task: EpisodeTask) -> EpisodeRecord:
@@ -403,7 +403,7 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
             obs, _r, term, trunc, info = env.step(action)
             if term or trunc:
                 break
-        acts = np.array(actions) if actions else np.full((1, 2), math.nan)
+        acts = np.array(actions) if actions else None
         ep = info["pora_episode"]
         fleet = info.get("penetration", {})
         return EpisodeRecord(
@@ -427,9 +427,9 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
             int(fleet.get("candidates", 0)),
             int(fleet.get("controlled", 0)),
             str(ep["end"]),
-            float(acts[:, 0].mean()),
-            float(acts[:, 0].std()),
-            float(acts[:, 1].std()),
+            None if acts is None else float(acts[:, 0].mean()),
+            None if acts is None else float(acts[:, 0].std()),
+            None if acts is None else float(acts[:, 1].std()),
         )
     finally:
         env.close()

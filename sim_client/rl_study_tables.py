@@ -77,7 +77,7 @@ def stats(recs: Sequence[EpisodeRecord]) -> dict[str, Any]:
     for end in EPISODE_ENDS:
         out[f"end_{end}"] = ended.count(end) / len(ended) if ended else math.nan
     for name in ("throttle_mean", "throttle_std", "offset_std"):
-        vals = [getattr(r, name) for r in recs if math.isfinite(getattr(r, name))]
+        vals = [v for r in recs if (v := getattr(r, name)) is not None]
         out[name] = float(np.mean(vals)) if vals else math.nan
     cand = sum(r.candidates for r in recs)
     if cand:

@@ -104,7 +104,7 @@ def test_tiny_study_end_to_end_then_killed_and_resumed(
         assert rec["arrived"] == (rec["end"] == "arrived")
         assert rec["collision"] == (rec["end"] in ("collision", "off_road"))
         policy = rec["controller"] != "sumo"
-        assert math.isfinite(rec["throttle_std"]) == policy and math.isfinite(rec["offset_std"]) == policy
+        assert (rec["throttle_std"] is not None) == policy and (rec["offset_std"] is not None) == policy
         if policy:
             assert -1.0 <= rec["throttle_mean"] <= 1.0 and rec["throttle_std"] >= 0.0
     assert "reacts?" in text and "How the main table's episodes ended" in text
