@@ -226,8 +226,13 @@ def learning_curves_png(curves: dict[str, Path], out: Path, window_steps: float 
         ("route_completion", "route completion"),
         ("mean_speed_mps", "mean speed (m/s)"),
     )
-    groups = sorted({name.rsplit("-seed", 1)[0] for name in curves})
-    colours = {g: f"C{i % 10}" for i, g in enumerate(groups)}
+
+    def parts(name: str) -> tuple[str, str]:
+        """`pora-seed1` -> ("pora", "1"); a name without a seed is its own group."""
+        group, _, seed = name.rpartition("-seed")
+        return (group, seed) if group else (name, "")
+
+    colours = {g: f"C{i % 10}" for i, g in enumerate(sorted({parts(n)[0] for n in curves}))}
     styles = ("-", "--", ":", "-.")
     fig, axes = plt.subplots(1, len(panels), figsize=(4.3 * len(panels), 3.6))
     for name, path in curves.items():
@@ -237,8 +242,8 @@ def learning_curves_png(curves: dict[str, Path], out: Path, window_steps: float 
             rows = [r for r in csv.DictReader(f) if float(r.get("episodes") or 1) > 0]
         if not rows:
             continue
-        group, _, seed = name.rpartition("-seed")
-        colour = colours[group or name]
+        group, seed = parts(name)
+        colour = colours[group]
         style = styles[int(seed) % len(styles)] if seed.isdigit() else "-"
         t = [int(r["timesteps"]) for r in rows]
         episodes = [float(r.get("episodes") or 1) for r in rows]

@@ -202,9 +202,9 @@ def write_study_tables(
         ok = "baseline" if base else ("yes" if drives(r, sumo) else "**no: stopped or crawling**")
         moves = reacts(r)
         react = "baseline" if base else ("n/a" if moves is None else "yes" if moves else "**no: open loop**")
-        recorded = not base and math.isfinite(r["throttle_std"])
+        recorded = not base and moves is not None  # both stds come from the same recorded actions
         acts = f"{r['throttle_mean']:+.2f}, {r['throttle_std']:.3f}" if recorded else "-"
-        off = "-" if base or not math.isfinite(r["offset_std"]) else f"{r['offset_std']:.3f}"
+        off = f"{r['offset_std']:.3f}" if recorded else "-"
         if not base:
             verdicts.append(f"{r['controller']} {r['mean_speed_mps']:.1f} m/s, completion {r['route_completion']:.2f}")
         lines.append(

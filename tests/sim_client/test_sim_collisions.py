@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import libsumo
@@ -192,16 +194,23 @@ def test_watched_session_reports_the_vehicles_in_range_as_the_full_one_does(cata
             assert junction, "no vehicle on a junction's internal lane was compared"
 
 
-def test_a_loaded_state_ends_the_watch(catalogue: dict[str, Scenario], tmp_path: Path) -> None:
-    """SUMO drops subscriptions on loadState: a watched session then reports nothing (not the
-    results from before the load) until watch() again."""
+@contextlib.contextmanager
+def _watching_on_the_highway(catalogue: dict[str, Scenario], range_m: float) -> Iterator[tuple[SumoSession, str]]:
+    """A watched session on the highway at free demand after 300 steps, watching its latest departure."""
     scen = catalogue["gen-highway-3lane"]
     cfg = SessionConfig(scen.net_file, [scen.route_file("free")], seed=5, states_of="watched")
     with SumoSession(cfg) as sess:
         for _ in range(300):
             sess.step()
         ego = sorted(libsumo.vehicle.getIDList())[-1]
-        assert ego in sess.watch(ego, 100.0).ids
+        assert ego in sess.watch(ego, range_m).ids
+        yield sess, ego
+
+
+def test_a_loaded_state_ends_the_watch(catalogue: dict[str, Scenario], tmp_path: Path) -> None:
+    """SUMO drops subscriptions on loadState: a watched session then reports nothing (not the
+    results from before the load) until watch() again."""
+    with _watching_on_the_highway(catalogue, 100.0) as (sess, ego):
         sess.save_state(tmp_path / "state.xml")
         for _ in range(10):
             sess.step()
@@ -214,13 +223,7 @@ def test_a_watched_vehicle_on_no_lane_is_still_in_the_states(catalogue: dict[str
     """moveToXY with keepRoute=2 may put a vehicle where no lane is (the RL environment's AV cutting
     a corner); SUMO then leaves it out of its own context results, though it still drives and its
     neighbours are still reported. The states keep it, read directly, so it does not look gone."""
-    scen = catalogue["gen-highway-3lane"]
-    cfg = SessionConfig(scen.net_file, [scen.route_file("free")], seed=5, states_of="watched")
-    with SumoSession(cfg) as sess:
-        for _ in range(300):
-            sess.step()
-        ego = sorted(libsumo.vehicle.getIDList())[-1]
-        assert ego in sess.watch(ego, 200.0).ids
+    with _watching_on_the_highway(catalogue, 200.0) as (sess, ego):
         x, y = libsumo.vehicle.getPosition(ego)
         angle = libsumo.vehicle.getAngle(ego)
         off = 0
