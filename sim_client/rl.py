@@ -35,6 +35,8 @@ __all__ = [
     "check_episodes",
     "evaluate_episodes",
     "latest_checkpoint",
+    "load_normalizer",
+    "normalizer_path",
     "run_episode",
     "train",
 ]
@@ -111,6 +113,14 @@ class TrainConfig:
     ent_coef: float = 0.0
     net_arch: tuple[int, ...] = (64, 64)
     log_std_init: float = -0.5  # initial exploration noise, std = exp(-0.5) ~ 0.6 of the action range
+    # Running mean and variance of the observations and of the discounted return (SB3's VecNormalize,
+    # as CleanRL's continuous PPO normalises both). Why: the latent's informative part varies by a
+    # std of ~0.17 around offsets up to 1.3, and returns span hundreds of reward units; unnormalised,
+    # the 50,000-step controllers drove open loop (docs/results/rl_study.md). The observation
+    # statistics travel with the model (vecnormalize.pkl beside model.zip) and are frozen at evaluation.
+    normalize_observation: bool = True
+    normalize_reward: bool = True
+    clip_normalized: float = 10.0  # normalised observations and rewards are clipped to +-this
     checkpoint_every: int = 2_048  # decision steps between checkpoints
     warmup_s: float = 60.0  # s of traffic before the AV enters
     max_episode_s: float | None = None  # s, the time limit; None: 2 x SUMO's driver's expected time for the route
@@ -133,6 +143,36 @@ class TrainConfig:
             )
             for s in self.scenarios
         ]
+
+
+NORMALIZER_FILE = "vecnormalize.pkl"  # the observation/return statistics beside a model.zip
+
+
+def normalizer_path(model: Path) -> Path:
+    """Where a model's VecNormalize statistics are: beside it, as NORMALIZER_FILE for a final
+    model.zip and as SB3's CheckpointCallback names them (ppo_vecnormalize_N_steps.pkl) for a checkpoint."""
+    m = re.match(r"(.*)_(\d+)_steps\.zip$", model.name)
+    if m:
+        return model.with_name(f"{m.group(1)}_vecnormalize_{m.group(2)}_steps.pkl")
+    return model.with_name(NORMALIZER_FILE)
+
+
+def load_normalizer(model: Path) -> Callable[[np.ndarray], np.ndarray]:
+    """The observation transform a controller was trained with: its frozen VecNormalize statistics,
+    or the identity for one trained without (no statistics beside it)."""
+    path = normalizer_path(model)
+    if not path.exists():
+        return lambda obs: obs
+    import pickle
+
+    with path.open("rb") as f:
+        norm = pickle.load(f)  # a VecNormalize without its venv: normalize_obs needs only the statistics
+    norm.training = False
+
+    def normalize(obs: np.ndarray) -> np.ndarray:
+        return np.asarray(norm.normalize_obs(obs), dtype=np.float32)
+
+    return normalize
 
 
 def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
@@ -169,7 +209,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
     from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
     out = Path(cfg.out_dir)
     ckpt_dir = out / "checkpoints"
@@ -195,6 +235,32 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     else:
         vec = DummyVecEnv(thunks)
     vec.seed(cfg.seed)
+    resume = latest_checkpoint(ckpt_dir)
+    normalized = cfg.normalize_observation or cfg.normalize_reward
+    if normalized:
+        stats = normalizer_path(resume[0]) if resume is not None else None
+        if stats is not None and stats.exists():
+            vec = VecNormalize.load(str(stats), vec)
+            vec.training = True
+        elif resume is not None:
+            vec.close()
+            raise ValueError(
+                f"{resume[0]}: no normalisation statistics beside the checkpoint ({normalizer_path(resume[0]).name}): "
+                "it was trained without normalisation; resume it with normalize_observation and "
+                "normalize_reward off (--no-normalize)"
+            )
+        else:
+            vec = VecNormalize(
+                vec,
+                norm_obs=cfg.normalize_observation,
+                norm_reward=cfg.normalize_reward,
+                clip_obs=cfg.clip_normalized,
+                clip_reward=cfg.clip_normalized,
+                gamma=cfg.gamma,
+            )
+    elif resume is not None and normalizer_path(resume[0]).exists():
+        vec.close()
+        raise ValueError(f"{resume[0]}: trained with normalisation: resume it with normalisation on")
 
     class CurveLogger(BaseCallback):
         """Per rollout ("epoch"): mean and minimum episode return and conflicts, to curves.csv."""
@@ -246,7 +312,6 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
                 )
             self.buf = []
 
-    resume = latest_checkpoint(ckpt_dir)
     if resume is not None:
         model = PPO.load(resume[0], env=vec, device="cpu")
         done = resume[1]
@@ -278,7 +343,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     model.set_logger(configure(str(out / "logs"), formats))
     callbacks = CallbackList(
         [
-            CheckpointCallback(max(cfg.checkpoint_every // cfg.n_envs, 1), str(ckpt_dir), name_prefix="ppo"),
+            CheckpointCallback(
+                max(cfg.checkpoint_every // cfg.n_envs, 1), str(ckpt_dir), name_prefix="ppo", save_vecnormalize=True
+            ),
             CurveLogger(out / "curves.csv"),
         ]
     )
@@ -287,6 +354,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
         model.learn(remaining, callback=callbacks, reset_num_timesteps=resume is None, progress_bar=progress)
     final = out / "model.zip"
     model.save(final)
+    if isinstance(vec, VecNormalize):
+        vec.save(str(normalizer_path(final)))
     vec.close()
     return final
 
@@ -374,10 +443,12 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
     if task.penetration is not None and task.policy == "sumo":
         raise ValueError("AV penetration needs a policy to drive the cars: a PPO .zip or cruise")
     model = None
+    normalize: Callable[[np.ndarray], np.ndarray] = lambda obs: obs  # noqa: E731
     if task.policy not in ("sumo", "cruise"):
         from stable_baselines3 import PPO
 
         model = PPO.load(task.policy, device="cpu")
+        normalize = load_normalizer(Path(task.policy))
     driving = PoraDrivingEnv(cfg)
     env: gym.Env = driving
     if task.penetration is not None:
@@ -387,7 +458,7 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
             """The AV's policy for every controlled car at once (cruise: the zero action)."""
             if model is None:
                 return np.zeros((len(obs), 2), dtype=np.float32)
-            return np.asarray(model.predict(obs, deterministic=True)[0])
+            return np.asarray(model.predict(normalize(obs), deterministic=True)[0])
 
         env = PenetrationWrapper(driving, fleet_policy, PenetrationSpec(task.penetration, task.penetration_radius_m))
     try:
@@ -396,7 +467,7 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
         actions: list[np.ndarray] = []
         while True:
             if model is not None:
-                action, _ = model.predict(obs, deterministic=True)
+                action, _ = model.predict(normalize(obs), deterministic=True)
                 actions.append(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:2], -1.0, 1.0))
             else:
                 action = np.zeros(2, dtype=np.float32)

@@ -70,6 +70,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="latent",
         help="latent: the served encoder's latent (the paper); state: nearest vehicles (no encoder)",
     )
+    t.add_argument(
+        "--no-normalize",
+        action="store_true",
+        help="train on the raw observations and rewards (default: SB3's VecNormalize on both, its statistics "
+        "saved beside the model as vecnormalize.pkl and applied, frozen, wherever the model is evaluated)",
+    )
     t.add_argument("--n-envs", type=int, default=1, help="parallel environments")
     t.add_argument(
         "--executor",
@@ -166,6 +172,8 @@ def _train(args: argparse.Namespace) -> int:
         api_key=args.api_key,
         out_dir=out,
         observation=args.observation,
+        normalize_observation=not args.no_normalize,
+        normalize_reward=not args.no_normalize,
         n_envs=args.n_envs,
         executor=args.executor,
         ray_address=args.address,

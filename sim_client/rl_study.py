@@ -63,6 +63,7 @@ class StudyConfig:
     seeds: int = 3  # training seeds 0..seeds-1 per metric
     timesteps: int = 50_000  # decision steps per training (the same for every metric)
     observation: Literal["latent", "state"] = "latent"
+    normalize: bool = True  # VecNormalize of observations and returns (TrainConfig), the same for every metric
     train_level: str = "free"
     n_envs: int = 1
     train_executor: Literal["local", "batched", "ray"] = "local"
@@ -153,6 +154,8 @@ def plan_trainings(cfg: StudyConfig, train_dirs: Sequence[Path]) -> list[TrainCo
             api_key=cfg.api_key,
             out_dir=cfg.out / "runs" / f"{m}-seed{k}",
             observation=cfg.observation,
+            normalize_observation=cfg.normalize,
+            normalize_reward=cfg.normalize,
             n_envs=cfg.n_envs,
             executor=cfg.train_executor,
             n_steps=cfg.n_steps,

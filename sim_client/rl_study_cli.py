@@ -96,6 +96,12 @@ def add_parser(rsub: argparse._SubParsersAction) -> None:
         "--observation", choices=["latent", "state"], default="latent", help="latent: the frozen encoder's (default)"
     )
     g.add_argument(
+        "--no-normalize",
+        action="store_true",
+        help="train on raw observations and rewards (default: VecNormalize on both, the same for every metric; "
+        "a run trained one way resumes only the same way)",
+    )
+    g.add_argument(
         "--catalogue", type=Path, default=None, help="training catalogue root (default: built under OUT/catalogue)"
     )
     g.add_argument(
@@ -187,6 +193,7 @@ def _study(args: argparse.Namespace) -> int:
         seeds=args.seeds,
         timesteps=args.timesteps,
         observation=args.observation,
+        normalize=not args.no_normalize,
         train_level=args.train_level,
         n_envs=args.n_envs,
         train_executor=args.train_executor,

@@ -172,11 +172,13 @@ def write_study_tables(
         return rows
 
     pooled = {s: [replace(r, controller=metric_of(r.controller)) for r in recs] for s, recs in sections.items()}
+    scaling = "observations and returns normalised (VecNormalize)" if cfg.normalize else "raw observations and returns"
     lines = [
         "# RL study",
         "",
         f"Metrics {', '.join(cfg.metrics)} x {cfg.seeds} seeds, {cfg.timesteps:,} decision steps each, "
-        f"observation `{cfg.observation}` (the server's frozen encoder for every metric), trained on "
+        f"observation `{cfg.observation}` (the server's frozen encoder for every metric), "
+        f"{scaling}, trained on "
         f"{', '.join(cfg.scenarios)} at `{cfg.train_level}`; SUMO's driver (`sumo`) is the fixed baseline. "
         "Means ± Student's t 95 % half-widths; collisions per 100 episodes with a Wilson 95 % interval; "
         "minimum returns with a bootstrap 95 % range; a metric pools its seeds (each seed shown below).",

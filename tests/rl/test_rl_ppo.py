@@ -6,10 +6,11 @@ import csv
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from rl_helpers import build_straight_road
 
-from sim_client.rl import TrainConfig, latest_checkpoint, train
+from sim_client.rl import NORMALIZER_FILE, TrainConfig, latest_checkpoint, load_normalizer, normalizer_path, train
 
 
 def _straight_road_config(road: Path, server_url: str, out_dir: Path, **changes: Any) -> TrainConfig:
@@ -63,6 +64,28 @@ def test_ppo_learns_to_brake_behind_a_slow_vehicle(server, tmp_path) -> None:
     more = list(csv.DictReader((tmp_path / "run" / "curves.csv").open()))
     assert len(more) == len(rows) + 2
     assert int(more[-1]["timesteps"]) == 1280
+    # The normalisation's statistics travel with the model and each checkpoint, and a run trained with
+    # them refuses to resume without (its policy would see raw observations it never saw in training).
+    assert (tmp_path / "run" / NORMALIZER_FILE).exists()
+    ckpt = latest_checkpoint(tmp_path / "run" / "checkpoints")
+    assert ckpt is not None and normalizer_path(ckpt[0]).exists()
+    obs = np.array([[0.5] * 38], dtype=np.float32)
+    seen = load_normalizer(final)(obs)
+    assert seen.shape == obs.shape and not np.allclose(seen, obs)
+    assert np.array_equal(load_normalizer(tmp_path / "elsewhere" / "model.zip")(obs), obs)
+    with pytest.raises(ValueError, match="trained with normalisation"):
+        train(
+            TrainConfig(
+                **{**cfg.__dict__, "timesteps": 1536, "normalize_observation": False, "normalize_reward": False}
+            )
+        )
+
+
+def test_a_checkpoints_statistics_sit_beside_it_under_sb3s_name() -> None:
+    assert normalizer_path(Path("r/model.zip")) == Path("r/vecnormalize.pkl")
+    assert normalizer_path(Path("r/checkpoints/ppo_2048_steps.zip")) == Path(
+        "r/checkpoints/ppo_vecnormalize_2048_steps.pkl"
+    )
 
 
 @pytest.mark.timeout(900)
