@@ -12,7 +12,11 @@ from collections.abc import Callable
 from service.contract.errors import BadInput
 from sim_client.demand import LEVELS
 
-__all__ = ["add_episode_limit", "guard", "levels", "positive_float", "positive_int", "unit"]
+__all__ = ["OBSERVATION_CHOICES", "add_episode_limit", "guard", "levels", "positive_float", "positive_int", "unit"]
+
+# sim_client.env.OBSERVATIONS, spelled out so that --help imports no SUMO (tests/rl/test_rl_env.py
+# checks that the two agree).
+OBSERVATION_CHOICES = ("latent", "state", "latent+route", "state+route")
 
 
 def guard(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:

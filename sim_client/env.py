@@ -10,7 +10,8 @@ held action from drifting off the road, which is what makes the action space lea
 
 Observation: the frozen encoder's latent of the AV's scene from the server (`/encode`), or with
 `observation="state"` a fixed-size vector of the nearest vehicles in the AV frame, followed by
-the AV's own state.
+the AV's own state; with "+route" (`"latent+route"`, `"state+route"`) the own state also gives
+where the route runs ahead (`route_preview`).
 
 Reward per decision step (the paper's `r = -alpha T - delta C - gamma R` with a progress term in
 front, and a collision penalty): `r = w_p * progress_m - alpha * T - delta * C - gamma * R`;
@@ -39,7 +40,7 @@ import math
 import random
 import tempfile
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
@@ -67,6 +68,8 @@ from sim_client.sumo_map import NetMap
 __all__ = [
     "EPISODE_ENDS",
     "METRICS",
+    "OBSERVATIONS",
+    "ROUTE_PREVIEW_M",
     "EnvConfig",
     "PoraDrivingEnv",
     "RewardWeights",
@@ -74,8 +77,13 @@ __all__ = [
     "episode_end",
     "expected_travel_time_s",
     "neighbour_features",
+    "route_preview",
 ]
 
+Observation = Literal["latent", "state", "latent+route", "state+route"]
+OBSERVATIONS: tuple[Observation, ...] = ("latent", "state", "latent+route", "state+route")
+# m ahead along the route of the "+route" observation's points (the junction's turn within 50 m).
+ROUTE_PREVIEW_M = (10.0, 25.0, 50.0)
 Metric = Literal["pora", "ttc1", "ttc2", "density"]
 METRICS: tuple[Metric, ...] = ("pora", "ttc1", "ttc2", "density")
 AV_ID = "av"
@@ -123,7 +131,7 @@ class EnvConfig:
     # rewarded: the motion never depends on the metric, so one episode gives every metric's reward.
     log_risks: tuple[Metric, ...] = ()
     control: Literal["agent", "sumo"] = "agent"  # "sumo": SUMO's own driver drives the AV (a fixed policy)
-    observation: Literal["latent", "state"] = "latent"
+    observation: Observation = "latent"  # see OBSERVATIONS and the module's docstring
     weights: RewardWeights = field(default_factory=RewardWeights)
     decision_dt_s: float = 0.5  # s between actions
     sumo_step_s: float = 0.1  # s per SUMO step
@@ -196,6 +204,26 @@ def neighbour_features(
     for k, (_d, f) in enumerate(rows[:NEIGHBOURS]):
         feats[k] = f
     return feats.ravel()
+
+
+def route_preview(
+    point: Callable[[float], tuple[float, float]], s: float, x: float, y: float, heading: float
+) -> list[float]:
+    """The "+route" observation's part: where the route is ROUTE_PREVIEW_M ahead of arc length `s`
+    (`point(s)` -> its x, y), in the frame of (x, y, heading): (forward / 50, left / 10) each.
+
+    Why: the latent describes the traffic, and the own state where the AV is on its route, but nothing
+    said that the route turns at the junction ahead; the 50,000-step controllers entered the turn at
+    25 m/s and left the road (docs/results/rl_study.md, "Fifth sitting"). MetaDrive's observation
+    carries the route's next checkpoints in the vehicle's frame the same way.
+    """
+    c, sn = math.cos(heading), math.sin(heading)
+    out: list[float] = []
+    for ahead in ROUTE_PREVIEW_M:
+        px, py = point(s + ahead)
+        dx, dy = px - x, py - y
+        out += [(c * dx + sn * dy) / 50.0, (-sn * dx + c * dy) / 10.0]
+    return out
 
 
 def _find(folder: Path, suffix: str) -> Path:
@@ -300,8 +328,10 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
             timeout_s=config.request_timeout_s,
             retry=Retry(retries=8, base_s=0.25, max_s=4.0),
         )
-        self.latent_dim = self._latent_dim() if config.observation == "latent" else 4 * NEIGHBOURS
-        own = 6
+        if config.observation not in OBSERVATIONS:
+            raise ValueError(f"observation: {config.observation!r}; one of {', '.join(OBSERVATIONS)}")
+        self.latent_dim = self._latent_dim() if config.observation.startswith("latent") else 4 * NEIGHBOURS
+        own = 6 + (2 * len(ROUTE_PREVIEW_M) if config.observation.endswith("+route") else 0)
         self._obs_dim = self.latent_dim + own
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(self._obs_dim,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
@@ -885,20 +915,20 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         err = (self.heading - direction + math.pi) % (2 * math.pi) - math.pi
         remaining = float(self.route_s[-1] - s)
         elapsed = self._history[-1].time_s - self.t_start
-        return np.array(
-            [
-                self.speed / 20.0,
-                self.accel / 5.0,
-                err,
-                lat / 2.0,
-                min(remaining, 500.0) / 500.0,
-                elapsed / self.time_limit_s,
-            ],
-            dtype=np.float32,
-        )
+        own = [
+            self.speed / 20.0,
+            self.accel / 5.0,
+            err,
+            lat / 2.0,
+            min(remaining, 500.0) / 500.0,
+            elapsed / self.time_limit_s,
+        ]
+        if self.cfg.observation.endswith("+route"):
+            own += route_preview(self._route_point, s, self.x, self.y, self.heading)
+        return np.array(own, dtype=np.float32)
 
     def _observe(self) -> np.ndarray:
-        if self.cfg.observation == "latent":
+        if self.cfg.observation.startswith("latent"):
             enc = self.client.post_json("/encode", b'{"scene":' + self._scene_json() + b"}", EncodeResponse)
             z = np.asarray(enc.latent, dtype=np.float32)
         else:

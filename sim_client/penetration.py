@@ -39,7 +39,14 @@ import libsumo
 import numpy as np
 
 from service.contract.schemas import EncodeResponse
-from sim_client.env import AV_ID, OVERLAP_SHRINK_M, PoraDrivingEnv, expected_travel_time_s, neighbour_features
+from sim_client.env import (
+    AV_ID,
+    OVERLAP_SHRINK_M,
+    PoraDrivingEnv,
+    expected_travel_time_s,
+    neighbour_features,
+    route_preview,
+)
 from sim_client.runner import StepStates, footprint_overlaps
 
 __all__ = ["ControlledCar", "PenetrationSpec", "PenetrationWrapper", "PolicyFleet", "controlled"]
@@ -256,7 +263,7 @@ class PolicyFleet:
         """Each car's observation, of the same kind and layout as the AV's; the latents' /encode
         calls go out together (the server batches them) before the first answer is read."""
         st = env._history[-1]
-        if env.cfg.observation == "latent":
+        if env.cfg.observation.startswith("latent"):
             calls = [
                 env.client.start_json("/encode", b'{"scene":' + _scene_json(env, car) + b"}", EncodeResponse)
                 for car in cars
@@ -271,18 +278,17 @@ class PolicyFleet:
         for car, z in zip(cars, feats, strict=True):
             s, lat, direction = car.progress(car.x, car.y)
             err = (car.heading - direction + math.pi) % (2 * math.pi) - math.pi
-            own = np.array(
-                [
-                    car.speed / 20.0,
-                    car.accel / 5.0,
-                    err,
-                    lat / 2.0,
-                    min(car.route_end - s, 500.0) / 500.0,
-                    (st.time_s - car.t_start) / car.time_limit_s,
-                ],
-                dtype=np.float32,
-            )
-            rows.append(np.concatenate([z, own]))
+            own = [
+                car.speed / 20.0,
+                car.accel / 5.0,
+                err,
+                lat / 2.0,
+                min(car.route_end - s, 500.0) / 500.0,
+                (st.time_s - car.t_start) / car.time_limit_s,
+            ]
+            if env.cfg.observation.endswith("+route"):
+                own += route_preview(car.point, s, car.x, car.y, car.heading)
+            rows.append(np.concatenate([z, np.array(own, dtype=np.float32)]))
         return np.stack(rows).astype(np.float32)
 
 

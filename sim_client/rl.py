@@ -17,13 +17,13 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import gymnasium as gym
 import numpy as np
 
 from sim_client.clients import ScoringClient
-from sim_client.env import EnvConfig, Metric, PoraDrivingEnv, RewardWeights
+from sim_client.env import OBSERVATIONS, EnvConfig, Metric, Observation, PoraDrivingEnv, RewardWeights
 from sim_client.stress import StressSpec
 
 __all__ = [
@@ -96,7 +96,7 @@ class TrainConfig:
     server_url: str = "http://127.0.0.1:8000"
     api_key: str | None = None
     out_dir: Path = Path("runs/rl")
-    observation: Literal["latent", "state"] = "latent"
+    observation: Observation = "latent"  # sim_client.env.OBSERVATIONS
     n_envs: int = 1  # parallel environments (subprocesses: libsumo runs one simulation per process)
     # Where the environments run: subprocesses each calling the server ("local"), subprocesses whose
     # calls the parent sends together, one wave for every environment ("batched", BatchedVecEnv),
@@ -425,7 +425,9 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
     scen = Path(task.scenario_dir)
     kind = json.loads((scen / "scenario.json").read_text()).get("kind", "urban")
     control: Literal["agent", "sumo"] = "sumo" if task.policy == "sumo" else "agent"
-    obs_kind: Literal["latent", "state"] = "state" if task.observation == "state" else "latent"
+    if task.observation not in OBSERVATIONS:
+        raise ValueError(f"observation: {task.observation!r}; one of {', '.join(OBSERVATIONS)}")
+    obs_kind = cast(Observation, task.observation)
     cfg = EnvConfig(
         scenario_dir=scen,
         level=task.level,

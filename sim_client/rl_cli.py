@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from service.contract.errors import BadInput
-from sim_client.cli_common import add_episode_limit, unit
+from sim_client.cli_common import OBSERVATION_CHOICES, add_episode_limit, unit
 
 __all__ = ["add_evaluation_stress", "evaluate", "register"]
 
@@ -66,9 +66,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--out", type=Path, help="run folder (default runs/rl/<metric>-seed<seed>)")
     t.add_argument(
         "--observation",
-        choices=["latent", "state"],
+        choices=OBSERVATION_CHOICES,
         default="latent",
-        help="latent: the served encoder's latent (the paper); state: nearest vehicles (no encoder)",
+        help="latent: the served encoder's latent (the paper); state: nearest vehicles (no encoder); "
+        "+route: the own state also gives the route 10, 25 and 50 m ahead",
     )
     t.add_argument(
         "--no-normalize",
@@ -114,7 +115,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--seed", type=int, default=1000, help="first episode seed (the same for every controller)")
     e.add_argument("--server", default="http://127.0.0.1:8000", help="base URL(s), comma-separated")
     e.add_argument("--api-key", default=None)
-    e.add_argument("--observation", choices=["latent", "state"], default="latent")
+    e.add_argument(
+        "--observation", choices=OBSERVATION_CHOICES, default="latent", help="as the controllers were trained"
+    )
     e.add_argument("--out", type=Path, default=Path("runs/eval"))
     e.add_argument("--executor", choices=["local", "ray"], default="local")
     e.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")

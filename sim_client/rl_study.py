@@ -28,7 +28,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Literal
 
-from sim_client.env import METRICS, Metric
+from sim_client.env import METRICS, Metric, Observation
 from sim_client.rl import DEFAULT_TRAINING_SCENARIOS, EpisodeRecord, EpisodeTask, TrainConfig, run_episode, train
 from sim_client.stress import FAMILIES
 
@@ -62,7 +62,7 @@ class StudyConfig:
     metrics: tuple[Metric, ...] = METRICS
     seeds: int = 3  # training seeds 0..seeds-1 per metric
     timesteps: int = 50_000  # decision steps per training (the same for every metric)
-    observation: Literal["latent", "state"] = "latent"
+    observation: Observation = "latent"  # sim_client.env.OBSERVATIONS
     normalize: bool = True  # VecNormalize of observations and returns (TrainConfig), the same for every metric
     train_level: str = "free"
     n_envs: int = 1

@@ -9,7 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from service.contract.errors import BadInput
-from sim_client.cli_common import positive_float, positive_int, unit
+from sim_client.cli_common import OBSERVATION_CHOICES, positive_float, positive_int, unit
 from sim_client.env import METRICS
 from sim_client.rl import DEFAULT_TRAINING_SCENARIOS
 from sim_client.rl_study import SECTIONS
@@ -93,7 +93,10 @@ def add_parser(rsub: argparse._SubParsersAction) -> None:
         "--timesteps", type=positive_int, default=50_000, help="decision steps per training (default 50,000)"
     )
     g.add_argument(
-        "--observation", choices=["latent", "state"], default="latent", help="latent: the frozen encoder's (default)"
+        "--observation",
+        choices=OBSERVATION_CHOICES,
+        default="latent",
+        help="latent: the frozen encoder's (default); +route: the own state also gives the route ahead",
     )
     g.add_argument(
         "--no-normalize",

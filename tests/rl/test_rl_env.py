@@ -6,22 +6,15 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 from sim_client.env import EnvConfig, PoraDrivingEnv
 
 
 def _env(server, scenario: Path, **kw) -> PoraDrivingEnv:
-    cfg = EnvConfig(
-        scenario_dir=scenario,
-        level="free",
-        server_url=server.url,
-        observation="state",
-        warmup_s=20.0,
-        max_episode_s=10.0,
-        **kw,
-    )
-    return PoraDrivingEnv(cfg)
+    base = {"level": "free", "observation": "state", "warmup_s": 20.0, "max_episode_s": 10.0}
+    return PoraDrivingEnv(EnvConfig(scenario_dir=scenario, server_url=server.url, **(base | kw)))
 
 
 def test_check_env_passes(server, catalogue) -> None:
@@ -165,3 +158,37 @@ def test_watch_range_widens_when_faster_vehicles_enter(server, catalogue, tmp_pa
     around, ranges = rollout("around_av")
     assert ranges[0] < ranges[-1], ranges
     assert len(every) > 5 and around == every
+
+
+def test_the_route_observation_gives_the_route_ahead_in_the_av_frame(server, catalogue) -> None:
+    """`+route`: the own state ends with the route 10, 25 and 50 m ahead in the AV's frame, as a
+    direct computation over the route's polyline (np.interp, a rotation) gives it; on the urban
+    route, which turns at the junction, the points ahead swing left or right before the turn."""
+    from sim_client.cli_common import OBSERVATION_CHOICES
+    from sim_client.env import OBSERVATIONS, ROUTE_PREVIEW_M
+
+    assert OBSERVATION_CHOICES == OBSERVATIONS
+    env = _env(server, catalogue["gen-signalised-4way"], metric=None, observation="state+route", max_episode_s=40.0)
+    try:
+        obs, _ = env.reset(seed=3)
+        assert obs.shape == env.observation_space.shape == (4 * 8 + 6 + 2 * len(ROUTE_PREVIEW_M),)
+        most_left = 0.0
+        for _ in range(60):
+            s = env._route_progress(env.x, env.y)[0]
+            c, sn = np.cos(env.heading), np.sin(env.heading)
+            want = []
+            for ahead in ROUTE_PREVIEW_M:
+                at = min(max(s + ahead, 0.0), env.route_s[-1])
+                dx = np.interp(at, env.route_s, env._route_x) - env.x
+                dy = np.interp(at, env.route_s, env._route_y) - env.y
+                want += [(c * dx + sn * dy) / 50.0, (-sn * dx + c * dy) / 10.0]
+            np.testing.assert_allclose(obs[-6:], want, atol=1e-5)  # float32 of values within ~5
+            most_left = max(most_left, abs(float(obs[-1])))
+            obs, _r, term, trunc, _ = env.step(np.array([0.3, 0.0], dtype=np.float32))
+            if term or trunc:
+                break
+        assert most_left > 0.5, "the 50 m point never left the AV's heading by 5 m: no turn ahead seen"
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="observation: 'lidar'"):
+        _env(server, catalogue["gen-signalised-4way"], observation="lidar")

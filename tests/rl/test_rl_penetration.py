@@ -56,7 +56,7 @@ def test_half_penetration_drives_about_half_the_cars(server: Server, catalogue: 
         level="free",
         server_url=server.url,
         metric=None,
-        observation="state",
+        observation="state+route",  # each car's own state with its own route ahead, in the AV's layout
         warmup_s=30.0,
         max_episode_s=10.0,
         sumo_states="all",
