@@ -226,6 +226,29 @@ def route_preview(
     return out
 
 
+def own_state(
+    speed: float,
+    accel: float,
+    heading: float,
+    x: float,
+    y: float,
+    progress: tuple[float, float, float],
+    route_end: float,
+    elapsed_share: float,
+    point: Callable[[float], tuple[float, float]] | None = None,
+) -> np.ndarray:
+    """The observation's own part, for the AV and every car a policy drives (one layout for both):
+    speed, acceleration, heading error, lateral offset, route left and share of the time limit used,
+    scaled to about [-1, 1]; with `point` (the route's x, y at an arc length: the "+route"
+    observations) followed by `route_preview`. `progress`: (arc length, lateral offset, route direction)."""
+    s, lat, direction = progress
+    err = (heading - direction + math.pi) % (2 * math.pi) - math.pi
+    own = [speed / 20.0, accel / 5.0, err, lat / 2.0, min(route_end - s, 500.0) / 500.0, elapsed_share]
+    if point is not None:
+        own += route_preview(point, s, x, y, heading)
+    return np.array(own, dtype=np.float32)
+
+
 def _find(folder: Path, suffix: str) -> Path:
     hits = sorted(folder.glob(f"*{suffix}"))
     if not hits:
@@ -911,21 +934,17 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         return risk, bool(conflict), risks
 
     def _own_state(self) -> np.ndarray:
-        s, lat, direction = self._route_progress(self.x, self.y)
-        err = (self.heading - direction + math.pi) % (2 * math.pi) - math.pi
-        remaining = float(self.route_s[-1] - s)
-        elapsed = self._history[-1].time_s - self.t_start
-        own = [
-            self.speed / 20.0,
-            self.accel / 5.0,
-            err,
-            lat / 2.0,
-            min(remaining, 500.0) / 500.0,
-            elapsed / self.time_limit_s,
-        ]
-        if self.cfg.observation.endswith("+route"):
-            own += route_preview(self._route_point, s, self.x, self.y, self.heading)
-        return np.array(own, dtype=np.float32)
+        return own_state(
+            self.speed,
+            self.accel,
+            self.heading,
+            self.x,
+            self.y,
+            self._route_progress(self.x, self.y),
+            self._route_end,
+            (self._history[-1].time_s - self.t_start) / self.time_limit_s,
+            self._route_point if self.cfg.observation.endswith("+route") else None,
+        )
 
     def _observe(self) -> np.ndarray:
         if self.cfg.observation.startswith("latent"):

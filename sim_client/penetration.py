@@ -45,7 +45,7 @@ from sim_client.env import (
     PoraDrivingEnv,
     expected_travel_time_s,
     neighbour_features,
-    route_preview,
+    own_state,
 )
 from sim_client.runner import StepStates, footprint_overlaps
 
@@ -275,20 +275,20 @@ class PolicyFleet:
                 neighbour_features(st, car.vid, car.x, car.y, car.heading, car.speed, env.cfg.radius_m) for car in cars
             ]
         rows = []
+        route = env.cfg.observation.endswith("+route")
         for car, z in zip(cars, feats, strict=True):
-            s, lat, direction = car.progress(car.x, car.y)
-            err = (car.heading - direction + math.pi) % (2 * math.pi) - math.pi
-            own = [
-                car.speed / 20.0,
-                car.accel / 5.0,
-                err,
-                lat / 2.0,
-                min(car.route_end - s, 500.0) / 500.0,
+            own = own_state(
+                car.speed,
+                car.accel,
+                car.heading,
+                car.x,
+                car.y,
+                car.progress(car.x, car.y),
+                car.route_end,
                 (st.time_s - car.t_start) / car.time_limit_s,
-            ]
-            if env.cfg.observation.endswith("+route"):
-                own += route_preview(car.point, s, car.x, car.y, car.heading)
-            rows.append(np.concatenate([z, np.array(own, dtype=np.float32)]))
+                car.point if route else None,
+            )
+            rows.append(np.concatenate([z, own]))
         return np.stack(rows).astype(np.float32)
 
 

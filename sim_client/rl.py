@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from sim_client.clients import ScoringClient
-from sim_client.env import OBSERVATIONS, EnvConfig, Metric, Observation, PoraDrivingEnv, RewardWeights
+from sim_client.env import EnvConfig, Metric, Observation, PoraDrivingEnv, RewardWeights
 from sim_client.stress import StressSpec
 
 __all__ = [
@@ -157,12 +157,16 @@ def normalizer_path(model: Path) -> Path:
     return model.with_name(NORMALIZER_FILE)
 
 
+def _unchanged(obs: np.ndarray) -> np.ndarray:
+    return obs
+
+
 def load_normalizer(model: Path) -> Callable[[np.ndarray], np.ndarray]:
     """The observation transform a controller was trained with: its frozen VecNormalize statistics,
     or the identity for one trained without (no statistics beside it)."""
     path = normalizer_path(model)
     if not path.exists():
-        return lambda obs: obs
+        return _unchanged
     import pickle
 
     with path.open("rb") as f:
@@ -237,30 +241,31 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     vec.seed(cfg.seed)
     resume = latest_checkpoint(ckpt_dir)
     normalized = cfg.normalize_observation or cfg.normalize_reward
-    if normalized:
-        stats = normalizer_path(resume[0]) if resume is not None else None
-        if stats is not None and stats.exists():
-            vec = VecNormalize.load(str(stats), vec)
-            vec.training = True
-        elif resume is not None:
+    stats = None
+    if resume is not None:
+        # A run resumes the way it was trained: its checkpoint has statistics beside it exactly when it was normalised.
+        stats = normalizer_path(resume[0])
+        if stats.exists() != normalized:
             vec.close()
             raise ValueError(
-                f"{resume[0]}: no normalisation statistics beside the checkpoint ({normalizer_path(resume[0]).name}): "
+                f"{resume[0]}: trained with normalisation: resume it with normalisation on"
+                if stats.exists()
+                else f"{resume[0]}: no normalisation statistics beside the checkpoint ({stats.name}): "
                 "it was trained without normalisation; resume it with normalize_observation and "
                 "normalize_reward off (--no-normalize)"
             )
-        else:
-            vec = VecNormalize(
-                vec,
-                norm_obs=cfg.normalize_observation,
-                norm_reward=cfg.normalize_reward,
-                clip_obs=cfg.clip_normalized,
-                clip_reward=cfg.clip_normalized,
-                gamma=cfg.gamma,
-            )
-    elif resume is not None and normalizer_path(resume[0]).exists():
-        vec.close()
-        raise ValueError(f"{resume[0]}: trained with normalisation: resume it with normalisation on")
+    if normalized and stats is not None:
+        vec = VecNormalize.load(str(stats), vec)
+        vec.training = True
+    elif normalized:
+        vec = VecNormalize(
+            vec,
+            norm_obs=cfg.normalize_observation,
+            norm_reward=cfg.normalize_reward,
+            clip_obs=cfg.clip_normalized,
+            clip_reward=cfg.clip_normalized,
+            gamma=cfg.gamma,
+        )
 
     class CurveLogger(BaseCallback):
         """Per rollout ("epoch"): mean and minimum episode return and conflicts, to curves.csv."""
@@ -425,9 +430,7 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
     scen = Path(task.scenario_dir)
     kind = json.loads((scen / "scenario.json").read_text()).get("kind", "urban")
     control: Literal["agent", "sumo"] = "sumo" if task.policy == "sumo" else "agent"
-    if task.observation not in OBSERVATIONS:
-        raise ValueError(f"observation: {task.observation!r}; one of {', '.join(OBSERVATIONS)}")
-    obs_kind = cast(Observation, task.observation)
+    obs_kind = cast(Observation, task.observation)  # PoraDrivingEnv refuses one not in OBSERVATIONS
     cfg = EnvConfig(
         scenario_dir=scen,
         level=task.level,
@@ -445,7 +448,7 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
     if task.penetration is not None and task.policy == "sumo":
         raise ValueError("AV penetration needs a policy to drive the cars: a PPO .zip or cruise")
     model = None
-    normalize: Callable[[np.ndarray], np.ndarray] = lambda obs: obs  # noqa: E731
+    normalize: Callable[[np.ndarray], np.ndarray] = _unchanged
     if task.policy not in ("sumo", "cruise"):
         from stable_baselines3 import PPO
 
