@@ -12,11 +12,24 @@ from collections.abc import Callable
 from service.contract.errors import BadInput
 from sim_client.demand import LEVELS
 
-__all__ = ["OBSERVATION_CHOICES", "add_episode_limit", "guard", "levels", "positive_float", "positive_int", "unit"]
+__all__ = [
+    "OBSERVATION_CHOICES",
+    "SPEED_CAP_HELP",
+    "add_episode_limit",
+    "guard",
+    "levels",
+    "positive_float",
+    "positive_int",
+    "unit",
+]
 
 # sim_client.env.OBSERVATIONS, spelled out so that --help imports no SUMO (tests/rl/test_rl_env.py
 # checks that the two agree).
-OBSERVATION_CHOICES = ("latent", "state", "latent+route", "state+route")
+OBSERVATION_CHOICES = ("latent", "state", "latent+route", "state+route", "latent+route+lead", "state+route+lead")
+SPEED_CAP_HELP = (
+    "pay progress only up to this x the lane's speed limit (RewardWeights.speed_cap; e.g. 1.0: driving "
+    "faster than the limit earns nothing more; default: every metre pays); a run resumes only with its own"
+)
 
 
 def guard(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:

@@ -11,7 +11,8 @@ held action from drifting off the road, which is what makes the action space lea
 Observation: the frozen encoder's latent of the AV's scene from the server (`/encode`), or with
 `observation="state"` a fixed-size vector of the nearest vehicles in the AV frame, followed by
 the AV's own state; with "+route" (`"latent+route"`, `"state+route"`) the own state also gives
-where the route runs ahead (`route_preview`).
+where the route runs ahead (`route_preview`), and with "+route+lead" also the lane's speed limit and
+the vehicle ahead along the route (`route_leader`).
 
 Reward per decision step (the paper's `r = -alpha T - delta C - gamma R` with a progress term in
 front, and a collision penalty): `r = w_p * progress_m - alpha * T - delta * C - gamma * R`;
@@ -67,6 +68,7 @@ from sim_client.sumo_map import NetMap
 
 __all__ = [
     "EPISODE_ENDS",
+    "LEAD_RANGE_M",
     "METRICS",
     "OBSERVATIONS",
     "ROUTE_PREVIEW_M",
@@ -77,13 +79,23 @@ __all__ = [
     "episode_end",
     "expected_travel_time_s",
     "neighbour_features",
+    "route_leader",
     "route_preview",
 ]
 
-Observation = Literal["latent", "state", "latent+route", "state+route"]
-OBSERVATIONS: tuple[Observation, ...] = ("latent", "state", "latent+route", "state+route")
+Observation = Literal["latent", "state", "latent+route", "state+route", "latent+route+lead", "state+route+lead"]
+OBSERVATIONS: tuple[Observation, ...] = (
+    "latent",
+    "state",
+    "latent+route",
+    "state+route",
+    "latent+route+lead",
+    "state+route+lead",
+)
 # m ahead along the route of the "+route" observation's points (the junction's turn within 50 m).
 ROUTE_PREVIEW_M = (10.0, 25.0, 50.0)
+LEAD_RANGE_M = 100.0  # m along the route the "+lead" observation looks for the vehicle ahead
+LEAD_HALF_WIDTH_M = 1.8  # m either side of the route a vehicle counts as on it (about half a lane plus a car)
 Metric = Literal["pora", "ttc1", "ttc2", "density"]
 METRICS: tuple[Metric, ...] = ("pora", "ttc1", "ttc2", "density")
 AV_ID = "av"
@@ -116,6 +128,11 @@ class RewardWeights:
     gamma: float = 1.0  # per unit of risk of the planned trajectory, in [0, 1], per decision step
     collision: float = 20.0  # once, at a collision or leaving the road
     conflict_ttc_s: float = 2.0  # s, the paper's conflict threshold on TTC-2
+    # x the lane's speed limit: the progress paid in a step is at most this x the limit x the step's
+    # time, so driving faster than the limit earns nothing more per metre than driving at it (the
+    # route left is still charged in full). None: every metre pays. Why: the 50,000-step controllers
+    # that crashed drove 24 m/s on 13.9 m/s urban roads and rear-ended (docs/results/rl_study.md).
+    speed_cap: float | None = None
 
 
 @dataclass
@@ -226,6 +243,47 @@ def route_preview(
     return out
 
 
+def route_leader(
+    st: StepStates,
+    ego_id: str,
+    x: float,
+    y: float,
+    heading: float,
+    speed: float,
+    s_ego: float,
+    ego_length_m: float,
+    progress: Callable[[float, float], tuple[float, float, float]],
+) -> tuple[float, float]:
+    """The vehicle ahead along the route: (gap m, closing speed m/s) to the nearest other vehicle whose
+    centre projects onto the route ahead of `s_ego` within LEAD_HALF_WIDTH_M of it, bumper to bumper
+    (negative when the footprints overlap); (LEAD_RANGE_M, 0.0) when none is within LEAD_RANGE_M.
+    `progress(x, y)` -> (arc length, lateral offset, route direction) on the route.
+
+    Why: all the 50,000-step controllers' collisions were rear-ends of the car ahead at ~24 m/s, and a
+    linear probe recovers the gap to it from the latent and own state with R^2 0.67 only (docs/results/
+    rl_study.md, "Fifth sitting"); SUMO's driver reads its leader directly, MetaDrive's agents a lidar.
+    """
+    c, sn = math.cos(heading), math.sin(heading)
+    reach2 = (LEAD_RANGE_M + 10.0) ** 2
+    best, closing = LEAD_RANGE_M, 0.0
+    for i, vid in enumerate(st.ids):
+        if vid == ego_id:
+            continue
+        xo, yo = float(st.xy[i, 0]), float(st.xy[i, 1])
+        dx, dy = xo - x, yo - y
+        # Only what lies ahead in the AV's frame is projected (the projection is the costly part).
+        if dx * dx + dy * dy > reach2 or c * dx + sn * dy < -ego_length_m:
+            continue
+        s_o, lat, direction = progress(xo, yo)
+        if s_o <= s_ego or abs(lat) > LEAD_HALF_WIDTH_M:
+            continue
+        gap = s_o - s_ego - 0.5 * (ego_length_m + float(st.length[i]))
+        if gap < best:
+            best = gap
+            closing = speed - float(st.speed[i]) * math.cos(float(st.heading[i]) - direction)
+    return best, closing
+
+
 def own_state(
     speed: float,
     accel: float,
@@ -236,16 +294,22 @@ def own_state(
     route_end: float,
     elapsed_share: float,
     point: Callable[[float], tuple[float, float]] | None = None,
+    lead: tuple[float, float, float] | None = None,
 ) -> np.ndarray:
     """The observation's own part, for the AV and every car a policy drives (one layout for both):
     speed, acceleration, heading error, lateral offset, route left and share of the time limit used,
     scaled to about [-1, 1]; with `point` (the route's x, y at an arc length: the "+route"
-    observations) followed by `route_preview`. `progress`: (arc length, lateral offset, route direction)."""
+    observations) followed by `route_preview`; with `lead` (the "+lead" observations: the lane's
+    speed limit m/s and `route_leader`'s gap m and closing speed m/s) by those three, scaled.
+    `progress`: (arc length, lateral offset, route direction)."""
     s, lat, direction = progress
     err = (heading - direction + math.pi) % (2 * math.pi) - math.pi
     own = [speed / 20.0, accel / 5.0, err, lat / 2.0, min(route_end - s, 500.0) / 500.0, elapsed_share]
     if point is not None:
         own += route_preview(point, s, x, y, heading)
+    if lead is not None:
+        limit, gap, closing = lead
+        own += [limit / 20.0, min(max(gap, 0.0), LEAD_RANGE_M) / LEAD_RANGE_M, closing / 20.0]
     return np.array(own, dtype=np.float32)
 
 
@@ -354,7 +418,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         if config.observation not in OBSERVATIONS:
             raise ValueError(f"observation: {config.observation!r}; one of {', '.join(OBSERVATIONS)}")
         self.latent_dim = self._latent_dim() if config.observation.startswith("latent") else 4 * NEIGHBOURS
-        own = 6 + (2 * len(ROUTE_PREVIEW_M) if config.observation.endswith("+route") else 0)
+        own = 6 + (2 * len(ROUTE_PREVIEW_M) if "+route" in config.observation else 0)
+        own += 3 if config.observation.endswith("+lead") else 0
         self._obs_dim = self.latent_dim + own
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(self._obs_dim,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
@@ -411,11 +476,12 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
             raise RuntimeError(f"{self.net_file.name}: no route of at least {self.cfg.min_route_m} m")
         return sorted(pairs)
 
-    def _route_polyline(self, edges: list[str], lane_index: int) -> tuple[np.ndarray, np.ndarray]:
+    def _route_polyline(self, edges: list[str], lane_index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The centreline the AV pursues (its entry lane, kept on every edge where it exists) and,
-        per point, how far the road extends to its right and left (m)."""
+        per point, how far the road extends to its right and left (m) and the lane's speed limit (m/s)."""
         pts: list[tuple[float, float]] = []
         margins: list[tuple[float, float]] = []
+        limits: list[float] = []
         for eid in edges:
             lanes = self.net.getEdge(eid).getLanes()
             li = min(lane_index, len(lanes) - 1)
@@ -425,7 +491,8 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 if not pts or math.dist(pts[-1], p) > 0.05:
                     pts.append((float(p[0]), float(p[1])))
                     margins.append((right, left))
-        return np.asarray(pts), np.asarray(margins)
+                    limits.append(float(lanes[li].getSpeed()))
+        return np.asarray(pts), np.asarray(margins), np.asarray(limits)
 
     # ------------------------------------------------------------------ episode
 
@@ -468,7 +535,9 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 break
         else:
             raise RuntimeError(f"could not insert the AV in {self.cfg.scenario_dir.name}")
-        self.route, self.route_margins = self._route_polyline(edges, libsumo.vehicle.getLaneIndex(AV_ID))
+        self.route, self.route_margins, self.route_limits = self._route_polyline(
+            edges, libsumo.vehicle.getLaneIndex(AV_ID)
+        )
         seg = np.diff(self.route, axis=0)
         self.route_s = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
         # The route's segments as contiguous columns, once per episode: the nearest-point search
@@ -654,6 +723,11 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         i = min(max(int(np.searchsorted(self.route_s, s)), 0), len(self.route_s) - 1)
         return float(self.route_margins[i, 0]), float(self.route_margins[i, 1])
 
+    def _limit_at(self, s: float) -> float:
+        """The speed limit (m/s) of the route's lane at arc length s."""
+        i = min(max(int(np.searchsorted(self.route_s, s)), 0), len(self.route_s) - 1)
+        return float(self.route_limits[i])
+
     def _route_point(self, s: float) -> tuple[float, float]:
         s = min(max(s, 0.0), self._route_end)
         if self._seg_rows is None:
@@ -771,13 +845,16 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         else:
             s_now = self.s_best
         progress_m = max(s_now - self.s_best, 0.0)
+        paid_m = progress_m
+        if w.speed_cap is not None:
+            paid_m = min(progress_m, w.speed_cap * self._limit_at(self.s_best) * self.cfg.decision_dt_s)
         self.s_best += progress_m
         self.conflicts += int(conflict)
         terminated = collided or off_road or arrived or removed
         truncated = not terminated and elapsed >= self.time_limit_s
         remaining_m = self._route_end - self.s_best
         terms = {
-            "progress": w.progress * progress_m,
+            "progress": w.progress * paid_m,
             "time": -w.alpha * self.cfg.decision_dt_s,
             "conflict": -w.delta * float(conflict),
             "risk": -w.gamma * risk,
@@ -934,16 +1011,32 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         return risk, bool(conflict), risks
 
     def _own_state(self) -> np.ndarray:
+        progress = self._route_progress(self.x, self.y)
+        lead = None
+        if self.cfg.observation.endswith("+lead"):
+            gap, closing = route_leader(
+                self._history[-1],
+                AV_ID,
+                self.x,
+                self.y,
+                self.heading,
+                self.speed,
+                progress[0],
+                self.cfg.av_length_m,
+                self._route_progress,
+            )
+            lead = (self._limit_at(progress[0]), gap, closing)
         return own_state(
             self.speed,
             self.accel,
             self.heading,
             self.x,
             self.y,
-            self._route_progress(self.x, self.y),
+            progress,
             self._route_end,
             (self._history[-1].time_s - self.t_start) / self.time_limit_s,
-            self._route_point if self.cfg.observation.endswith("+route") else None,
+            self._route_point if "+route" in self.cfg.observation else None,
+            lead,
         )
 
     def _observe(self) -> np.ndarray:

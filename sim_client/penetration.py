@@ -46,6 +46,7 @@ from sim_client.env import (
     expected_travel_time_s,
     neighbour_features,
     own_state,
+    route_leader,
 )
 from sim_client.runner import StepStates, footprint_overlaps
 
@@ -87,6 +88,7 @@ class ControlledCar:
     route: np.ndarray  # [P, 2] the centreline it pursues
     route_s: np.ndarray  # [P] arc length
     margins: np.ndarray  # [P, 2] road to its right and left (m)
+    limits: np.ndarray  # [P] the lane's speed limit (m/s)
     x: float
     y: float
     heading: float
@@ -115,6 +117,10 @@ class ControlledCar:
     def point(self, s: float) -> tuple[float, float]:
         s = min(max(s, 0.0), float(self.route_s[-1]))
         return float(np.interp(s, self.route_s, self.route[:, 0])), float(np.interp(s, self.route_s, self.route[:, 1]))
+
+    def limit_at(self, s: float) -> float:
+        i = min(max(int(np.searchsorted(self.route_s, s)), 0), len(self.route_s) - 1)
+        return float(self.limits[i])
 
     @property
     def route_end(self) -> float:
@@ -230,7 +236,7 @@ class PolicyFleet:
         edges = list(libsumo.vehicle.getRoute(vid))[max(libsumo.vehicle.getRouteIndex(vid), 0) :]
         if not edges:
             return False
-        route, margins = env._route_polyline(edges, libsumo.vehicle.getLaneIndex(vid))
+        route, margins, limits = env._route_polyline(edges, libsumo.vehicle.getLaneIndex(vid))
         if len(route) < 2:
             return False
         seg = np.diff(route, axis=0)
@@ -248,6 +254,7 @@ class PolicyFleet:
             route,
             route_s,
             margins,
+            limits,
             float(st.xy[i, 0]),
             float(st.xy[i, 1]),
             float(st.heading[i]),
@@ -275,18 +282,26 @@ class PolicyFleet:
                 neighbour_features(st, car.vid, car.x, car.y, car.heading, car.speed, env.cfg.radius_m) for car in cars
             ]
         rows = []
-        route = env.cfg.observation.endswith("+route")
+        route = "+route" in env.cfg.observation
         for car, z in zip(cars, feats, strict=True):
+            progress = car.progress(car.x, car.y)
+            lead = None
+            if env.cfg.observation.endswith("+lead"):
+                gap, closing = route_leader(
+                    st, car.vid, car.x, car.y, car.heading, car.speed, progress[0], car.length_m, car.progress
+                )
+                lead = (car.limit_at(progress[0]), gap, closing)
             own = own_state(
                 car.speed,
                 car.accel,
                 car.heading,
                 car.x,
                 car.y,
-                car.progress(car.x, car.y),
+                progress,
                 car.route_end,
                 (st.time_s - car.t_start) / car.time_limit_s,
                 car.point if route else None,
+                lead,
             )
             rows.append(np.concatenate([z, own]))
         return np.stack(rows).astype(np.float32)

@@ -221,6 +221,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     meta = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
     meta["scenarios"] = [str(s) for s in cfg.scenarios]
     meta["out_dir"] = str(out)
+    if latest_checkpoint(ckpt_dir) is not None and (out / "config.json").exists():
+        # A run resumes with the reward it was trained with: its weights are in its config.json
+        # (a weight missing there, from before it existed, had its default).
+        was = {**asdict(RewardWeights()), **json.loads((out / "config.json").read_text()).get("weights", {})}
+        changed = sorted(k for k, v in asdict(cfg.weights).items() if was.get(k) != v)
+        if changed:
+            raise ValueError(
+                f"{out}: trained with reward weights {', '.join(f'{k}={was.get(k)}' for k in changed)}; "
+                "resume it with the same weights (or train a new run)"
+            )
     (out / "config.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
 
     configs = cfg.env_configs()

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from service.contract.errors import BadInput
-from sim_client.cli_common import OBSERVATION_CHOICES, add_episode_limit, unit
+from sim_client.cli_common import OBSERVATION_CHOICES, SPEED_CAP_HELP, add_episode_limit, positive_float, unit
 
 __all__ = ["add_evaluation_stress", "evaluate", "register"]
 
@@ -69,8 +69,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=OBSERVATION_CHOICES,
         default="latent",
         help="latent: the served encoder's latent (the paper); state: nearest vehicles (no encoder); "
-        "+route: the own state also gives the route 10, 25 and 50 m ahead",
+        "+route: the own state also gives the route 10, 25 and 50 m ahead; +route+lead: and the lane's speed "
+        "limit and the vehicle ahead along the route (gap, closing speed)",
     )
+    t.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
     t.add_argument(
         "--no-normalize",
         action="store_true",
@@ -159,6 +161,7 @@ def scenario_dirs(paths: list[Path]) -> list[Path]:
 
 
 def _train(args: argparse.Namespace) -> int:
+    from sim_client.env import RewardWeights
     from sim_client.rl import TrainConfig, train
 
     scen = scenario_dirs(args.scenarios)
@@ -177,6 +180,7 @@ def _train(args: argparse.Namespace) -> int:
         observation=args.observation,
         normalize_observation=not args.no_normalize,
         normalize_reward=not args.no_normalize,
+        weights=RewardWeights(speed_cap=args.speed_cap),
         n_envs=args.n_envs,
         executor=args.executor,
         ray_address=args.address,

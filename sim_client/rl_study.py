@@ -21,14 +21,14 @@ from __future__ import annotations
 
 import json
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Literal
 
-from sim_client.env import METRICS, Metric, Observation
+from sim_client.env import METRICS, Metric, Observation, RewardWeights
 from sim_client.rl import DEFAULT_TRAINING_SCENARIOS, EpisodeRecord, EpisodeTask, TrainConfig, run_episode, train
 from sim_client.stress import FAMILIES
 
@@ -41,6 +41,7 @@ __all__ = [
     "plan_episodes",
     "plan_trainings",
     "prepare_catalogues",
+    "risk_gammas",
     "run_study",
 ]
 
@@ -64,6 +65,12 @@ class StudyConfig:
     timesteps: int = 50_000  # decision steps per training (the same for every metric)
     observation: Observation = "latent"  # sim_client.env.OBSERVATIONS
     normalize: bool = True  # VecNormalize of observations and returns (TrainConfig), the same for every metric
+    speed_cap: float | None = None  # RewardWeights.speed_cap in training, the same for every metric
+    # Each metric's gamma set so that its risk costs SUMO's driver this share of its progress pay on the
+    # training scenarios (sim_client.risk_calibration, OUT/risk_calibration.json); None: gamma 1 for all.
+    risk_share: float | None = None
+    calibration_episodes: int = 3  # per training scenario, at the training level
+    calibration_seed: int = 500  # the first calibration episode's seed (apart from eval_seed's)
     train_level: str = "free"
     n_envs: int = 1
     train_executor: Literal["local", "batched", "ray"] = "local"
@@ -142,7 +149,10 @@ def prepare_catalogues(cfg: StudyConfig) -> tuple[list[Path], list[Path]]:
     return train_dirs, hold_dirs
 
 
-def plan_trainings(cfg: StudyConfig, train_dirs: Sequence[Path]) -> list[TrainConfig]:
+def plan_trainings(
+    cfg: StudyConfig, train_dirs: Sequence[Path], gammas: Mapping[str, float] | None = None
+) -> list[TrainConfig]:
+    """Every metric x seed's training; `gammas`: each metric's risk weight (default 1 for all)."""
     return [
         TrainConfig(
             metric=m,
@@ -156,6 +166,7 @@ def plan_trainings(cfg: StudyConfig, train_dirs: Sequence[Path]) -> list[TrainCo
             observation=cfg.observation,
             normalize_observation=cfg.normalize,
             normalize_reward=cfg.normalize,
+            weights=RewardWeights(gamma=(gammas or {}).get(m, 1.0), speed_cap=cfg.speed_cap),
             n_envs=cfg.n_envs,
             executor=cfg.train_executor,
             n_steps=cfg.n_steps,
@@ -166,6 +177,25 @@ def plan_trainings(cfg: StudyConfig, train_dirs: Sequence[Path]) -> list[TrainCo
         for m in cfg.metrics
         for k in range(cfg.seeds)
     ]
+
+
+def risk_gammas(cfg: StudyConfig, train_dirs: Sequence[Path], log: Callable[[str], None] = print) -> dict[str, float]:
+    """The study's calibrated risk weights (cfg.risk_share set), measured once into OUT/risk_calibration.json."""
+    from sim_client.risk_calibration import CalibrationInputs, calibrated_gammas
+
+    assert cfg.risk_share is not None
+    inputs = CalibrationInputs(
+        share=cfg.risk_share,
+        scenarios=tuple(str(d) for d in train_dirs),
+        level=cfg.train_level,
+        episodes=cfg.calibration_episodes,
+        seed=cfg.calibration_seed,
+        warmup_s=cfg.warmup_s,
+        max_episode_s=cfg.max_episode_s,
+    )
+    gammas = calibrated_gammas(inputs, cfg.out / "risk_calibration.json", cfg.server_url, cfg.api_key, cfg.metrics, log)
+    log("pora rl study: risk weights " + ", ".join(f"{m} {g:.3g}" for m, g in gammas.items()))
+    return gammas
 
 
 def _done_steps(run: Path) -> int:
@@ -311,6 +341,8 @@ def run_study(
     report = StudyRun()
     train_dirs, hold_dirs = prepare_catalogues(cfg)
     trainings = plan_trainings(cfg, train_dirs)
+    if not tables_only and train_missing and cfg.risk_share is not None and not all(map(_finished, trainings)):
+        trainings = plan_trainings(cfg, train_dirs, risk_gammas(cfg, train_dirs, log))
     if not tables_only and train_missing:
         for i, tc in enumerate(trainings, 1):
             name = tc.out_dir.name

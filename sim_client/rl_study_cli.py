@@ -9,7 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from service.contract.errors import BadInput
-from sim_client.cli_common import OBSERVATION_CHOICES, positive_float, positive_int, unit
+from sim_client.cli_common import OBSERVATION_CHOICES, SPEED_CAP_HELP, positive_float, positive_int, unit
 from sim_client.env import METRICS
 from sim_client.rl import DEFAULT_TRAINING_SCENARIOS
 from sim_client.rl_study import SECTIONS
@@ -96,7 +96,17 @@ def add_parser(rsub: argparse._SubParsersAction) -> None:
         "--observation",
         choices=OBSERVATION_CHOICES,
         default="latent",
-        help="latent: the frozen encoder's (default); +route: the own state also gives the route ahead",
+        help="latent: the frozen encoder's (default); +route: the own state also gives the route ahead; "
+        "+route+lead: and the lane's speed limit and the vehicle ahead along the route (gap, closing speed)",
+    )
+    g.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
+    g.add_argument(
+        "--risk-share",
+        type=positive_float,
+        default=None,
+        help="set each metric's risk weight gamma so that its risk costs SUMO's driver this share of its "
+        "progress pay on the training scenarios (e.g. 0.25; measured once, OUT/risk_calibration.json); "
+        "default: gamma 1 for every metric, whatever its scale",
     )
     g.add_argument(
         "--no-normalize",
@@ -197,6 +207,8 @@ def _study(args: argparse.Namespace) -> int:
         timesteps=args.timesteps,
         observation=args.observation,
         normalize=not args.no_normalize,
+        speed_cap=args.speed_cap,
+        risk_share=args.risk_share,
         train_level=args.train_level,
         n_envs=args.n_envs,
         train_executor=args.train_executor,
