@@ -7,9 +7,11 @@ density (urban: PORA's charge exceeds the progress, so a controller that stands 
 that drives; docs/results/rl_study.md, "Sixth sitting"). Calibrated, every metric charges the reference
 driver `share` of its progress pay,
 
-    gamma_m = share * sum(w_p * progress_m) / sum(R_m)   over SUMO's driver's decision steps,
+    gamma_m = share / mean_s( sum(R_m) / sum(w_p * progress_m) )
 
-so the metrics differ in where along a drive their penalty falls, not in how much it is on average.
+the sums over SUMO's driver's decision steps in training scenario s, the mean over the scenarios (each
+counts once: pooled, the highway's 3 km routes would set the weight and leave the urban charge above
+the pay), so the metrics differ in where along a drive their penalty falls, not in how much it is on average.
 The episodes are the training scenarios at the training level (never a holdout city); the numbers are
 kept in a JSON file beside the study and reused while its inputs are the same.
 """
@@ -28,17 +30,20 @@ from sim_client.env import METRICS, EnvConfig, Metric, PoraDrivingEnv
 __all__ = ["CalibrationInputs", "calibrated_gammas", "reference_risk", "risk_weights"]
 
 
-def risk_weights(share: float, progress_pay: float, risk_sums: dict[str, float]) -> dict[str, float]:
-    """gamma per metric: `share * progress_pay / risk_sum` (progress_pay the reference driver's summed
-    progress reward, risk_sums each metric's summed risk over the same steps)."""
+def risk_weights(share: float, per_scenario: Sequence[tuple[float, dict[str, float]]]) -> dict[str, float]:
+    """gamma per metric: `share / mean_s(risk_sum_s / progress_pay_s)`; per_scenario: for each scenario
+    the reference driver's summed progress reward and each metric's summed risk over the same steps."""
     if not share > 0.0:
         raise ValueError(f"risk share: {share}; must be > 0")
-    if not progress_pay > 0.0:
-        raise ValueError(f"the reference driver was paid no progress ({progress_pay}): nothing to calibrate on")
-    bad = [m for m, v in risk_sums.items() if not v > 0.0]
+    if not per_scenario:
+        raise ValueError("no reference episodes to calibrate on")
+    if any(not pay > 0.0 for pay, _ in per_scenario):
+        raise ValueError("the reference driver was paid no progress in a scenario: nothing to calibrate on")
+    ratio = {m: float(np.mean([sums[m] / pay for pay, sums in per_scenario])) for m in per_scenario[0][1]}
+    bad = [m for m, v in ratio.items() if not v > 0.0]
     if bad:
         raise ValueError(f"no risk from {', '.join(bad)} on the reference driver's episodes: its gamma is unbounded")
-    return {m: share * progress_pay / v for m, v in risk_sums.items()}
+    return {m: share / v for m, v in ratio.items()}
 
 
 @dataclass(frozen=True)
@@ -130,17 +135,20 @@ def calibrated_gammas(
         f"({len(inputs.scenarios)} scenarios x {inputs.episodes} episodes)"
     )
     rows = reference_risk(inputs, server_url, api_key)
-    pay = sum(float(r["progress_pay"]) for r in rows)
-    sums: dict[str, float] = {m: float(sum(float(r[f"risk_{m}"]) for r in rows)) for m in METRICS}
-    gamma = risk_weights(inputs.share, pay, sums)
+    per: dict[str, tuple[float, dict[str, float]]] = {}
+    for name in dict.fromkeys(str(r["scenario"]) for r in rows):
+        mine = [r for r in rows if r["scenario"] == name]
+        per[name] = (
+            float(sum(float(r["progress_pay"]) for r in mine)),
+            {m: float(sum(float(r[f"risk_{m}"]) for r in mine)) for m in METRICS},
+        )
+    gamma = risk_weights(inputs.share, list(per.values()))
     path.write_text(
         json.dumps(
             {
                 "inputs": asdict(inputs),
                 "gamma": gamma,
-                "progress_pay": pay,
-                "risk_sums": sums,
-                "risk_per_progress": {m: v / pay for m, v in sums.items()},
+                "risk_per_progress": {n: {m: v / pay for m, v in sums.items()} for n, (pay, sums) in per.items()},
                 "episodes": rows,
             },
             indent=2,
