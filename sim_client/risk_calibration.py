@@ -1,11 +1,10 @@
 """Each metric's risk weight gamma, set so that its risk costs SUMO's driver the same share of its progress.
 
 With one gamma for every metric (the paper's `r = -alpha T - delta C - gamma R`), the metrics' scales
-decide the comparison: on the study's training scenarios SUMO's own driver, who arrives, is charged
-about 0.47 reward units of PORA risk per unit of progress it is paid and 0.05-0.09 of TTC-1, TTC-2 or
-density (urban: PORA's charge exceeds the progress, so a controller that stands is paid as well as one
-that drives; docs/results/rl_study.md, "Sixth sitting"). Calibrated, every metric charges the reference
-driver `share` of its progress pay,
+decide the comparison: on the study's urban training scenario PORA's risk charges SUMO's own driver, who
+arrives, about as much as its progress is paid, TTC-2's a tenth of it (docs/results/rl_study.md, "Sixth
+sitting"), so under PORA a controller that stands is paid about as well as one that drives.
+Calibrated, every metric charges the reference driver `share` of its progress pay,
 
     gamma_m = share / mean_s( sum(R_m) / sum(w_p * progress_m) )
 

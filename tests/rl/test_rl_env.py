@@ -192,3 +192,102 @@ def test_the_route_observation_gives_the_route_ahead_in_the_av_frame(server, cat
         env.close()
     with pytest.raises(ValueError, match="observation: 'lidar'"):
         _env(server, catalogue["gen-signalised-4way"], observation="lidar")
+
+
+def _reference_leader(env: PoraDrivingEnv) -> tuple[float, float] | None:
+    """`route_leader` the slow, obvious way: every vehicle projected onto the route resampled every
+    2 cm (nearest sample: s, and the left offset from the local direction), the nearest ahead within
+    1.8 m of it and 100 m; None when none is (the observation then reads 100 m and 0 m/s)."""
+    from sim_client.env import AV_ID
+
+    grid = np.arange(0.0, env.route_s[-1], 0.02)
+    gx, gy = np.interp(grid, env.route_s, env._route_x), np.interp(grid, env.route_s, env._route_y)
+
+    def project(x: float, y: float) -> tuple[float, float, float]:
+        k = int(np.argmin(np.hypot(gx - x, gy - y)))
+        j = min(k, len(grid) - 2)
+        d = np.array([gx[j + 1] - gx[j], gy[j + 1] - gy[j]])
+        left = float(d[0] * (y - gy[k]) - d[1] * (x - gx[k])) / float(np.hypot(*d))
+        return float(grid[k]), left, float(np.arctan2(d[1], d[0]))
+
+    st = env._history[-1]
+    s_av = project(env.x, env.y)[0]
+    best: tuple[float, float] | None = None
+    for i, vid in enumerate(st.ids):
+        if vid == AV_ID:
+            continue
+        s, left, direction = project(float(st.xy[i, 0]), float(st.xy[i, 1]))
+        gap = s - s_av - 0.5 * (env.cfg.av_length_m + float(st.length[i]))
+        if s > s_av and abs(left) <= 1.8 and gap < 100.0 and (best is None or gap < best[0]):
+            best = (gap, env.speed - float(st.speed[i]) * float(np.cos(st.heading[i] - direction)))
+    return best
+
+
+def test_the_lead_observation_gives_the_speed_limit_and_the_vehicle_ahead_along_the_route(server, catalogue) -> None:
+    """`+route+lead`: the own state ends with the lane's speed limit and the gap to and closing speed on
+    the nearest vehicle ahead along the route, as a brute-force projection over the resampled route
+    gives them (2 cm samples: the gap to within a few cm), on highway traffic where leaders come and go."""
+    from sim_client.env import LEAD_RANGE_M, ROUTE_PREVIEW_M
+
+    env = _env(server, catalogue["gen-highway-3lane"], metric=None, observation="state+route+lead", max_episode_s=40.0)
+    try:
+        obs, _ = env.reset(seed=3)
+        assert obs.shape == env.observation_space.shape == (4 * 8 + 6 + 2 * len(ROUTE_PREVIEW_M) + 3,)
+        seen = 0
+        for _ in range(60):
+            lane_limit = env.net.getLane(libsumo_lane(env)).getSpeed() if libsumo_lane(env) else None
+            limit, gap, closing = float(obs[-3]) * 20.0, float(obs[-2]) * LEAD_RANGE_M, float(obs[-1]) * 20.0
+            assert limit == pytest.approx(env._limit_at(env._route_progress(env.x, env.y)[0]), abs=1e-5)
+            if lane_limit is not None:
+                assert limit == pytest.approx(lane_limit, abs=1e-5)
+            want = _reference_leader(env)
+            if want is None:
+                assert (gap, closing) == (pytest.approx(LEAD_RANGE_M), 0.0)
+            else:
+                seen += 1
+                assert gap == pytest.approx(max(want[0], 0.0), abs=0.05)
+                assert closing == pytest.approx(want[1], abs=1e-3)
+            obs, _r, term, trunc, _ = env.step(np.array([0.6, 0.0], dtype=np.float32))
+            if term or trunc:
+                break
+        assert seen > 5, "no vehicle ahead along the route in the episode: the comparison did not run"
+    finally:
+        env.close()
+
+
+def libsumo_lane(env: PoraDrivingEnv) -> str:
+    """The lane SUMO has the AV on ("" inside a junction): its speed limit is the observation's."""
+    import libsumo
+
+    from sim_client.env import AV_ID
+
+    lane = libsumo.vehicle.getLaneID(AV_ID)
+    return "" if lane.startswith(":") else lane
+
+
+def test_the_speed_cap_pays_progress_up_to_the_lanes_limit(server, catalogue) -> None:
+    """RewardWeights.speed_cap: at full throttle on the urban road (13.9 m/s), the progress paid is the
+    metres gained until the AV passes the limit and cap x limit x 0.5 s after; the motion is the same."""
+    from sim_client.env import RewardWeights
+
+    env = _env(
+        server,
+        catalogue["gen-signalised-4way"],
+        metric=None,
+        max_episode_s=20.0,
+        weights=RewardWeights(speed_cap=1.0),
+    )
+    try:
+        env.reset(seed=3)
+        capped = 0
+        for _ in range(30):
+            limit = env._limit_at(env.s_best)
+            _obs, _r, term, trunc, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+            paid = info["reward_terms"]["progress"] / env.cfg.weights.progress
+            assert paid == pytest.approx(min(info["progress_m"], limit * env.cfg.decision_dt_s), rel=1e-12)
+            capped += info["progress_m"] > limit * env.cfg.decision_dt_s + 0.01
+            if term or trunc:
+                break
+        assert capped >= 3, "the AV never drove faster than the limit: the cap was not exercised"
+    finally:
+        env.close()

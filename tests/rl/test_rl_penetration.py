@@ -56,7 +56,8 @@ def test_half_penetration_drives_about_half_the_cars(server: Server, catalogue: 
         level="free",
         server_url=server.url,
         metric=None,
-        observation="state+route",  # each car's own state with its own route ahead, in the AV's layout
+        # each car's own state with its own route ahead, speed limit and leader, in the AV's layout
+        observation="state+route+lead",
         warmup_s=30.0,
         max_episode_s=10.0,
         sumo_states="all",
@@ -97,6 +98,9 @@ def test_half_penetration_drives_about_half_the_cars(server: Server, catalogue: 
         assert all(c.shape == (len(c), env.observation_space.shape[0]) for c in calls)
         assert sum(len(c) for c in calls) == counts.decisions
         assert any(len(np.unique(c, axis=0)) == len(c) > 1 for c in calls)
+        # Each car reads its own leader along its own route: some had one within range, at different gaps.
+        gaps = np.concatenate([c[:, -2] for c in calls])
+        assert (gaps < 1.0).any() and len(np.unique(gaps)) > 2
         assert trunc and info["penetration"]["controlled"] == counts.controlled
     finally:
         env.close()

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from rl_helpers import build_straight_road
 
+from sim_client.env import RewardWeights
 from sim_client.rl import NORMALIZER_FILE, TrainConfig, latest_checkpoint, load_normalizer, normalizer_path, train
 
 
@@ -79,6 +80,9 @@ def test_ppo_learns_to_brake_behind_a_slow_vehicle(server, tmp_path) -> None:
                 **{**cfg.__dict__, "timesteps": 1536, "normalize_observation": False, "normalize_reward": False}
             )
         )
+    # Nor does it resume with another reward: its weights are in its config.json.
+    with pytest.raises(ValueError, match=r"trained with reward weights speed_cap=None"):
+        train(TrainConfig(**{**cfg.__dict__, "timesteps": 1536, "weights": RewardWeights(speed_cap=1.0)}))
 
 
 def test_a_checkpoints_statistics_sit_beside_it_under_sb3s_name() -> None:
