@@ -74,6 +74,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     t.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
     t.add_argument(
+        "--risk-weight",
+        type=positive_float,
+        default=1.0,
+        help="gamma, the weight of the metric's risk per decision step (default 1; `pora rl study --risk-share` "
+        "calibrates one per metric on SUMO's driver and writes it to OUT/risk_calibration.json)",
+    )
+    t.add_argument(
         "--no-normalize",
         action="store_true",
         help="train on the raw observations and rewards (default: SB3's VecNormalize on both, its statistics "
@@ -180,7 +187,7 @@ def _train(args: argparse.Namespace) -> int:
         observation=args.observation,
         normalize_observation=not args.no_normalize,
         normalize_reward=not args.no_normalize,
-        weights=RewardWeights(speed_cap=args.speed_cap),
+        weights=RewardWeights(gamma=args.risk_weight, speed_cap=args.speed_cap),
         n_envs=args.n_envs,
         executor=args.executor,
         ray_address=args.address,

@@ -108,7 +108,7 @@ def test_a_crash_does_not_dodge_the_route_left(server, tmp_path) -> None:
 
 def test_train_prints_a_check_episode_with_completion_and_speed(server, tmp_path, capsys) -> None:
     """`pora rl train` ends with a check episode per scenario: route completion and mean speed
-    beside the conflicts, printed and kept in check.json."""
+    beside the conflicts, printed and kept in check.json; its reward options reach the run."""
     import json
 
     from service.cli.main import main
@@ -139,9 +139,16 @@ def test_train_prints_a_check_episode_with_completion_and_speed(server, tmp_path
             "5",
             "--max-episode-s",
             "10",
+            "--speed-cap",
+            "1.2",
+            "--risk-weight",
+            "0.5",
         ]
     )
     assert code == 0
+    # The reward options reach the run (and its config.json, which a resume is checked against).
+    weights = json.loads((out / "config.json").read_text())["weights"]
+    assert weights["speed_cap"] == 1.2 and weights["gamma"] == 0.5
     checks = json.loads((out / "check.json").read_text())
     assert len(checks) == 1 and checks[0]["scenario"] == "straight"
     c = checks[0]
