@@ -14,6 +14,7 @@ from sim_client.demand import LEVELS
 
 __all__ = [
     "OBSERVATION_CHOICES",
+    "SCENARIO_CHOICE_HELP",
     "SPEED_CAP_HELP",
     "add_episode_limit",
     "guard",
@@ -26,6 +27,11 @@ __all__ = [
 # sim_client.env.OBSERVATIONS, spelled out so that --help imports no SUMO (tests/rl/test_rl_env.py
 # checks that the two agree).
 OBSERVATION_CHOICES = ("latent", "state", "latent+route", "state+route", "latent+route+lead", "state+route+lead")
+SCENARIO_CHOICE_HELP = (
+    "how each training episode's scenario is chosen: episodes (each alike, the default) or steps (the one "
+    "with the fewest decision steps so far: each scenario the same share of the experience; the highway's "
+    "3 km episodes are otherwise most of it)"
+)
 SPEED_CAP_HELP = (
     "pay progress only up to this x the lane's speed limit (RewardWeights.speed_cap; e.g. 1.0: driving "
     "faster than the limit earns nothing more; default: every metre pays); a run resumes only with its own"

@@ -47,21 +47,36 @@ __all__ = [
 DEFAULT_TRAINING_SCENARIOS: tuple[str, ...] = ("gen-signalised-4way", "gen-highway-3lane")
 
 
-class MultiScenarioEnv(gym.Env[np.ndarray, np.ndarray]):
-    """Each episode in one of several scenarios (chosen by the env's own seeded RNG); `client`,
-    if given, makes every scenario's server calls (a broker's, in a batched vector env)."""
+ScenarioChoice = Literal["episodes", "steps"]
 
-    def __init__(self, configs: Sequence[EnvConfig], client: ScoringClient | None = None):
+
+class MultiScenarioEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Each episode in one of several scenarios, chosen by the env's own seeded RNG: `choice`
+    "episodes" draws each episode's uniformly; "steps" takes the scenario that has had the fewest
+    decision steps so far (ties drawn), so that every scenario gets the same share of the experience.
+    Why "steps": a 3 km highway episode is 200-250 decision steps and an urban one 25-160, so with
+    episodes drawn alike the junction was about a tenth of what a controller learned from
+    (docs/results/rl_study.md, "Sixth sitting"). `client`, if given, makes every scenario's server
+    calls (a broker's, in a batched vector env)."""
+
+    def __init__(
+        self, configs: Sequence[EnvConfig], client: ScoringClient | None = None, choice: ScenarioChoice = "episodes"
+    ):
         super().__init__()
         if not configs:
             raise ValueError("no scenarios")
+        if choice not in ("episodes", "steps"):
+            raise ValueError(f"scenario choice: {choice!r}; one of episodes, steps")
         self.configs = list(configs)
+        self.choice = choice
+        self.steps_in = [0] * len(self.configs)  # decision steps taken in each scenario by this env
         self.client = client
         self.envs: dict[int, PoraDrivingEnv] = {}
         first = self._env(0)
         self.observation_space = first.observation_space
         self.action_space = first.action_space
         self.current: PoraDrivingEnv = first
+        self.index = 0
 
     def _env(self, i: int) -> PoraDrivingEnv:
         if i not in self.envs:
@@ -70,13 +85,20 @@ class MultiScenarioEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        i = int(self.np_random.integers(len(self.configs)))
+        if self.choice == "steps":
+            fewest = min(self.steps_in)
+            ties = [k for k, n in enumerate(self.steps_in) if n == fewest]
+            i = ties[int(self.np_random.integers(len(ties)))]
+        else:
+            i = int(self.np_random.integers(len(self.configs)))
+        self.index = i
         if self.current is not self._env(i):
             self.current._close_session()  # libsumo: one simulation per process
         self.current = self._env(i)
         return self.current.reset(seed=int(self.np_random.integers(0, 2**31 - 1)), options=options)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self.steps_in[self.index] += 1
         return self.current.step(action)
 
     def close(self) -> None:
@@ -90,6 +112,9 @@ class TrainConfig:
 
     metric: Metric = "pora"  # the risk R in the reward
     scenarios: list[Path] = field(default_factory=list)  # catalogue folders
+    # How each episode's scenario is chosen (MultiScenarioEnv): "episodes" alike, or "steps": the one
+    # with the fewest decision steps so far, so each scenario is the same share of the experience.
+    scenario_choice: ScenarioChoice = "episodes"
     level: str = "free"  # demand level
     timesteps: int = 20_000  # decision steps in total (0.5 s each)
     seed: int = 0
@@ -188,7 +213,7 @@ def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
     return best
 
 
-def make_env(configs: list[EnvConfig], seed: int) -> Callable[..., gym.Env]:
+def make_env(configs: list[EnvConfig], seed: int, choice: ScenarioChoice = "episodes") -> Callable[..., gym.Env]:
     """A picklable thunk building a monitored multi-scenario env, seeded, for any vector env:
     called with no argument (SB3's, Ray's) it makes its own server connections; called with a
     client (BatchedVecEnv's broker) it makes its calls through that one."""
@@ -196,7 +221,7 @@ def make_env(configs: list[EnvConfig], seed: int) -> Callable[..., gym.Env]:
     def thunk(client: ScoringClient | None = None) -> gym.Env:
         from stable_baselines3.common.monitor import Monitor
 
-        env = Monitor(MultiScenarioEnv(configs, client=client), info_keywords=())
+        env = Monitor(MultiScenarioEnv(configs, client=client, choice=choice), info_keywords=())
         env.reset(seed=seed)
         return env
 
@@ -234,7 +259,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     (out / "config.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
 
     configs = cfg.env_configs()
-    thunks = [make_env(configs, cfg.seed * 1000 + i) for i in range(cfg.n_envs)]
+    thunks = [make_env(configs, cfg.seed * 1000 + i, cfg.scenario_choice) for i in range(cfg.n_envs)]
     vec: VecEnv
     if cfg.executor == "ray":
         from sim_client.ray_vec_env import RayVecEnv

@@ -11,7 +11,14 @@ from pathlib import Path
 from typing import Any
 
 from service.contract.errors import BadInput
-from sim_client.cli_common import OBSERVATION_CHOICES, SPEED_CAP_HELP, add_episode_limit, positive_float, unit
+from sim_client.cli_common import (
+    OBSERVATION_CHOICES,
+    SCENARIO_CHOICE_HELP,
+    SPEED_CAP_HELP,
+    add_episode_limit,
+    positive_float,
+    unit,
+)
 
 __all__ = ["add_evaluation_stress", "evaluate", "register"]
 
@@ -73,6 +80,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "limit and the vehicle ahead along the route (gap, closing speed)",
     )
     t.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
+    t.add_argument("--scenario-choice", choices=("episodes", "steps"), default="episodes", help=SCENARIO_CHOICE_HELP)
     t.add_argument(
         "--risk-weight",
         type=positive_float,
@@ -188,6 +196,7 @@ def _train(args: argparse.Namespace) -> int:
         normalize_observation=not args.no_normalize,
         normalize_reward=not args.no_normalize,
         weights=RewardWeights(gamma=args.risk_weight, speed_cap=args.speed_cap),
+        scenario_choice=args.scenario_choice,
         n_envs=args.n_envs,
         executor=args.executor,
         ray_address=args.address,

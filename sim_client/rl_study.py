@@ -29,7 +29,15 @@ from pathlib import Path
 from typing import Any, Literal
 
 from sim_client.env import METRICS, Metric, Observation, RewardWeights
-from sim_client.rl import DEFAULT_TRAINING_SCENARIOS, EpisodeRecord, EpisodeTask, TrainConfig, run_episode, train
+from sim_client.rl import (
+    DEFAULT_TRAINING_SCENARIOS,
+    EpisodeRecord,
+    EpisodeTask,
+    ScenarioChoice,
+    TrainConfig,
+    run_episode,
+    train,
+)
 from sim_client.stress import FAMILIES
 
 __all__ = [
@@ -66,6 +74,7 @@ class StudyConfig:
     observation: Observation = "latent"  # sim_client.env.OBSERVATIONS
     normalize: bool = True  # VecNormalize of observations and returns (TrainConfig), the same for every metric
     speed_cap: float | None = None  # RewardWeights.speed_cap in training, the same for every metric
+    scenario_choice: ScenarioChoice = "episodes"  # TrainConfig.scenario_choice, the same for every metric
     # Each metric's gamma set so that its risk costs SUMO's driver this share of its progress pay on the
     # training scenarios (sim_client.risk_calibration, OUT/risk_calibration.json); None: gamma 1 for all.
     risk_share: float | None = None
@@ -167,6 +176,7 @@ def plan_trainings(
             normalize_observation=cfg.normalize,
             normalize_reward=cfg.normalize,
             weights=RewardWeights(gamma=(gammas or {}).get(m, 1.0), speed_cap=cfg.speed_cap),
+            scenario_choice=cfg.scenario_choice,
             n_envs=cfg.n_envs,
             executor=cfg.train_executor,
             n_steps=cfg.n_steps,

@@ -9,7 +9,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 from service.contract.errors import BadInput
-from sim_client.cli_common import OBSERVATION_CHOICES, SPEED_CAP_HELP, positive_float, positive_int, unit
+from sim_client.cli_common import (
+    OBSERVATION_CHOICES,
+    SCENARIO_CHOICE_HELP,
+    SPEED_CAP_HELP,
+    positive_float,
+    positive_int,
+    unit,
+)
 from sim_client.env import METRICS
 from sim_client.rl import DEFAULT_TRAINING_SCENARIOS
 from sim_client.rl_study import SECTIONS
@@ -100,6 +107,7 @@ def add_parser(rsub: argparse._SubParsersAction) -> None:
         "+route+lead: and the lane's speed limit and the vehicle ahead along the route (gap, closing speed)",
     )
     g.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
+    g.add_argument("--scenario-choice", choices=("episodes", "steps"), default="episodes", help=SCENARIO_CHOICE_HELP)
     g.add_argument(
         "--risk-share",
         type=positive_float,
@@ -208,6 +216,7 @@ def _study(args: argparse.Namespace) -> int:
         observation=args.observation,
         normalize=not args.no_normalize,
         speed_cap=args.speed_cap,
+        scenario_choice=args.scenario_choice,
         risk_share=args.risk_share,
         train_level=args.train_level,
         n_envs=args.n_envs,

@@ -291,3 +291,54 @@ def test_the_speed_cap_pays_progress_up_to_the_lanes_limit(server, catalogue) ->
         assert capped >= 3, "the AV never drove faster than the limit: the cap was not exercised"
     finally:
         env.close()
+
+
+def test_choosing_scenarios_by_steps_gives_each_the_same_share_of_the_experience(server, catalogue) -> None:
+    """MultiScenarioEnv(choice="steps"): each episode in the scenario with the fewest decision steps so
+    far, so a scenario whose episodes are 4x longer (here 20 s against 5 s limits) is drawn about a
+    quarter as often and the steps stay within one episode of even; "episodes" draws both alike."""
+    from sim_client.rl import MultiScenarioEnv
+
+    cfgs = [
+        EnvConfig(
+            scenario_dir=catalogue["gen-highway-3lane"],
+            server_url=server.url,
+            level="free",
+            observation="state",
+            metric=None,
+            warmup_s=10.0,
+            max_episode_s=20.0,
+        ),
+        EnvConfig(
+            scenario_dir=catalogue["gen-signalised-4way"],
+            server_url=server.url,
+            level="free",
+            observation="state",
+            metric=None,
+            warmup_s=10.0,
+            max_episode_s=5.0,
+        ),
+    ]
+    env = MultiScenarioEnv(cfgs, choice="steps")
+    try:
+        env.reset(seed=7)
+        picks, longest = [], 0
+        for _ in range(10):
+            picks.append(env.index)
+            before = list(env.steps_in)
+            assert env.steps_in[env.index] == min(before)  # the scenario behind is the one chosen
+            n = 0
+            while True:
+                _o, _r, term, trunc, _ = env.step(np.array([0.2, 0.0], dtype=np.float32))
+                n += 1
+                if term or trunc:
+                    break
+            longest = max(longest, n)
+            assert env.steps_in[picks[-1]] == before[picks[-1]] + n
+            env.reset()
+        assert abs(env.steps_in[0] - env.steps_in[1]) <= longest
+        assert picks.count(1) >= 2 * picks.count(0), picks  # the short-episode scenario, more often
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="scenario choice: 'rounds'"):
+        MultiScenarioEnv(cfgs, choice="rounds")  # type: ignore[arg-type]
