@@ -253,50 +253,73 @@ def _message_to_dict(msg: Message) -> dict[str, Any]:
     """Proto -> the JSON body's shape: every field without presence, present optional ones, Points as [x, y].
 
     Hand-rolled rather than json_format.MessageToDict, which is several times slower on the
-    thousands of track and candidate states a planner request carries; those (scalar-only
-    messages) take the leaf path: one compiled converter call each (`_compile_leaf`).
+    thousands of track and candidate states a planner request carries: one compiled converter
+    per message type (`_compile_leaf`, `_compile_message`), so a message costs one call.
     """
-    plan = _plan(msg.DESCRIPTOR)
-    if plan.to_dict is not None:  # a leaf
-        return plan.to_dict(msg)
-    out: dict[str, Any] = {}
-    for f in plan.fields:
-        value = getattr(msg, f.name)
-        if f.columns:
-            if msg.HasField(f.name):  # the states as columns: JSON's field of that name holds them
-                out[f.name.removesuffix("_columns")] = columns_from_proto(value)
-            continue
-        if f.block:
-            if msg.HasField(f.name):  # the bytes as they came: one frombuffer at validation (schemas.StateBlock)
-                out[f.name] = {
-                    "ids": list(value.ids),
-                    "lengths": list(value.lengths),
-                    "encoding": "raw-f64",
-                    "data": value.raw_data,
-                }
-            continue
-        if f.absent_when_empty and not value:
-            continue
-        if f.points:
-            if value or f.name not in _OPTIONAL_POLYLINES:  # an empty boundary is an absent one
-                out[f.name] = [[p.x, p.y] for p in value]
-        elif f.is_map:
-            out[f.name] = dict(value)
-        elif f.repeated:
-            if not f.is_msg:
-                out[f.name] = list(value)
-            elif f.leaf and value:
-                convert = _plan(value[0].DESCRIPTOR).to_dict
-                assert convert is not None
-                out[f.name] = list(map(convert, value))
-            else:
-                out[f.name] = [_message_to_dict(v) for v in value]
+    return _converter(msg.DESCRIPTOR)(msg)
+
+
+_CONVERTERS: dict[str, Callable[[Message], dict[str, Any]]] = {}
+
+
+def _converter(desc: Descriptor) -> Callable[[Message], dict[str, Any]]:
+    fn = _CONVERTERS.get(desc.full_name)
+    if fn is None:
+        plan = _plan(desc)
+        fn = plan.to_dict if plan.to_dict is not None else _compile_message(desc, plan)
+        _CONVERTERS[desc.full_name] = fn
+    return fn
+
+
+def _compile_message(desc: Descriptor, plan: _Plan) -> Callable[[Message], dict[str, Any]]:
+    """A converter for one message type with message, repeated or special fields, written out once.
+
+    The same rules a walk over `plan.fields` would apply field by field (that walk is the reference
+    in tests/contract/test_proto_convert.py), decided here once per type instead of once per message:
+    a request's 32 participants each paid ~6 us for the walk's per-field branching (docs/server.md).
+    Nested messages convert through `_converter`, looked up once per field, not once per element, and
+    only when used, so recursive types compile too. Names come from the compiled descriptor.
+    """
+    lines = ["def to_dict(m):", "    d = {}"]
+    namespace: dict[str, Any] = {"_converter": _converter, "_columns": columns_from_proto}
+    for i, f in enumerate(plan.fields):
+        n = f.name
+        if not n.isidentifier():
+            raise ValueError(f"{desc.full_name}: field name {n!r} is not an identifier")
+        fd = desc.fields_by_name[n]
+        if f.is_msg and not f.is_map:
+            namespace[f"_T{i}"] = fd.message_type
+        if f.columns:  # the states as columns: JSON's field of that name holds them
+            lines += [f"    if m.HasField({n!r}):", f"        d[{n.removesuffix('_columns')!r}] = _columns(m.{n})"]
+        elif f.block:  # the bytes as they came: one frombuffer at validation (schemas.StateBlock)
+            lines += [
+                f"    if m.HasField({n!r}):",
+                f"        v = m.{n}",
+                f"        d[{n!r}] = {{'ids': list(v.ids), 'lengths': list(v.lengths), "
+                "'encoding': 'raw-f64', 'data': v.raw_data}",
+            ]
         elif f.presence:
-            if msg.HasField(f.name):
-                out[f.name] = _message_to_dict(value) if f.is_msg else value
+            value = f"_converter(_T{i})(m.{n})" if f.is_msg else f"m.{n}"
+            lines += [f"    if m.HasField({n!r}):", f"        d[{n!r}] = {value}"]
         else:
-            out[f.name] = value
-    return out
+            if f.points:
+                value = "[[p.x, p.y] for p in v]"
+            elif f.is_map:
+                value = "dict(v)"
+            elif f.repeated and f.is_msg:
+                value = f"list(map(_converter(_T{i}), v)) if v else []"
+            elif f.repeated:
+                value = "list(v)"
+            else:
+                value = "v"
+            # An empty boundary is an absent one; an empty `track` is one left to the block.
+            skip_empty = f.absent_when_empty or (f.points and n in _OPTIONAL_POLYLINES)
+            lines.append(f"    v = m.{n}")
+            lines += ["    if v:", f"        d[{n!r}] = {value}"] if skip_empty else [f"    d[{n!r}] = {value}"]
+    lines.append("    return d")
+    exec(compile("\n".join(lines), f"<proto_convert {desc.full_name}>", "exec"), namespace)
+    fn: Callable[[Message], dict[str, Any]] = namespace["to_dict"]
+    return fn
 
 
 def _fill(msg: Message, data: dict[str, Any]) -> None:

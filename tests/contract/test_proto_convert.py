@@ -4,15 +4,23 @@ build exactly the messages json_format builds, and read them back into equal bod
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import pytest
 from google.protobuf import json_format
+from google.protobuf.message import Message
 from pydantic import BaseModel
 
 from service.api.model_loader import load_model
 from service.contract.grpc_stubs import pora_pb2 as pb
-from service.contract.proto_convert import from_proto, request_from_proto, to_proto
+from service.contract.proto_convert import (
+    _message_to_dict,
+    columns_from_proto,
+    from_proto,
+    request_from_proto,
+    to_proto,
+)
 from service.contract.schemas import (
     HeatmapSet,
     HeatmapsRequest,
@@ -20,9 +28,11 @@ from service.contract.schemas import (
     PoraResponse,
     SurrogatesRequest,
     SurrogatesResponse,
+    in_block_form,
 )
 from tests.api.bodies import heatmaps_body, pora_body, surrogates_body
 from tests.api.protobodies import to_message
+from tests.api.test_columns import as_columns
 
 
 def _with_heatmaps() -> dict:
@@ -133,3 +143,78 @@ def test_packed_columns_that_fail_a_check_are_named_by_full_validation(
     with pytest.raises(ValidationError) as err:
         request_from_proto(msg, PoraRequest)
     assert any(e["field"].startswith(field) for e in field_errors(err.value.errors()))
+
+
+def _walk(msg: Message) -> dict[str, Any]:
+    """The slow, plain reference for `_message_to_dict`: the rules field by field, from the descriptor."""
+    out: dict[str, Any] = {}
+    for fd in msg.DESCRIPTOR.fields:
+        value = getattr(msg, fd.name)
+        kind = fd.message_type.full_name if fd.message_type is not None else None
+        if kind == "pora.v1.StateColumns":
+            if msg.HasField(fd.name):
+                out[fd.name.removesuffix("_columns")] = columns_from_proto(value)
+        elif kind == "pora.v1.StateBlock":
+            if msg.HasField(fd.name):
+                out[fd.name] = {
+                    "ids": list(value.ids),
+                    "lengths": list(value.lengths),
+                    "encoding": "raw-f64",
+                    "data": value.raw_data,
+                }
+        elif fd.full_name == "pora.v1.Participant.track" and not value:
+            pass  # left to the scene's tracks_block
+        elif kind == "pora.v1.Point":
+            if value or fd.name not in ("left_boundary", "right_boundary"):
+                out[fd.name] = [[p.x, p.y] for p in value]
+        elif fd.message_type is not None and fd.message_type.GetOptions().map_entry:
+            out[fd.name] = dict(value)
+        elif fd.is_repeated:
+            out[fd.name] = [_walk(v) for v in value] if kind else list(value)
+        elif fd.has_presence:
+            if msg.HasField(fd.name):
+                out[fd.name] = _walk(value) if kind else value
+        else:
+            out[fd.name] = value
+    return out
+
+
+def _plain(x: Any) -> Any:
+    """Arrays as lists (and floats as they are) so that nested dicts compare with ==."""
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return ["nan" if v != v else v for v in x.tolist()]
+    return x
+
+
+def _every_form() -> list[Message]:
+    body = pora_body(3, params={"beta": 0.5})
+    body["scene"]["participants"][1]["track"][0].pop("vx")
+    objects = PoraRequest.model_validate(body)
+    columns = PoraRequest.model_validate(as_columns(body, every=True))
+    engine = load_model("kinematic").engine
+    return [
+        to_proto(objects, pb.PoraRequest),
+        to_proto(columns, pb.PoraRequest),
+        to_proto(in_block_form(objects), pb.PoraRequest),
+        to_proto(PoraRequest.model_validate(_with_heatmaps()), pb.PoraRequest),
+        to_proto(SurrogatesRequest.model_validate(surrogates_body(2, metrics=["ttc1"])), pb.SurrogatesRequest),
+        to_proto(HeatmapsRequest.model_validate(heatmaps_body(steps=3)), pb.HeatmapsRequest),
+        to_proto(engine.pora(objects), pb.PoraResponse),
+        to_proto(engine.surrogates(SurrogatesRequest.model_validate(surrogates_body(2))), pb.SurrogatesResponse),
+        pb.PoraRequest(),  # nothing set: optional fields stay absent, repeated ones empty
+    ]
+
+
+def test_compiled_converters_give_what_the_field_by_field_walk_gives() -> None:
+    msgs = _every_form()
+    for msg in msgs:
+        assert _plain(_message_to_dict(msg)) == _plain(_walk(msg)), type(msg).__name__
+    # The forms really were exercised: columns, a block, a map's optional boundaries, a missing value.
+    assert msgs[1].scene.participants[1].HasField("track_columns") and msgs[1].candidates[0].HasField("states_columns")
+    assert msgs[2].scene.HasField("tracks_block") and msgs[2].HasField("candidates_block")
+    assert "track" not in _message_to_dict(msgs[2].scene.participants[0])
+    assert msgs[0].scene.map.lanes and "vx" not in _message_to_dict(msgs[0].scene.participants[1].track[0])
