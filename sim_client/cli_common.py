@@ -13,12 +13,14 @@ from service.contract.errors import BadInput
 from sim_client.demand import LEVELS
 
 __all__ = [
+    "ENT_COEF_HELP",
     "OBSERVATION_CHOICES",
     "SCENARIO_CHOICE_HELP",
     "SPEED_CAP_HELP",
     "add_episode_limit",
     "guard",
     "levels",
+    "non_negative_float",
     "positive_float",
     "positive_int",
     "unit",
@@ -35,6 +37,12 @@ SCENARIO_CHOICE_HELP = (
 SPEED_CAP_HELP = (
     "pay progress only up to this x the lane's speed limit (RewardWeights.speed_cap; e.g. 1.0: driving "
     "faster than the limit earns nothing more; default: every metre pays); a run resumes only with its own"
+)
+
+ENT_COEF_HELP = (
+    "PPO's entropy bonus (TrainConfig.ent_coef; default 0, CleanRL's for continuous control): above 0 the "
+    "policy is paid to keep exploring late (its action noise otherwise collapses within 25,000 steps here); "
+    "a run resumes only with its own"
 )
 
 
@@ -79,6 +87,16 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
     if not (v > 0 and v != float("inf")):  # NaN fails v > 0
         raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return v
+
+
+def non_negative_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (v >= 0 and v != float("inf")):  # NaN fails v >= 0
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
     return v
 
 

@@ -135,7 +135,7 @@ class TrainConfig:
     gamma: float = 0.99  # discount
     gae_lambda: float = 0.95
     clip_range: float = 0.2
-    ent_coef: float = 0.0
+    ent_coef: float = 0.0  # the entropy bonus (CleanRL's continuous PPO: 0); a run resumes only with its own
     net_arch: tuple[int, ...] = (64, 64)
     log_std_init: float = -0.5  # initial exploration noise, std = exp(-0.5) ~ 0.6 of the action range
     # Running mean and variance of the observations and of the discounted return (SB3's VecNormalize,
@@ -249,12 +249,20 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     if latest_checkpoint(ckpt_dir) is not None and (out / "config.json").exists():
         # A run resumes with the reward it was trained with: its weights are in its config.json
         # (a weight missing there, from before it existed, had its default).
-        was = {**asdict(RewardWeights()), **json.loads((out / "config.json").read_text()).get("weights", {})}
+        saved = json.loads((out / "config.json").read_text())
+        was = {**asdict(RewardWeights()), **saved.get("weights", {})}
         changed = sorted(k for k, v in asdict(cfg.weights).items() if was.get(k) != v)
         if changed:
             raise ValueError(
                 f"{out}: trained with reward weights {', '.join(f'{k}={was.get(k)}' for k in changed)}; "
                 "resume it with the same weights (or train a new run)"
+            )
+        # The checkpoint carries its PPO settings, and SB3 loads those: another entropy bonus asked
+        # for here would be silently ignored, so it is refused (a run from before the field had 0).
+        if saved.get("ent_coef", 0.0) != cfg.ent_coef:
+            raise ValueError(
+                f"{out}: trained with ent_coef={saved.get('ent_coef', 0.0)}; "
+                "resume it with the same (or train a new run)"
             )
     (out / "config.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
 

@@ -12,10 +12,12 @@ from typing import Any
 
 from service.contract.errors import BadInput
 from sim_client.cli_common import (
+    ENT_COEF_HELP,
     OBSERVATION_CHOICES,
     SCENARIO_CHOICE_HELP,
     SPEED_CAP_HELP,
     add_episode_limit,
+    non_negative_float,
     positive_float,
     unit,
 )
@@ -81,6 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     t.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
     t.add_argument("--scenario-choice", choices=("episodes", "steps"), default="episodes", help=SCENARIO_CHOICE_HELP)
+    t.add_argument("--ent-coef", type=non_negative_float, default=0.0, help=ENT_COEF_HELP)
     t.add_argument(
         "--risk-weight",
         type=positive_float,
@@ -197,6 +200,7 @@ def _train(args: argparse.Namespace) -> int:
         normalize_reward=not args.no_normalize,
         weights=RewardWeights(gamma=args.risk_weight, speed_cap=args.speed_cap),
         scenario_choice=args.scenario_choice,
+        ent_coef=args.ent_coef,
         n_envs=args.n_envs,
         executor=args.executor,
         ray_address=args.address,

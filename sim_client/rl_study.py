@@ -75,6 +75,7 @@ class StudyConfig:
     normalize: bool = True  # VecNormalize of observations and returns (TrainConfig), the same for every metric
     speed_cap: float | None = None  # RewardWeights.speed_cap in training, the same for every metric
     scenario_choice: ScenarioChoice = "episodes"  # TrainConfig.scenario_choice, the same for every metric
+    ent_coef: float = 0.0  # TrainConfig.ent_coef (PPO's entropy bonus), the same for every metric
     # Each metric's gamma set so that its risk costs SUMO's driver this share of its progress pay on the
     # training scenarios (sim_client.risk_calibration, OUT/risk_calibration.json); None: gamma 1 for all.
     risk_share: float | None = None
@@ -177,6 +178,7 @@ def plan_trainings(
             normalize_reward=cfg.normalize,
             weights=RewardWeights(gamma=(gammas or {}).get(m, 1.0), speed_cap=cfg.speed_cap),
             scenario_choice=cfg.scenario_choice,
+            ent_coef=cfg.ent_coef,
             n_envs=cfg.n_envs,
             executor=cfg.train_executor,
             n_steps=cfg.n_steps,

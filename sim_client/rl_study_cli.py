@@ -10,9 +10,11 @@ from pathlib import Path
 
 from service.contract.errors import BadInput
 from sim_client.cli_common import (
+    ENT_COEF_HELP,
     OBSERVATION_CHOICES,
     SCENARIO_CHOICE_HELP,
     SPEED_CAP_HELP,
+    non_negative_float,
     positive_float,
     positive_int,
     unit,
@@ -108,6 +110,7 @@ def add_parser(rsub: argparse._SubParsersAction) -> None:
     )
     g.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
     g.add_argument("--scenario-choice", choices=("episodes", "steps"), default="episodes", help=SCENARIO_CHOICE_HELP)
+    g.add_argument("--ent-coef", type=non_negative_float, default=0.0, help=ENT_COEF_HELP)
     g.add_argument(
         "--risk-share",
         type=positive_float,
@@ -217,6 +220,7 @@ def _study(args: argparse.Namespace) -> int:
         normalize=not args.no_normalize,
         speed_cap=args.speed_cap,
         scenario_choice=args.scenario_choice,
+        ent_coef=args.ent_coef,
         risk_share=args.risk_share,
         train_level=args.train_level,
         n_envs=args.n_envs,

@@ -83,6 +83,9 @@ def test_ppo_learns_to_brake_behind_a_slow_vehicle(server, tmp_path) -> None:
     # Nor does it resume with another reward: its weights are in its config.json.
     with pytest.raises(ValueError, match=r"trained with reward weights speed_cap=None"):
         train(TrainConfig(**{**cfg.__dict__, "timesteps": 1536, "weights": RewardWeights(speed_cap=1.0)}))
+    # Nor with another entropy bonus: SB3 would load the checkpoint's and ignore the one asked for.
+    with pytest.raises(ValueError, match=r"trained with ent_coef=0.0"):
+        train(TrainConfig(**{**cfg.__dict__, "timesteps": 1536, "ent_coef": 0.01}))
 
 
 def test_a_checkpoints_statistics_sit_beside_it_under_sb3s_name() -> None:

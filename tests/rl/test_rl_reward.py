@@ -143,12 +143,18 @@ def test_train_prints_a_check_episode_with_completion_and_speed(server, tmp_path
             "1.2",
             "--risk-weight",
             "0.5",
+            "--ent-coef",
+            "0.005",
         ]
     )
     assert code == 0
     # The reward options reach the run (and its config.json, which a resume is checked against).
-    weights = json.loads((out / "config.json").read_text())["weights"]
-    assert weights["speed_cap"] == 1.2 and weights["gamma"] == 0.5
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["weights"]["speed_cap"] == 1.2 and saved["weights"]["gamma"] == 0.5
+    assert saved["ent_coef"] == 0.005
+    from stable_baselines3 import PPO
+
+    assert PPO.load(out / "model.zip", device="cpu").ent_coef == 0.005  # it reached PPO itself
     checks = json.loads((out / "check.json").read_text())
     assert len(checks) == 1 and checks[0]["scenario"] == "straight"
     c = checks[0]

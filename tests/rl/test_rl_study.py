@@ -20,7 +20,14 @@ from rl_helpers import ROOT, Server
 from service.cli.main import main
 from sim_client.env import EPISODE_ENDS, episode_end
 from sim_client.rl import TrainConfig, train
-from sim_client.rl_study import StudyConfig, is_holdout, load_records, prepare_catalogues, run_study
+from sim_client.rl_study import (
+    StudyConfig,
+    is_holdout,
+    load_records,
+    plan_trainings,
+    prepare_catalogues,
+    run_study,
+)
 from sim_client.scenarios import build_holdout_catalogue, default_data_dir
 
 CITIES = {"sumo-i210-pasadena", "osm-west-oakland"}
@@ -232,3 +239,15 @@ def test_an_episode_has_one_ending_and_an_open_loop_policy_is_named() -> None:
     assert reacts({"throttle_std": 0.01, "offset_std": 0.02}) is False
     assert reacts({"throttle_std": 0.01, "offset_std": 0.3}) is True
     assert reacts({"throttle_std": math.nan, "offset_std": math.nan}) is None
+
+
+def test_every_training_of_a_study_gets_its_settings(tmp_path: Path) -> None:
+    """The settings a study holds the same for every metric reach every TrainConfig (and the gammas theirs)."""
+    cfg = StudyConfig(
+        out=tmp_path / "s", metrics=("pora", "ttc2"), seeds=2, speed_cap=1.0, scenario_choice="steps", ent_coef=0.01
+    )
+    plans = plan_trainings(cfg, [tmp_path / "a", tmp_path / "b"], {"pora": 0.3, "ttc2": 3.8})
+    assert [(p.metric, p.seed) for p in plans] == [("pora", 0), ("pora", 1), ("ttc2", 0), ("ttc2", 1)]
+    assert {(p.ent_coef, p.scenario_choice, p.weights.speed_cap) for p in plans} == {(0.01, "steps", 1.0)}
+    assert [p.weights.gamma for p in plans] == [0.3, 0.3, 3.8, 3.8]
+    assert plans[3].out_dir == tmp_path / "s" / "runs" / "ttc2-seed1"
