@@ -15,6 +15,7 @@ from sim_client.demand import LEVELS
 __all__ = [
     "ENT_COEF_HELP",
     "OBSERVATION_CHOICES",
+    "SCENARIO_CHOICES",
     "SCENARIO_CHOICE_HELP",
     "SPEED_CAP_HELP",
     "add_episode_limit",
@@ -29,6 +30,7 @@ __all__ = [
 # sim_client.env.OBSERVATIONS, spelled out so that --help imports no SUMO (tests/rl/test_rl_env.py
 # checks that the two agree).
 OBSERVATION_CHOICES = ("latent", "state", "latent+route", "state+route", "latent+route+lead", "state+route+lead")
+SCENARIO_CHOICES = ("episodes", "steps")  # sim_client.rl.ScenarioChoice, spelled out for the same reason
 SCENARIO_CHOICE_HELP = (
     "how each training episode's scenario is chosen: episodes (each alike, the default) or steps (the one "
     "with the fewest decision steps so far: each scenario the same share of the experience; the highway's "

@@ -17,7 +17,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Literal, cast
+from typing import Any, Literal, cast, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -65,7 +65,7 @@ class MultiScenarioEnv(gym.Env[np.ndarray, np.ndarray]):
         super().__init__()
         if not configs:
             raise ValueError("no scenarios")
-        if choice not in ("episodes", "steps"):
+        if choice not in get_args(ScenarioChoice):
             raise ValueError(f"scenario choice: {choice!r}; one of episodes, steps")
         self.configs = list(configs)
         self.choice = choice

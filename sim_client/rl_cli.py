@@ -15,6 +15,7 @@ from sim_client.cli_common import (
     ENT_COEF_HELP,
     OBSERVATION_CHOICES,
     SCENARIO_CHOICE_HELP,
+    SCENARIO_CHOICES,
     SPEED_CAP_HELP,
     add_episode_limit,
     non_negative_float,
@@ -82,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "limit and the vehicle ahead along the route (gap, closing speed)",
     )
     t.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
-    t.add_argument("--scenario-choice", choices=("episodes", "steps"), default="episodes", help=SCENARIO_CHOICE_HELP)
+    t.add_argument("--scenario-choice", choices=SCENARIO_CHOICES, default="episodes", help=SCENARIO_CHOICE_HELP)
     t.add_argument("--ent-coef", type=non_negative_float, default=0.0, help=ENT_COEF_HELP)
     t.add_argument(
         "--risk-weight",

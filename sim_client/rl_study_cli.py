@@ -13,6 +13,7 @@ from sim_client.cli_common import (
     ENT_COEF_HELP,
     OBSERVATION_CHOICES,
     SCENARIO_CHOICE_HELP,
+    SCENARIO_CHOICES,
     SPEED_CAP_HELP,
     non_negative_float,
     positive_float,
@@ -109,7 +110,7 @@ def add_parser(rsub: argparse._SubParsersAction) -> None:
         "+route+lead: and the lane's speed limit and the vehicle ahead along the route (gap, closing speed)",
     )
     g.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
-    g.add_argument("--scenario-choice", choices=("episodes", "steps"), default="episodes", help=SCENARIO_CHOICE_HELP)
+    g.add_argument("--scenario-choice", choices=SCENARIO_CHOICES, default="episodes", help=SCENARIO_CHOICE_HELP)
     g.add_argument("--ent-coef", type=non_negative_float, default=0.0, help=ENT_COEF_HELP)
     g.add_argument(
         "--risk-share",

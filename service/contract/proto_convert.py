@@ -67,8 +67,6 @@ class _Plan:
 
     fields: tuple[_Field, ...]
     names: frozenset[str]
-    # Scalar fields only (a leaf): its compiled converter (`_compile_leaf`); None for other messages.
-    to_dict: Callable[[Message], dict[str, Any]] | None
 
 
 _PLANS: dict[str, _Plan] = {}
@@ -216,14 +214,7 @@ def _plan(desc: Descriptor) -> _Plan:
                     f.full_name in _ABSENT_WHEN_EMPTY,
                 )
             )
-        # Fields without presence are always in the JSON shape; proto3 `optional` ones only when set.
-        plain = tuple(f.name for f in fields if not f.presence)
-        optional = tuple(f.name for f in fields if f.presence)
-        plan = _Plan(
-            fields=tuple(fields),
-            names=frozenset(f.name for f in fields),
-            to_dict=_compile_leaf(desc.full_name, plain, optional) if _is_leaf(desc) else None,
-        )
+        plan = _Plan(fields=tuple(fields), names=frozenset(f.name for f in fields))
         _PLANS[desc.full_name] = plan
     return plan
 
@@ -266,7 +257,13 @@ def _converter(desc: Descriptor) -> Callable[[Message], dict[str, Any]]:
     fn = _CONVERTERS.get(desc.full_name)
     if fn is None:
         plan = _plan(desc)
-        fn = plan.to_dict if plan.to_dict is not None else _compile_message(desc, plan)
+        if _is_leaf(desc):
+            # Fields without presence are always in the JSON shape; proto3 `optional` ones only when set.
+            plain = tuple(f.name for f in plan.fields if not f.presence)
+            optional = tuple(f.name for f in plan.fields if f.presence)
+            fn = _compile_leaf(desc.full_name, plain, optional)
+        else:
+            fn = _compile_message(desc, plan)
         _CONVERTERS[desc.full_name] = fn
     return fn
 

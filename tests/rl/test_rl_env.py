@@ -301,23 +301,15 @@ def test_choosing_scenarios_by_steps_gives_each_the_same_share_of_the_experience
 
     cfgs = [
         EnvConfig(
-            scenario_dir=catalogue["gen-highway-3lane"],
+            scenario_dir=catalogue[name],
             server_url=server.url,
             level="free",
             observation="state",
             metric=None,
             warmup_s=10.0,
-            max_episode_s=20.0,
-        ),
-        EnvConfig(
-            scenario_dir=catalogue["gen-signalised-4way"],
-            server_url=server.url,
-            level="free",
-            observation="state",
-            metric=None,
-            warmup_s=10.0,
-            max_episode_s=5.0,
-        ),
+            max_episode_s=limit_s,
+        )
+        for name, limit_s in (("gen-highway-3lane", 20.0), ("gen-signalised-4way", 5.0))
     ]
     env = MultiScenarioEnv(cfgs, choice="steps")
     try:
@@ -342,3 +334,15 @@ def test_choosing_scenarios_by_steps_gives_each_the_same_share_of_the_experience
         env.close()
     with pytest.raises(ValueError, match="scenario choice: 'rounds'"):
         MultiScenarioEnv(cfgs, choice="rounds")  # type: ignore[arg-type]
+
+
+def test_the_clis_scenario_choices_are_the_environments() -> None:
+    """cli_common spells the choices out (a fast --help imports no SUMO); they must be ScenarioChoice's."""
+    from typing import get_args
+
+    from sim_client.cli_common import SCENARIO_CHOICES
+    from sim_client.rl import MultiScenarioEnv, ScenarioChoice
+
+    assert get_args(ScenarioChoice) == SCENARIO_CHOICES
+    with pytest.raises(ValueError, match="scenario choice: 'laps'"):
+        MultiScenarioEnv([EnvConfig(scenario_dir=Path("unused"))], choice="laps")  # type: ignore[arg-type]
