@@ -41,6 +41,12 @@ SPEED_CAP_HELP = (
     "faster than the limit earns nothing more; default: every metre pays); a run resumes only with its own"
 )
 
+MAX_ACCEL_HELP = "m/s², the throttle's +1 (EnvConfig.max_accel_mps2; default 2.5); a run resumes only with its own"
+MAX_DECEL_HELP = (
+    "m/s², the throttle's -1 (EnvConfig.max_decel_mps2; default 5.0). Equal limits make zero-mean exploration "
+    "noise accelerate as much as it brakes; a run resumes only with its own, and is evaluated with them"
+)
+
 ENT_COEF_HELP = (
     "PPO's entropy bonus (TrainConfig.ent_coef; default 0, CleanRL's for continuous control): above 0 the "
     "policy is paid to keep exploring late (its action noise otherwise collapses within 25,000 steps here); "

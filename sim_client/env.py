@@ -81,6 +81,7 @@ __all__ = [
     "neighbour_features",
     "route_leader",
     "route_preview",
+    "throttle_accel",
 ]
 
 Observation = Literal["latent", "state", "latent+route", "state+route", "latent+route+lead", "state+route+lead"]
@@ -160,8 +161,11 @@ class EnvConfig:
     plan_horizon_s: float = 3.0  # s the current action is held for the planned trajectory
     history_s: float = 2.0  # s of tracks in the scene sent to the server
     radius_m: float = 60.0  # m, participants and map around the AV in the scene
-    max_accel_mps2: float = 2.5  # action +1
-    max_decel_mps2: float = 5.0  # action -1
+    # The throttle action[0] in [-1, 1] maps linearly on each side (throttle_accel): +1 is
+    # max_accel_mps2, -1 is -max_decel_mps2. Unequal limits make zero-mean exploration noise brake
+    # on average; equal ones make it accelerate as much as it brakes (docs/results/rl_study.md).
+    max_accel_mps2: float = 2.5  # m/s², action +1
+    max_decel_mps2: float = 5.0  # m/s², action -1
     max_lateral_offset_m: float = 3.2  # action[1] = +-1: steer at a point this far left/right of the route
     max_yaw_rate: float = 0.6  # rad/s, the bicycle's heading-rate limit
     max_speed_mps: float = 25.0
@@ -195,6 +199,12 @@ class TrafficHook(Protocol):
     def before_substep(self, env: PoraDrivingEnv) -> None: ...
 
     def after_substep(self, env: PoraDrivingEnv, st: StepStates) -> None: ...
+
+
+def throttle_accel(throttle: float, max_accel_mps2: float, max_decel_mps2: float) -> float:
+    """a = u max_accel for u >= 0, u max_decel for u < 0 (m/s²): the throttle u in [-1, 1] as an
+    acceleration, for the AV and for every car a policy drives (sim_client.penetration)."""
+    return throttle * (max_accel_mps2 if throttle >= 0 else max_decel_mps2)
 
 
 def neighbour_features(
@@ -752,7 +762,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
     ) -> tuple[float, float, float, float, float]:
         """One integration step: pure pursuit of a point beside the route, heading rate-limited."""
         x, y, heading, speed = state
-        a = action[0] * (self.cfg.max_accel_mps2 if action[0] >= 0 else self.cfg.max_decel_mps2)
+        a = throttle_accel(action[0], self.cfg.max_accel_mps2, self.cfg.max_decel_mps2)
         s, _lat, direction = self._route_progress(x, y)
         target = self._route_point(s + max(8.0, 1.5 * speed))
         off = action[1] * self.cfg.max_lateral_offset_m

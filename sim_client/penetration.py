@@ -47,6 +47,7 @@ from sim_client.env import (
     neighbour_features,
     own_state,
     route_leader,
+    throttle_accel,
 )
 from sim_client.runner import StepStates, footprint_overlaps
 
@@ -320,7 +321,7 @@ def _bicycle(
 ) -> tuple[float, float, float, float, float]:
     """The AV's bicycle step (PoraDrivingEnv._bicycle) on the car's own route."""
     cfg = env.cfg
-    a = action[0] * (cfg.max_accel_mps2 if action[0] >= 0 else cfg.max_decel_mps2)
+    a = throttle_accel(action[0], cfg.max_accel_mps2, cfg.max_decel_mps2)
     s, _lat, direction = car.progress(car.x, car.y)
     target = car.point(s + max(8.0, 1.5 * car.speed))
     off = action[1] * cfg.max_lateral_offset_m

@@ -14,7 +14,7 @@ import json
 import re
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Literal, cast, get_args
@@ -32,6 +32,7 @@ __all__ = [
     "EpisodeTask",
     "MultiScenarioEnv",
     "TrainConfig",
+    "action_limits",
     "check_episodes",
     "evaluate_episodes",
     "latest_checkpoint",
@@ -150,6 +151,10 @@ class TrainConfig:
     warmup_s: float = 60.0  # s of traffic before the AV enters
     max_episode_s: float | None = None  # s, the time limit; None: 2 x SUMO's driver's expected time for the route
     depart_speed_mps: float = 5.0  # the AV's speed when it enters
+    # m/s², the throttle's +1 and -1 (EnvConfig; env.throttle_accel). The controller is evaluated with
+    # the limits it was trained with (action_limits reads them from the run's config.json).
+    max_accel_mps2: float = 2.5
+    max_decel_mps2: float = 5.0
     weights: RewardWeights = field(default_factory=RewardWeights)
 
     def env_configs(self) -> list[EnvConfig]:
@@ -165,6 +170,8 @@ class TrainConfig:
                 warmup_s=self.warmup_s,
                 max_episode_s=self.max_episode_s,
                 depart_speed_mps=self.depart_speed_mps,
+                max_accel_mps2=self.max_accel_mps2,
+                max_decel_mps2=self.max_decel_mps2,
             )
             for s in self.scenarios
         ]
@@ -202,6 +209,19 @@ def load_normalizer(model: Path) -> Callable[[np.ndarray], np.ndarray]:
         return np.asarray(norm.normalize_obs(obs), dtype=np.float32)
 
     return normalize
+
+
+def action_limits(model: Path) -> tuple[float, float]:
+    """(max_accel_mps2, max_decel_mps2) a controller was trained with, from its run's config.json
+    (beside a final model.zip, one folder up from a checkpoint); TrainConfig's defaults for a run
+    from before they were recorded, or a model with no run folder."""
+    default = (TrainConfig.max_accel_mps2, TrainConfig.max_decel_mps2)
+    for folder in (model.parent, model.parent.parent):
+        path = folder / "config.json"
+        if path.exists():
+            saved = json.loads(path.read_text())
+            return float(saved.get("max_accel_mps2", default[0])), float(saved.get("max_decel_mps2", default[1]))
+    return default
 
 
 def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
@@ -262,6 +282,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
         if saved.get("ent_coef", 0.0) != cfg.ent_coef:
             raise ValueError(
                 f"{out}: trained with ent_coef={saved.get('ent_coef', 0.0)}; "
+                "resume it with the same (or train a new run)"
+            )
+        # A policy's actions mean what its throttle limits made them mean in training.
+        was_limits = action_limits(out / "model.zip")
+        if was_limits != (cfg.max_accel_mps2, cfg.max_decel_mps2):
+            raise ValueError(
+                f"{out}: trained with max_accel_mps2={was_limits[0]}, max_decel_mps2={was_limits[1]}; "
                 "resume it with the same (or train a new run)"
             )
     (out / "config.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
@@ -497,6 +524,8 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
 
         model = PPO.load(task.policy, device="cpu")
         normalize = load_normalizer(Path(task.policy))
+        accel, decel = action_limits(Path(task.policy))
+        cfg = replace(cfg, max_accel_mps2=accel, max_decel_mps2=decel)
     driving = PoraDrivingEnv(cfg)
     env: gym.Env = driving
     if task.penetration is not None:

@@ -13,6 +13,8 @@ from typing import Any
 from service.contract.errors import BadInput
 from sim_client.cli_common import (
     ENT_COEF_HELP,
+    MAX_ACCEL_HELP,
+    MAX_DECEL_HELP,
     OBSERVATION_CHOICES,
     SCENARIO_CHOICE_HELP,
     SCENARIO_CHOICES,
@@ -85,6 +87,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
     t.add_argument("--scenario-choice", choices=SCENARIO_CHOICES, default="episodes", help=SCENARIO_CHOICE_HELP)
     t.add_argument("--ent-coef", type=non_negative_float, default=0.0, help=ENT_COEF_HELP)
+    t.add_argument("--max-accel", type=positive_float, default=2.5, help=MAX_ACCEL_HELP)
+    t.add_argument("--max-decel", type=positive_float, default=5.0, help=MAX_DECEL_HELP)
     t.add_argument(
         "--risk-weight",
         type=positive_float,
@@ -202,6 +206,8 @@ def _train(args: argparse.Namespace) -> int:
         weights=RewardWeights(gamma=args.risk_weight, speed_cap=args.speed_cap),
         scenario_choice=args.scenario_choice,
         ent_coef=args.ent_coef,
+        max_accel_mps2=args.max_accel,
+        max_decel_mps2=args.max_decel,
         n_envs=args.n_envs,
         executor=args.executor,
         ray_address=args.address,

@@ -76,6 +76,8 @@ class StudyConfig:
     speed_cap: float | None = None  # RewardWeights.speed_cap in training, the same for every metric
     scenario_choice: ScenarioChoice = "episodes"  # TrainConfig.scenario_choice, the same for every metric
     ent_coef: float = 0.0  # TrainConfig.ent_coef (PPO's entropy bonus), the same for every metric
+    max_accel_mps2: float = 2.5  # m/s², the throttle's +1 (TrainConfig), the same for every metric
+    max_decel_mps2: float = 5.0  # m/s², the throttle's -1 (TrainConfig), the same for every metric
     # Each metric's gamma set so that its risk costs SUMO's driver this share of its progress pay on the
     # training scenarios (sim_client.risk_calibration, OUT/risk_calibration.json); None: gamma 1 for all.
     risk_share: float | None = None
@@ -179,6 +181,8 @@ def plan_trainings(
             weights=RewardWeights(gamma=(gammas or {}).get(m, 1.0), speed_cap=cfg.speed_cap),
             scenario_choice=cfg.scenario_choice,
             ent_coef=cfg.ent_coef,
+            max_accel_mps2=cfg.max_accel_mps2,
+            max_decel_mps2=cfg.max_decel_mps2,
             n_envs=cfg.n_envs,
             executor=cfg.train_executor,
             n_steps=cfg.n_steps,

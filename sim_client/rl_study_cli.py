@@ -11,6 +11,8 @@ from pathlib import Path
 from service.contract.errors import BadInput
 from sim_client.cli_common import (
     ENT_COEF_HELP,
+    MAX_ACCEL_HELP,
+    MAX_DECEL_HELP,
     OBSERVATION_CHOICES,
     SCENARIO_CHOICE_HELP,
     SCENARIO_CHOICES,
@@ -112,6 +114,8 @@ def add_parser(rsub: argparse._SubParsersAction) -> None:
     g.add_argument("--speed-cap", type=positive_float, default=None, help=SPEED_CAP_HELP)
     g.add_argument("--scenario-choice", choices=SCENARIO_CHOICES, default="episodes", help=SCENARIO_CHOICE_HELP)
     g.add_argument("--ent-coef", type=non_negative_float, default=0.0, help=ENT_COEF_HELP)
+    g.add_argument("--max-accel", type=positive_float, default=2.5, help=MAX_ACCEL_HELP)
+    g.add_argument("--max-decel", type=positive_float, default=5.0, help=MAX_DECEL_HELP)
     g.add_argument(
         "--risk-share",
         type=positive_float,
@@ -222,6 +226,8 @@ def _study(args: argparse.Namespace) -> int:
         speed_cap=args.speed_cap,
         scenario_choice=args.scenario_choice,
         ent_coef=args.ent_coef,
+        max_accel_mps2=args.max_accel,
+        max_decel_mps2=args.max_decel,
         risk_share=args.risk_share,
         train_level=args.train_level,
         n_envs=args.n_envs,

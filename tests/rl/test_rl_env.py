@@ -346,3 +346,26 @@ def test_the_clis_scenario_choices_are_the_environments() -> None:
     assert get_args(ScenarioChoice) == SCENARIO_CHOICES
     with pytest.raises(ValueError, match="scenario choice: 'laps'"):
         MultiScenarioEnv([EnvConfig(scenario_dir=Path("unused"))], choice="laps")  # type: ignore[arg-type]
+
+
+def test_the_throttle_maps_to_the_configured_limits(server, tmp_path) -> None:
+    """action[0] = +-1 held for a 0.5 s decision step changes the AV's speed by max_accel_mps2 x 0.5 s
+    and -max_decel_mps2 x 0.5 s, linear in between; the cars a policy drives use the same mapping."""
+    from rl_helpers import build_straight_road
+
+    from sim_client.env import throttle_accel
+
+    assert throttle_accel(0.5, 4.0, 3.0) == 2.0 and throttle_accel(-0.5, 4.0, 3.0) == -1.5
+    assert throttle_accel(0.0, 4.0, 3.0) == 0.0
+    road = build_straight_road(tmp_path / "straight")
+    for accel, decel in ((2.5, 5.0), (4.0, 4.0)):
+        env = _env(server, road, level="low", warmup_s=5.0, max_accel_mps2=accel, max_decel_mps2=decel)
+        try:
+            env.reset(seed=0)
+            v0 = env.speed
+            env.step(np.array([1.0, 0.0], dtype=np.float32))
+            assert env.speed == pytest.approx(v0 + accel * env.cfg.decision_dt_s, abs=1e-9)
+            env.step(np.array([-0.5, 0.0], dtype=np.float32))
+            assert env.speed == pytest.approx(v0 + (accel - 0.5 * decel) * env.cfg.decision_dt_s, abs=1e-9)
+        finally:
+            env.close()

@@ -86,6 +86,9 @@ def test_ppo_learns_to_brake_behind_a_slow_vehicle(server, tmp_path) -> None:
     # Nor with another entropy bonus: SB3 would load the checkpoint's and ignore the one asked for.
     with pytest.raises(ValueError, match=r"trained with ent_coef=0.0"):
         train(TrainConfig(**{**cfg.__dict__, "timesteps": 1536, "ent_coef": 0.01}))
+    # Nor with other throttle limits: the policy's actions would mean other accelerations.
+    with pytest.raises(ValueError, match=r"trained with max_accel_mps2=2.5, max_decel_mps2=5.0"):
+        train(TrainConfig(**{**cfg.__dict__, "timesteps": 1536, "max_decel_mps2": 2.5}))
 
 
 def test_a_checkpoints_statistics_sit_beside_it_under_sb3s_name() -> None:

@@ -8,6 +8,7 @@ Real SUMO and a real `pora serve` on loopback. The episodes run under the defaul
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -145,6 +146,12 @@ def test_train_prints_a_check_episode_with_completion_and_speed(server, tmp_path
             "0.5",
             "--ent-coef",
             "0.005",
+            "--max-accel",
+            "4",
+            "--max-decel",
+            "3.5",
+            "--checkpoint-every",
+            "64",
         ]
     )
     assert code == 0
@@ -155,6 +162,28 @@ def test_train_prints_a_check_episode_with_completion_and_speed(server, tmp_path
     from stable_baselines3 import PPO
 
     assert PPO.load(out / "model.zip", device="cpu").ent_coef == 0.005  # it reached PPO itself
+    # The throttle limits too, and the controller's evaluation reads them back, final model or checkpoint.
+    from sim_client.rl import action_limits, latest_checkpoint
+
+    assert (saved["max_accel_mps2"], saved["max_decel_mps2"]) == (4.0, 3.5)
+    ckpt = latest_checkpoint(out / "checkpoints")
+    assert ckpt is not None and action_limits(ckpt[0]) == action_limits(out / "model.zip") == (4.0, 3.5)
+    assert action_limits(tmp_path / "elsewhere" / "model.zip") == (2.5, 5.0)
+    # ... and drives with them: the same policy without its run's config.json (the defaults) drives otherwise.
+    import shutil
+
+    from sim_client.rl import NORMALIZER_FILE, EpisodeTask, run_episode
+
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for name in ("model.zip", NORMALIZER_FILE):
+        shutil.copy(out / name, bare / name)
+    task = EpisodeTask(
+        "c", str(out / "model.zip"), str(road), "low", 0, server.url, "state", warmup_s=5.0, max_episode_s=10.0
+    )
+    own, defaults = run_episode(task), run_episode(replace(task, policy=str(bare / "model.zip")))
+    assert own.mean_speed_mps != defaults.mean_speed_mps
+    assert own == run_episode(task)  # and the difference is the limits', not chance's
     checks = json.loads((out / "check.json").read_text())
     assert len(checks) == 1 and checks[0]["scenario"] == "straight"
     c = checks[0]

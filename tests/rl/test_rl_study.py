@@ -244,10 +244,18 @@ def test_an_episode_has_one_ending_and_an_open_loop_policy_is_named() -> None:
 def test_every_training_of_a_study_gets_its_settings(tmp_path: Path) -> None:
     """The settings a study holds the same for every metric reach every TrainConfig (and the gammas theirs)."""
     cfg = StudyConfig(
-        out=tmp_path / "s", metrics=("pora", "ttc2"), seeds=2, speed_cap=1.0, scenario_choice="steps", ent_coef=0.01
+        out=tmp_path / "s",
+        metrics=("pora", "ttc2"),
+        seeds=2,
+        speed_cap=1.0,
+        scenario_choice="steps",
+        ent_coef=0.01,
+        max_accel_mps2=4.0,
+        max_decel_mps2=3.5,
     )
     plans = plan_trainings(cfg, [tmp_path / "a", tmp_path / "b"], {"pora": 0.3, "ttc2": 3.8})
     assert [(p.metric, p.seed) for p in plans] == [("pora", 0), ("pora", 1), ("ttc2", 0), ("ttc2", 1)]
     assert {(p.ent_coef, p.scenario_choice, p.weights.speed_cap) for p in plans} == {(0.01, "steps", 1.0)}
+    assert {(c.max_accel_mps2, c.max_decel_mps2) for p in plans for c in p.env_configs()} == {(4.0, 3.5)}
     assert [p.weights.gamma for p in plans] == [0.3, 0.3, 3.8, 3.8]
     assert plans[3].out_dir == tmp_path / "s" / "runs" / "ttc2-seed1"
