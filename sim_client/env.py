@@ -535,8 +535,13 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         ).start()
         for _ in range(round(self.cfg.warmup_s / self.cfg.sumo_step_s)):
             self.advance()
+        # options["route"]: this episode's route, an index into the sorted OD pairs (modulo their
+        # number), so that evaluation can cover every route; otherwise drawn from the seed.
+        wanted = (options or {}).get("route")
+        if wanted is not None and (not isinstance(wanted, int | np.integer) or isinstance(wanted, bool) or wanted < 0):
+            raise ValueError(f'options["route"]: {wanted!r}; a route index >= 0 (or None: drawn from the seed)')
         for _attempt in range(20):
-            src, dst = rng.choice(self._od)
+            src, dst = rng.choice(self._od) if wanted is None else self._od[wanted % len(self._od)]
             edges = [
                 e.getID()
                 for e in self.net.getShortestPath(self.net.getEdge(src), self.net.getEdge(dst), vClass="passenger")[0]
@@ -596,7 +601,12 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
             else self.cfg.time_limit_factor * self.expected_s
         )
         self.odometer_m = 0.0
-        info = {"route_m": self.route_m, "expected_travel_time_s": self.expected_s, "time_limit_s": self.time_limit_s}
+        info = {
+            "route": f"{src}>{dst}",
+            "route_m": self.route_m,
+            "expected_travel_time_s": self.expected_s,
+            "time_limit_s": self.time_limit_s,
+        }
         for hook in self.traffic_hooks:
             hook.on_reset(self)
         return self._observe(), info

@@ -460,6 +460,10 @@ class EpisodeTask:
     # penetration_radius_m of the AV; None: anywhere). Needs a PPO policy (or "cruise").
     penetration: float | None = None
     penetration_radius_m: float | None = None
+    # The AV's route: an index into the scenario's sorted OD pairs (modulo their number; the study's
+    # --routes cycled), or None: drawn from the seed, as before the field existed (task_key leaves
+    # a None out, so episodes recorded before keep their keys).
+    route: int | None = None
 
 
 @dataclass(frozen=True)
@@ -492,6 +496,7 @@ class EpisodeRecord:
     throttle_mean: float | None = None
     throttle_std: float | None = None
     offset_std: float | None = None
+    route: str = ""  # the AV's route as "source>sink" edges ("" in records written before it was kept)
 
 
 def run_episode(task: EpisodeTask) -> EpisodeRecord:
@@ -539,7 +544,7 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
 
         env = PenetrationWrapper(driving, fleet_policy, PenetrationSpec(task.penetration, task.penetration_radius_m))
     try:
-        obs, _ = env.reset(seed=task.seed)
+        obs, start = env.reset(seed=task.seed, options=None if task.route is None else {"route": task.route})
         info: dict[str, Any] = {}
         actions: list[np.ndarray] = []
         while True:
@@ -578,6 +583,7 @@ def run_episode(task: EpisodeTask) -> EpisodeRecord:
             None if acts is None else float(acts[:, 0].mean()),
             None if acts is None else float(acts[:, 0].std()),
             None if acts is None else float(acts[:, 1].std()),
+            str(start["route"]),
         )
     finally:
         env.close()

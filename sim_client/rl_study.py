@@ -110,6 +110,10 @@ class StudyConfig:
     # The tables whose missing episodes this sitting runs (the tables are written from every
     # finished episode either way): e.g. ("check", "main") to have the main table first.
     sections: tuple[str, ...] = SECTIONS
+    # "drawn": each episode's route drawn from its seed (so a scenario's levels share the seeds'
+    # routes, and ten seeds on the 12-route junction drove six); "cycled": episode i of a table's
+    # scenario drives route i (modulo the scenario's routes), so n episodes cover min(n, routes).
+    routes: Literal["drawn", "cycled"] = "drawn"
 
 
 @dataclass
@@ -270,7 +274,14 @@ def plan_episodes(
         for name, policy in controllers:
             for s in scenarios:
                 for i in range(n):
-                    task = replace(base, controller=name, policy=policy, scenario_dir=str(s), seed=cfg.eval_seed + i)
+                    task = replace(
+                        base,
+                        controller=name,
+                        policy=policy,
+                        scenario_dir=str(s),
+                        seed=cfg.eval_seed + i,
+                        route=i if cfg.routes == "cycled" else None,
+                    )
                     out.append((section, replace(task, **kw)))
 
     add("check", every, train_dirs, cfg.check_episodes)
@@ -296,6 +307,8 @@ def task_key(section: str, task: EpisodeTask, trained_steps: int) -> str:
     d = asdict(task)
     d.pop("server_url")
     d.pop("api_key")
+    if d["route"] is None:  # drawn from the seed: the key episodes had before the field existed
+        d.pop("route")
     return json.dumps({"section": section, "task": d, "trained_steps": trained_steps}, sort_keys=True)
 
 

@@ -179,6 +179,14 @@ def add_parser(rsub: argparse._SubParsersAction) -> None:
     e.add_argument(
         "--max-episode-s", type=positive_float, default=None, help="s, time limit (default 2 x SUMO's expected)"
     )
+    e.add_argument(
+        "--routes",
+        choices=["drawn", "cycled"],
+        default="drawn",
+        help="each evaluation episode's route: drawn from its seed (the default; a scenario's levels share "
+        "the seeds' routes) or cycled (episode i drives the scenario's route i, modulo its routes: 12 "
+        "episodes cover the 4-way junction's 12). SUMO's driver's episodes are per choice",
+    )
     e.add_argument("--executor", choices=["local", "ray"], default="local", help="where evaluation episodes run")
     e.add_argument("--workers", type=positive_int, default=1, help="evaluation episodes at once")
     e.add_argument("--address", default=None, help="with --executor ray: an existing cluster")
@@ -252,6 +260,7 @@ def _study(args: argparse.Namespace) -> int:
         workers=args.workers,
         ray_address=args.address,
         sections=tuple(args.sections),
+        routes=args.routes,
     )
     try:
         run = run_study(

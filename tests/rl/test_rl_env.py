@@ -369,3 +369,29 @@ def test_the_throttle_maps_to_the_configured_limits(server, tmp_path) -> None:
             assert env.speed == pytest.approx(v0 + (accel - 0.5 * decel) * env.cfg.decision_dt_s, abs=1e-9)
         finally:
             env.close()
+
+
+def test_an_episode_can_be_given_its_route(server, catalogue) -> None:
+    """reset(options={"route": k}) drives the scenario's k-th OD pair (sorted, modulo their number) on
+    the seed's traffic, and reset's info names the route; without it the seed draws one; a bad
+    index is refused naming the option."""
+    import libsumo
+
+    from sim_client.env import AV_ID
+
+    env = _env(server, catalogue["gen-signalised-4way"], metric=None, warmup_s=5.0)
+    try:
+        n = len(env._od)
+        assert n == 12  # four approaches x three exits
+        for k in (0, 7, 7 + n):
+            _obs, info = env.reset(seed=1, options={"route": k})
+            src, dst = env._od[k % n]
+            edges = libsumo.vehicle.getRoute(AV_ID)
+            assert (edges[0], edges[-1]) == (src, dst) and info["route"] == f"{src}>{dst}"
+        _obs, info = env.reset(seed=1)
+        again = env.reset(seed=1)[1]
+        assert info["route"] == again["route"] and tuple(info["route"].split(">")) in env._od
+        with pytest.raises(ValueError, match=r'options\["route"\]'):
+            env.reset(seed=1, options={"route": -1})
+    finally:
+        env.close()

@@ -183,6 +183,7 @@ def test_train_prints_a_check_episode_with_completion_and_speed(server, tmp_path
     )
     own, defaults = run_episode(task), run_episode(replace(task, policy=str(bare / "model.zip")))
     assert own.mean_speed_mps != defaults.mean_speed_mps
+    assert own.route == defaults.route and ">" in own.route  # the record names the AV's route
     assert own == run_episode(task)  # and the difference is the limits', not chance's
     checks = json.loads((out / "check.json").read_text())
     assert len(checks) == 1 and checks[0]["scenario"] == "straight"

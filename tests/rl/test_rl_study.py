@@ -24,9 +24,11 @@ from sim_client.rl_study import (
     StudyConfig,
     is_holdout,
     load_records,
+    plan_episodes,
     plan_trainings,
     prepare_catalogues,
     run_study,
+    task_key,
 )
 from sim_client.scenarios import build_holdout_catalogue, default_data_dir
 
@@ -259,3 +261,22 @@ def test_every_training_of_a_study_gets_its_settings(tmp_path: Path) -> None:
     assert {(c.max_accel_mps2, c.max_decel_mps2) for p in plans for c in p.env_configs()} == {(4.0, 3.5)}
     assert [p.weights.gamma for p in plans] == [0.3, 0.3, 3.8, 3.8]
     assert plans[3].out_dir == tmp_path / "s" / "runs" / "ttc2-seed1"
+
+
+def test_cycled_routes_give_episode_i_route_i_and_drawn_ones_keep_their_keys(tmp_path: Path) -> None:
+    """--routes cycled: in every table, episode i of a scenario asks for route i (the environment
+    takes it modulo the scenario's routes); drawn routes leave the task's route out of its key, so the
+    episodes recorded before the field existed are found again."""
+    dirs = [tmp_path / "urban", tmp_path / "highway"]
+    cfg = StudyConfig(out=tmp_path / "s", metrics=("pora",), seeds=1, episodes=12, levels=("low",))
+    cycled = plan_episodes(StudyConfig(**{**cfg.__dict__, "routes": "cycled"}), dirs, [tmp_path / "city"])
+    drawn = plan_episodes(cfg, dirs, [tmp_path / "city"])
+    assert [t.route for _, t in drawn] == [None] * len(drawn)
+    main_urban = [t for sec, t in cycled if sec == "main" and t.scenario_dir == str(dirs[0])]
+    assert [(t.controller, t.seed - cfg.eval_seed, t.route) for t in main_urban] == [
+        (c, i, i) for c in ("pora/seed0", "sumo") for i in range(12)
+    ]
+    assert all(t.route == t.seed - cfg.eval_seed for _, t in cycled)
+    key = json.loads(task_key(*drawn[0], 0))
+    assert "route" not in key["task"] and "seed" in key["task"]
+    assert json.loads(task_key(*cycled[0], 0))["task"]["route"] == 0
