@@ -615,7 +615,9 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         assert self.session is not None
         rid = f"r_{self.session.time:.1f}"
         libsumo.route.add(rid, edges)
-        if AV_ID in libsumo.vehicle.getIDList():
+        # An AV from a failed attempt is still waiting to enter (pending, not yet in getIDList):
+        # SUMO refuses a second vehicle of its id, so it goes first either way.
+        if AV_ID in libsumo.vehicle.getIDList() or AV_ID in libsumo.simulation.getPendingVehicles():
             libsumo.vehicle.remove(AV_ID)
         if "av_type" not in libsumo.vehicletype.getIDList():
             libsumo.vehicletype.copy("DEFAULT_VEHTYPE", "av_type")

@@ -395,3 +395,27 @@ def test_an_episode_can_be_given_its_route(server, catalogue) -> None:
             env.reset(seed=1, options={"route": -1})
     finally:
         env.close()
+
+
+def test_an_av_that_could_not_enter_is_replaced_on_the_next_attempt(server, tmp_path) -> None:
+    """Where the AV's lane has no room for 10 s, _insert gives up and reset tries again; the AV of
+    the failed attempt is still pending (SUMO's insertion queue, not getIDList) and must go first,
+    or SUMO refuses the new one ("The vehicle 'av' to add already exists"; seen on downtown Austin).
+    Here a car stands 25 s where the AV enters: the third attempt gets in."""
+    import libsumo
+    from rl_helpers import build_straight_road
+
+    from sim_client.env import AV_ID
+
+    road = build_straight_road(tmp_path / "straight")
+    (road / "low.rou.xml").write_text(
+        '<routes><route id="r" edges="ab"/><vehicle id="blocker" route="r" depart="0" departPos="0">'
+        '<stop lane="ab_0" startPos="0" endPos="6" duration="25"/></vehicle></routes>\n'
+    )
+    env = _env(server, road, level="low", warmup_s=1.0, metric=None)
+    try:
+        _obs, info = env.reset(seed=0)
+        assert AV_ID in libsumo.vehicle.getIDList() and info["route"] == "ab>ab"
+        assert env.session is not None and env.session.time > 20.0  # it waited behind the standing car
+    finally:
+        env.close()
