@@ -76,8 +76,10 @@ __all__ = [
     "PoraDrivingEnv",
     "RewardWeights",
     "TrafficHook",
+    "distance_outside",
     "episode_end",
     "expected_travel_time_s",
+    "leaves_road",
     "neighbour_features",
     "route_leader",
     "route_preview",
@@ -205,6 +207,33 @@ def throttle_accel(throttle: float, max_accel_mps2: float, max_decel_mps2: float
     """a = u max_accel for u >= 0, u max_decel for u < 0 (m/s²): the throttle u in [-1, 1] as an
     acceleration, for the AV and for every car a policy drives (sim_client.penetration)."""
     return throttle * (max_accel_mps2 if throttle >= 0 else max_decel_mps2)
+
+
+def distance_outside(polygon: np.ndarray, x: float, y: float) -> float:
+    """0 for a point inside the polygon [P, 2] (even-odd rule), else its distance to the outline (m)."""
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    crosses = (a[:, 1] > y) != (b[:, 1] > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    if int(np.count_nonzero(crosses & (x < x_at))) % 2 == 1:
+        return 0.0
+    d = b - a
+    t = np.clip(((x - a[:, 0]) * d[:, 0] + (y - a[:, 1]) * d[:, 1]) / np.maximum((d * d).sum(axis=1), 1e-12), 0.0, 1.0)
+    return float(np.hypot(a[:, 0] + t * d[:, 0] - x, a[:, 1] + t * d[:, 1] - y).min())
+
+
+def leaves_road(
+    lat: float, right: float, left: float, x: float, y: float, junctions: Sequence[np.ndarray], off_road_m: float
+) -> bool:
+    """Off the road: more than off_road_m beyond the route's outer lane edges (the lateral offset
+    `lat`, left +, against the road's extent `right` and `left` of the route) and more than off_road_m
+    outside every junction the route crosses (SUMO's junction shapes). Across a junction the route
+    is a chord from one edge's lane to the next, not the curve SUMO's lanes take through it, so the
+    lane margins alone call a car on a wide junction's asphalt off the road (SUMO's own driver, on
+    downtown Austin)."""
+    if -(right + off_road_m) <= lat <= left + off_road_m:
+        return False
+    return all(distance_outside(j, x, y) > off_road_m for j in junctions)
 
 
 def neighbour_features(
@@ -443,6 +472,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._state_json: dict[int, tuple[StepStates, dict[str, str]]] = {}  # id(state) -> its track entries
         self._watch_m = 0.0  # the range SUMO reports vehicles in around the AV (sumo_states="around_av")
         self._seg_rows: list[tuple[float, float, float, float, float]] | None = None  # set per episode
+        self.route_junctions: list[np.ndarray] = []  # outlines of the junctions the route crosses, per episode
         self._heads: dict[str, str] = {}  # per vehicle: its scene entry up to its track, per episode
         # Other drivers of the traffic (sim_client.penetration); none: SUMO drives every other vehicle.
         self.traffic_hooks: list[TrafficHook] = []
@@ -504,6 +534,11 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                     limits.append(float(lanes[li].getSpeed()))
         return np.asarray(pts), np.asarray(margins), np.asarray(limits)
 
+    def route_junction_shapes(self, edges: Sequence[str]) -> list[np.ndarray]:
+        """The outlines [P, 2] of the junctions a route crosses (each edge's end but the last)."""
+        shapes = [np.asarray(self.net.getEdge(e).getToNode().getShape(), dtype=float) for e in edges[:-1]]
+        return [sh for sh in shapes if len(sh) >= 3]
+
     # ------------------------------------------------------------------ episode
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
@@ -553,6 +588,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.route, self.route_margins, self.route_limits = self._route_polyline(
             edges, libsumo.vehicle.getLaneIndex(AV_ID)
         )
+        self.route_junctions = self.route_junction_shapes(edges)
         seg = np.diff(self.route, axis=0)
         self.route_s = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
         # The route's segments as contiguous columns, once per episode: the nearest-point search
@@ -851,7 +887,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 collided = True
             s, lat, _ = self._route_progress(self.x, self.y)
             right, left = self._margins_at(s)
-            off_road = bool(lat < -(right + self.cfg.off_road_m) or lat > left + self.cfg.off_road_m)
+            off_road = leaves_road(lat, right, left, self.x, self.y, self.route_junctions, self.cfg.off_road_m)
             arrived = bool(s >= self.route_s[-1] - 3.0)
             if collided or off_road or arrived:
                 break

@@ -44,6 +44,7 @@ from sim_client.env import (
     OVERLAP_SHRINK_M,
     PoraDrivingEnv,
     expected_travel_time_s,
+    leaves_road,
     neighbour_features,
     own_state,
     route_leader,
@@ -101,6 +102,7 @@ class ControlledCar:
     # The action held until the next decision; a car taken over between two decisions holds
     # the zero action (its speed, along its route) until the next one.
     action: tuple[float, float] = (0.0, 0.0)
+    junctions: list[np.ndarray] = field(default_factory=list)  # outlines of the junctions its route crosses
 
     def progress(self, x: float, y: float) -> tuple[float, float, float]:
         """(arc length, signed lateral offset (left +), route direction) of the nearest route point."""
@@ -204,7 +206,7 @@ class PolicyFleet:
                 s, lat, _ = car.progress(car.x, car.y)
                 i = min(int(np.searchsorted(car.route_s, s)), len(car.route_s) - 1)
                 right, left = float(car.margins[i, 0]), float(car.margins[i, 1])
-                if lat < -(right + env.cfg.off_road_m) or lat > left + env.cfg.off_road_m:
+                if leaves_road(lat, right, left, car.x, car.y, car.junctions, env.cfg.off_road_m):
                     ending = "off_road"
                 elif s >= car.route_end - ARRIVAL_MARGIN_M:
                     ending = "arrived"
@@ -264,6 +266,7 @@ class PolicyFleet:
             st.time_s,
             max(env.cfg.time_limit_factor * expected, env.cfg.decision_dt_s),
             float(st.length[i]),
+            junctions=env.route_junction_shapes(edges),
         )
         return True
 
