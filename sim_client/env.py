@@ -518,13 +518,19 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _route_polyline(self, edges: list[str], lane_index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The centreline the AV pursues (its entry lane, kept on every edge where it exists) and,
-        per point, how far the road extends to its right and left (m) and the lane's speed limit (m/s)."""
+        per point, how far the road extends to its right and left (m) and the lane's speed limit (m/s).
+        The entry lane is kept by its rank among the lanes cars may use, so that on an edge with a
+        sidewalk or a bicycle lane where the entry edge had none (OSM imports) the route stays on a
+        car lane; where every edge has the same lanes (the generated networks) this is the same lane."""
         pts: list[tuple[float, float]] = []
         margins: list[tuple[float, float]] = []
         limits: list[float] = []
+        first = self.net.getEdge(edges[0]).getLanes()
+        rank = sum(1 for ln in first[: min(lane_index, len(first) - 1)] if ln.allows("passenger"))
         for eid in edges:
             lanes = self.net.getEdge(eid).getLanes()
-            li = min(lane_index, len(lanes) - 1)
+            usable = [ln.getIndex() for ln in lanes if ln.allows("passenger")]
+            li = usable[min(rank, len(usable) - 1)] if usable else min(lane_index, len(lanes) - 1)
             right = sum(ln.getWidth() for ln in lanes[:li]) + 0.5 * lanes[li].getWidth()
             left = sum(ln.getWidth() for ln in lanes[li + 1 :]) + 0.5 * lanes[li].getWidth()
             for p in lanes[li].getShape():
@@ -887,7 +893,10 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
                 collided = True
             s, lat, _ = self._route_progress(self.x, self.y)
             right, left = self._margins_at(s)
-            off_road = leaves_road(lat, right, left, self.x, self.y, self.route_junctions, self.cfg.off_road_m)
+            # SUMO keeps its own driver on its lanes: the geometric rule can only be wrong there.
+            off_road = self.cfg.control == "agent" and leaves_road(
+                lat, right, left, self.x, self.y, self.route_junctions, self.cfg.off_road_m
+            )
             arrived = bool(s >= self.route_s[-1] - 3.0)
             if collided or off_road or arrived:
                 break

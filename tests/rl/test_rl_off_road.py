@@ -92,7 +92,9 @@ def _wide_junction(out: Path) -> Path:
 
 def test_sumos_driver_turning_on_a_wide_junction_stays_on_the_road(server, tmp_path: Path) -> None:
     """SUMO's own driver takes each right turn of a junction with 20 m corners: beyond the lane
-    margins of the chord (the rule before junctions counted), never off the road, and arrives."""
+    margins of the route's chord (the rule before junctions counted), yet on the road by the
+    junction rule at every decision step, and it arrives (SUMO's driver is never ruled off the road:
+    SUMO keeps it on its lanes)."""
     scen = _wide_junction(tmp_path / "wide")
     env = PoraDrivingEnv(
         EnvConfig(
@@ -113,16 +115,54 @@ def test_sumos_driver_turning_on_a_wide_junction_stays_on_the_road(server, tmp_p
             if info["route"] not in right_turns:
                 continue
             seen.add(info["route"])
+            assert len(env.route_junctions) == 1  # the one junction the turn crosses
             while True:
                 _obs, _r, term, trunc, info = env.step(np.zeros(2, dtype=np.float32))
-                if env.speed > 0 and not (term or trunc):
-                    s, lat, _ = env._route_progress(env.x, env.y)
-                    right, left = env._margins_at(s)
-                    beyond = max(beyond, -lat - (right + env.cfg.off_road_m), lat - (left + env.cfg.off_road_m))
                 if term or trunc:
                     break
+                s, lat, _ = env._route_progress(env.x, env.y)
+                right, left = env._margins_at(s)
+                beyond = max(beyond, -lat - (right + env.cfg.off_road_m), lat - (left + env.cfg.off_road_m))
+                assert not leaves_road(lat, right, left, env.x, env.y, env.route_junctions, env.cfg.off_road_m)
             assert info["pora_episode"]["end"] == "arrived", info["route"]
         assert seen == right_turns
         assert beyond > 0.5, "no turn left the chord's margins: the junction case was not exercised"
+    finally:
+        env.close()
+
+
+def test_the_route_keeps_to_a_car_lane_where_a_sidewalk_appears(server, tmp_path: Path) -> None:
+    """Entering on lane 0 of a road without a sidewalk, the route continues on the next edge's first
+    car lane (index 1, beside its sidewalk), not on the sidewalk that has index 0 there."""
+    import sumo
+
+    out = tmp_path / "walk"
+    out.mkdir()
+    (out / "w.nod.xml").write_text(
+        '<nodes><node id="a" x="0" y="0"/><node id="b" x="200" y="0"/><node id="c" x="400" y="0"/></nodes>\n'
+    )
+    (out / "w.edg.xml").write_text(
+        '<edges><edge id="ab" from="a" to="b" numLanes="1" speed="13.9"/>'
+        '<edge id="bc" from="b" to="c" numLanes="2" speed="13.9"><lane index="0" allow="pedestrian" width="2"/></edge>'
+        "</edges>\n"
+    )
+    netconvert = os.path.join(sumo.SUMO_HOME, "bin", "netconvert")
+    cmd = [netconvert, "-n", str(out / "w.nod.xml"), "-e", str(out / "w.edg.xml"), "-o", str(out / "w.net.xml")]
+    subprocess.run(cmd, check=True, capture_output=True)
+    (out / "low.rou.xml").write_text("<routes/>\n")
+    (out / "scenario.json").write_text('{"name": "walk", "kind": "urban", "holdout": false, "net_file": "w.net.xml"}\n')
+    env = PoraDrivingEnv(
+        EnvConfig(scenario_dir=out, level="low", server_url=server.url, metric=None, observation="state", warmup_s=1.0)
+    )
+    try:
+        env.reset(seed=0)
+        route, margins, _limits = env._route_polyline(["ab", "bc"], 0)
+        car_lane = np.asarray(env.net.getLane("bc_1").getShape())
+        on_bc = route[:, 0] > 200.5
+        assert on_bc.any()
+        assert np.allclose(route[on_bc, 1], car_lane[0, 1], atol=1e-6)  # bc_1's centreline, not bc_0's
+        assert np.allclose(
+            margins[on_bc, 0], 2.0 + 0.5 * env.net.getLane("bc_1").getWidth()
+        )  # the sidewalk is right of it
     finally:
         env.close()
