@@ -153,8 +153,8 @@ class TrainConfig:
     depart_speed_mps: float = 5.0  # the AV's speed when it enters
     # m/s², the throttle's +1 and -1 (EnvConfig; env.throttle_accel). The controller is evaluated with
     # the limits it was trained with (action_limits reads them from the run's config.json).
-    max_accel_mps2: float = 2.5
-    max_decel_mps2: float = 5.0
+    max_accel_mps2: float = EnvConfig.max_accel_mps2
+    max_decel_mps2: float = EnvConfig.max_decel_mps2
     weights: RewardWeights = field(default_factory=RewardWeights)
 
     def env_configs(self) -> list[EnvConfig]:
@@ -215,13 +215,19 @@ def action_limits(model: Path) -> tuple[float, float]:
     """(max_accel_mps2, max_decel_mps2) a controller was trained with, from its run's config.json
     (beside a final model.zip, one folder up from a checkpoint); TrainConfig's defaults for a run
     from before they were recorded, or a model with no run folder."""
-    default = (TrainConfig.max_accel_mps2, TrainConfig.max_decel_mps2)
     for folder in (model.parent, model.parent.parent):
         path = folder / "config.json"
         if path.exists():
-            saved = json.loads(path.read_text())
-            return float(saved.get("max_accel_mps2", default[0])), float(saved.get("max_decel_mps2", default[1]))
-    return default
+            return _saved_limits(json.loads(path.read_text()))
+    return _saved_limits({})
+
+
+def _saved_limits(saved: dict[str, Any]) -> tuple[float, float]:
+    """The throttle limits of a run's saved config (TrainConfig's defaults where it has none)."""
+    return (
+        float(saved.get("max_accel_mps2", TrainConfig.max_accel_mps2)),
+        float(saved.get("max_decel_mps2", TrainConfig.max_decel_mps2)),
+    )
 
 
 def latest_checkpoint(folder: Path) -> tuple[Path, int] | None:
@@ -285,7 +291,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
                 "resume it with the same (or train a new run)"
             )
         # A policy's actions mean what its throttle limits made them mean in training.
-        was_limits = action_limits(out / "model.zip")
+        was_limits = _saved_limits(saved)
         if was_limits != (cfg.max_accel_mps2, cfg.max_decel_mps2):
             raise ValueError(
                 f"{out}: trained with max_accel_mps2={was_limits[0]}, max_decel_mps2={was_limits[1]}; "

@@ -28,7 +28,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Literal
 
-from sim_client.env import METRICS, Metric, Observation, RewardWeights
+from sim_client.env import METRICS, EnvConfig, Metric, Observation, RewardWeights
 from sim_client.rl import (
     DEFAULT_TRAINING_SCENARIOS,
     EpisodeRecord,
@@ -76,8 +76,8 @@ class StudyConfig:
     speed_cap: float | None = None  # RewardWeights.speed_cap in training, the same for every metric
     scenario_choice: ScenarioChoice = "episodes"  # TrainConfig.scenario_choice, the same for every metric
     ent_coef: float = 0.0  # TrainConfig.ent_coef (PPO's entropy bonus), the same for every metric
-    max_accel_mps2: float = 2.5  # m/s², the throttle's +1 (TrainConfig), the same for every metric
-    max_decel_mps2: float = 5.0  # m/s², the throttle's -1 (TrainConfig), the same for every metric
+    max_accel_mps2: float = EnvConfig.max_accel_mps2  # m/s², the throttle's +1, the same for every metric
+    max_decel_mps2: float = EnvConfig.max_decel_mps2  # m/s², the throttle's -1, the same for every metric
     # Each metric's gamma set so that its risk costs SUMO's driver this share of its progress pay on the
     # training scenarios (sim_client.risk_calibration, OUT/risk_calibration.json); None: gamma 1 for all.
     risk_share: float | None = None

@@ -357,6 +357,12 @@ def test_the_throttle_maps_to_the_configured_limits(server, tmp_path) -> None:
 
     assert throttle_accel(0.5, 4.0, 3.0) == 2.0 and throttle_accel(-0.5, 4.0, 3.0) == -1.5
     assert throttle_accel(0.0, 4.0, 3.0) == 0.0
+    # The CLIs spell the defaults out (no SUMO import for --help); they must be the environment's.
+    from service.cli.main import build_parser
+
+    for argv in (["rl", "train", "--metric", "pora", "--scenarios", "x"], ["rl", "study", "out"]):
+        args = build_parser(argv).parse_args(argv)
+        assert (args.max_accel, args.max_decel) == (EnvConfig.max_accel_mps2, EnvConfig.max_decel_mps2)
     road = build_straight_road(tmp_path / "straight")
     for accel, decel in ((2.5, 5.0), (4.0, 4.0)):
         env = _env(server, road, level="low", warmup_s=5.0, max_accel_mps2=accel, max_decel_mps2=decel)

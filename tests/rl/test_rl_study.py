@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -269,7 +270,7 @@ def test_cycled_routes_give_episode_i_route_i_and_drawn_ones_keep_their_keys(tmp
     episodes recorded before the field existed are found again."""
     dirs = [tmp_path / "urban", tmp_path / "highway"]
     cfg = StudyConfig(out=tmp_path / "s", metrics=("pora",), seeds=1, episodes=12, levels=("low",))
-    cycled = plan_episodes(StudyConfig(**{**cfg.__dict__, "routes": "cycled"}), dirs, [tmp_path / "city"])
+    cycled = plan_episodes(replace(cfg, routes="cycled"), dirs, [tmp_path / "city"])
     drawn = plan_episodes(cfg, dirs, [tmp_path / "city"])
     assert [t.route for _, t in drawn] == [None] * len(drawn)
     main_urban = [t for sec, t in cycled if sec == "main" and t.scenario_dir == str(dirs[0])]
