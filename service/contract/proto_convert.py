@@ -17,6 +17,7 @@ one block (`tracks_block`, `candidates_block`: JSON's base64 `data` or binary-fo
 from __future__ import annotations
 
 import base64
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,13 +26,14 @@ from typing import Any, TypeVar, get_args
 import numpy as np
 from google.protobuf.descriptor import Descriptor
 from google.protobuf.message import Message
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from service.contract import schemas as s
 from service.contract.grpc_stubs import pora_pb2 as pb
 from service.contract.state_columns import CHECKED, CandidateColumns, StateColumns, TrackColumns
 
 __all__ = [
+    "column_bytes",
     "columns_from_proto",
     "columns_to_proto",
     "encode_varint",
@@ -109,21 +111,19 @@ def length_delimited(field: int, payload: bytes) -> bytes:
     return encode_varint((field << 3) | 2) + encode_varint(len(payload)) + payload
 
 
-def columns_from_proto(msg: Message) -> dict[str, np.ndarray]:
-    """A StateColumns message -> {column: float64 array}, arrays over its serialised bytes.
+def column_bytes(msg: Message) -> dict[str, bytes]:
+    """A StateColumns message -> {column: its packed doubles' bytes}, as they are on the wire.
 
     protobuf hands packed doubles out one Python float at a time; its wire format is the raw
-    little-endian doubles behind a tag and a length, so each column is one `np.frombuffer` view.
+    little-endian doubles behind a tag and a length, so a column is a slice of the message's bytes.
     Serialising re-encodes packed (proto3's rule for repeated doubles) whatever the sender used.
     """
     raw = msg.SerializeToString()
-    # One uint8 view over the bytes, sliced and re-viewed per column: a slice costs a fraction of a
-    # `frombuffer` call, and a request has ~600 columns. Tags are one byte (field numbers under 16) and
-    # lengths one or two (a column under 2 KiB) on the common path, read inline for the same reason.
-    buf = np.frombuffer(raw, dtype=np.uint8)
-    out: dict[str, np.ndarray] = {}
+    out: dict[str, bytes] = {}
     pos, end = 0, len(raw)
     while pos < end:
+        # Tags are one byte (field numbers under 16) and lengths one or two (a column under 2 KiB) on the
+        # common path, read inline: a request has ~600 columns.
         key = raw[pos]
         if key & 0x80:
             key, pos = _varint(raw, pos)
@@ -133,17 +133,29 @@ def columns_from_proto(msg: Message) -> dict[str, np.ndarray]:
         if wire != 2:  # not length-delimited: only an unknown field could be; the schema has none
             raise ValueError(f"StateColumns: field {number} is not a packed column")
         size = raw[pos]
-        if size & 0x80:
-            size, pos = _varint(raw, pos)
-        else:
+        if size < 0x80:
             pos += 1
+        elif raw[pos + 1] < 0x80:  # 16 to 2,047 doubles: a track of 2 s at 10 Hz, a candidate of 3.5 s
+            size = (size & 0x7F) | (raw[pos + 1] << 7)
+            pos += 2
+        else:
+            size, pos = _varint(raw, pos)
         name = _COLUMN_NAMES.get(number)
         if name is not None:
             if size % 8:
                 raise ValueError(f"StateColumns: column {name!r} has {size} bytes, not a whole number of doubles")
-            out[name] = buf[pos : pos + size].view("<f8")
+            out[name] = raw[pos : pos + size]
         pos += size
     return out
+
+
+def columns_from_proto(msg: Message) -> dict[str, np.ndarray]:
+    """A StateColumns message -> {column: float64 array}, each a `numpy.frombuffer` view over its packed bytes."""
+    return _arrays(column_bytes(msg))
+
+
+def _arrays(columns: dict[str, bytes]) -> dict[str, np.ndarray]:
+    return {name: np.frombuffer(b, dtype="<f8") for name, b in columns.items()}
 
 
 def columns_to_proto(columns: dict[str, Any], target: Message) -> None:
@@ -278,7 +290,7 @@ def _compile_message(desc: Descriptor, plan: _Plan) -> Callable[[Message], dict[
     only when used, so recursive types compile too. Names come from the compiled descriptor.
     """
     lines = ["def to_dict(m):", "    d = {}"]
-    namespace: dict[str, Any] = {"_converter": _converter, "_columns": columns_from_proto}
+    namespace: dict[str, Any] = {"_converter": _converter, "_columns": column_bytes}
     for i, f in enumerate(plan.fields):
         n = f.name
         if not n.isidentifier():
@@ -389,9 +401,99 @@ def request_from_proto(msg: Message, model: type[M]) -> M:
             hm["encoding"] = "base64-f32"
     if "metrics" in body and not body["metrics"]:
         del body["metrics"]  # empty repeated field: the JSON default (all metrics)
+    # Packed columns come out of `_message_to_dict` as their bytes. Where every set of a kind is packed, they
+    # are stacked into that kind's block, the request the block form would have sent; else read as arrays.
+    restore = _packed_into_blocks(body, model)
+    if _construct_columns(body):
+        context[CHECKED] = True
+    try:
+        return model.model_validate(body, context=context or None)
+    except ValidationError:
+        if not restore:
+            raise
+    # Refused with the sets stacked: validate the sets as they came, so the error names the field the client
+    # wrote (`candidates[3].states_columns`, not a row of a block it never sent).
+    for undo in restore:
+        undo()
+    context.pop(CHECKED, None)
     if _construct_columns(body):
         context[CHECKED] = True
     return model.model_validate(body, context=context or None)
+
+
+def _packed_into_blocks(body: dict[str, Any], model: type[BaseModel]) -> list[Callable[[], None]]:
+    """A scene's tracks and a request's candidates, when every one of them came as packed columns, stacked
+    into `tracks_block` / `candidates_block` in place: one array per kind, checked by the block's rules.
+
+    Validating ~100 column sets one model at a time, and then stacking them for the engine, was most of a
+    packed request's conversion; a block is checked with a few numpy calls over every set. Returns how to
+    put each kind back as it came (for the error of a refused request).
+    """
+    restore: list[Callable[[], None]] = []
+    scene = body.get("scene")
+    if isinstance(scene, dict) and "tracks_block" not in scene:
+        parts = scene.get("participants") or []
+        tracks = [p.get("track") for p in parts]
+        stacked = _stack_packed(tracks, TrackColumns) if parts else None
+        if stacked is not None:
+            for p in parts:
+                del p["track"]
+            scene["tracks_block"] = _block_body([p.get("id", "") for p in parts], *stacked)
+
+            def undo_tracks(scene: dict[str, Any] = scene, parts: list = parts, tracks: list = tracks) -> None:
+                del scene["tracks_block"]
+                for p, t in zip(parts, tracks, strict=True):
+                    p["track"] = t
+
+            restore.append(undo_tracks)
+    cands = body.get("candidates") or []
+    if cands and "candidates_block" in model.model_fields and "candidates_block" not in body:
+        states = [c.get("states") for c in cands]
+        stacked = _stack_packed(states, CandidateColumns)
+        if stacked is not None:
+            body["candidates_block"] = _block_body([c.get("id", "") for c in cands], *stacked)
+            body["candidates"] = []
+
+            def undo_candidates(cands: list = cands) -> None:
+                del body["candidates_block"]
+                body["candidates"] = cands
+
+            restore.append(undo_candidates)
+    return restore
+
+
+def _block_body(ids: list[str], states: np.ndarray, lengths: list[int]) -> dict[str, Any]:
+    return {"ids": ids, "lengths": lengths, "encoding": "raw-f64", "data": states}
+
+
+def _stack_packed(sets: list[Any], cls: type[StateColumns]) -> tuple[np.ndarray, list[int]] | None:
+    """Packed column sets ({column: bytes}) -> ([N, 6] float64 in `cls.COLUMNS` order, lengths); None unless
+    every set is packed with its required columns, all of one length (else the sets validate one by one)."""
+    required = frozenset(cls.COLUMNS) - cls.OPTIONAL
+    lengths: list[int] = []
+    for cols in sets:
+        # Every column of a set one size (`column_bytes` keeps only the schema's columns), the required ones there.
+        if not isinstance(cols, dict) or not required <= cols.keys() or len(set(map(len, cols.values()))) != 1:
+            return None
+        size = len(cols["t_s"])
+        if not size:
+            return None
+        lengths.append(size // 8)
+    out = np.empty((sum(lengths), len(cls.COLUMNS)))
+    for j, name in enumerate(cls.COLUMNS):
+        parts = [cols.get(name) for cols in sets]
+        if name in cls.OPTIONAL and None in parts:  # left out of a set: absent at each of its states, NaN
+            if not any(parts):
+                out[:, j] = math.nan
+                continue
+            parts = [b if b is not None else _nan_bytes(n) for b, n in zip(parts, lengths, strict=True)]
+        out[:, j] = np.frombuffer(b"".join(parts), dtype="<f8")
+    return out, lengths
+
+
+@functools.lru_cache(maxsize=64)
+def _nan_bytes(n: int) -> bytes:
+    return np.full(n, math.nan, dtype="<f8").tobytes()
 
 
 def _construct_columns(body: dict[str, Any]) -> bool:
@@ -412,6 +514,10 @@ def _construct_columns(body: dict[str, Any]) -> bool:
     found += [(c, "states", CandidateColumns) for c in body.get("candidates", ()) if isinstance(c.get("states"), dict)]
     if not found:
         return False
+    for owner, key, _ in found:
+        cols = owner[key]
+        if any(isinstance(v, bytes) for v in cols.values()):
+            owner[key] = _arrays(cols)  # packed columns, as the bytes came
     required: list[np.ndarray] = []
     optional: list[np.ndarray] = []
     for owner, key, cls in found:

@@ -165,12 +165,17 @@ def test_packed_columns_are_protobufs_own_encoding_and_read_as_views() -> None:
     assert set(back) == {"t_s", "x", "y", "vx"}
     assert all(not a.flags.owndata for a in back.values())  # views, no copy and no float per state
     assert back["x"].tolist() == cols["x"] and np.isnan(back["vx"][1])
-    # On the server the body's columns are those arrays (validated whole, in C).
+    # On the server, with the sets mixed, a packed set's columns are those arrays (validated whole, in C) ...
+    req = request_from_proto(
+        to_proto(PoraRequest.model_validate(as_columns(pora_body(2))), pb.PoraRequest), PoraRequest
+    )
+    x = req.candidates[1].states.x
+    assert isinstance(x, np.ndarray) and not x.flags.owndata
+    # ... and with every set packed, they are stacked into the blocks, one array per kind.
     req = request_from_proto(
         to_proto(PoraRequest.model_validate(as_columns(pora_body(1), True)), pb.PoraRequest), PoraRequest
     )
-    x = req.candidates[0].states.x
-    assert isinstance(x, np.ndarray) and not x.flags.owndata
+    assert req.candidates_block is not None and req.scene is not None and req.scene.tracks_block is not None
 
 
 def test_packed_columns_refuse_what_json_refuses(stub) -> None:

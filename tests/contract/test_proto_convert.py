@@ -16,7 +16,7 @@ from service.api.model_loader import load_model
 from service.contract.grpc_stubs import pora_pb2 as pb
 from service.contract.proto_convert import (
     _message_to_dict,
-    columns_from_proto,
+    column_bytes,
     from_proto,
     request_from_proto,
     to_proto,
@@ -102,16 +102,17 @@ def test_responses_match_json_format_both_ways() -> None:
 
 
 def test_packed_columns_checked_at_once_build_what_validation_builds() -> None:
-    """The gRPC path checks every column set at once and builds the models unvalidated (`trusted`):
-    the same instances model_construct makes, the same body full validation makes."""
+    """Where some sets are packed and others objects, the gRPC path checks the packed ones at once and builds their
+    models unvalidated (`trusted`): the same instances model_construct makes, the same body full validation makes."""
     from service.contract.state_columns import CandidateColumns, TrackColumns
     from tests.api.test_columns import as_columns
 
-    body = as_columns(pora_body(3), every=True)
+    body = as_columns(pora_body(3))  # every other set packed
     parsed = PoraRequest.model_validate(body)
     back = request_from_proto(to_proto(parsed, pb.PoraRequest), PoraRequest)
     assert back.model_dump_json() == parsed.model_dump_json()  # arrays there, lists here: compare the JSON
     assert back.scene is not None and isinstance(back.scene.participants[0].track, TrackColumns)
+    assert isinstance(back.candidates[1].states, CandidateColumns)
     cols = {"t_s": np.array([0.0, 0.5]), "x": np.array([1.0, 2.0]), "y": np.zeros(2)}
     cols |= {"vx": np.ones(2), "vy": np.zeros(2)}
     ours, theirs = CandidateColumns.trusted(cols), CandidateColumns.model_construct(**cols)
@@ -119,6 +120,35 @@ def test_packed_columns_checked_at_once_build_what_validation_builds() -> None:
     assert ours.__pydantic_extra__ == theirs.__pydantic_extra__
     assert ours.__pydantic_private__ == theirs.__pydantic_private__
     assert ours.model_dump_json() == theirs.model_dump_json() == CandidateColumns.model_validate(cols).model_dump_json()
+
+
+@pytest.mark.parametrize("request_type", [PoraRequest, SurrogatesRequest])
+def test_every_set_packed_is_read_as_the_block_form(request_type: type[PoraRequest | SurrogatesRequest]) -> None:
+    """Every track and every candidate packed (with optional columns left out of some sets): the server reads
+    the request the block form sends, the same blocks to the bit, checked by the block's rules."""
+    from tests.api.test_columns import _with_gaps, as_columns
+
+    body = pora_body(3) if request_type is PoraRequest else surrogates_body(2)
+    body = as_columns(_with_gaps(body), every=True)
+    body["scene"]["participants"][3]["track"].pop("heading", None)  # a column one set leaves out: NaN there
+    parsed = request_type.model_validate(body)
+    msg = to_proto(parsed, getattr(pb, request_type.__name__))
+    assert msg.scene.participants[0].HasField("track_columns") and msg.candidates[0].HasField("states_columns")
+    back = request_from_proto(msg, request_type)
+    assert back.scene.tracks_block is not None and back.candidates_block is not None and not back.candidates
+    assert all(p.track is None for p in back.scene.participants)
+    expected = in_block_form(parsed)
+    for got, want in (
+        (back.scene.track_block(), expected.scene.track_block()),
+        (back.candidate_block(), expected.candidate_block()),
+    ):
+        assert got.ids == want.ids and got.lengths == want.lengths
+        assert np.array_equal(got.states(), want.states(), equal_nan=True)
+    assert back.model_dump_json() == expected.model_dump_json()  # raw blocks: the values are not in the dump
+    # What reads one track at a time sees the states it was sent.
+    assert [dict(s) for s in back.scene.participants[3].track_states] == [
+        dict(s) for s in parsed.scene.participants[3].track_states
+    ]
 
 
 @pytest.mark.parametrize(
@@ -153,7 +183,7 @@ def _walk(msg: Message) -> dict[str, Any]:
         kind = fd.message_type.full_name if fd.message_type is not None else None
         if kind == "pora.v1.StateColumns":
             if msg.HasField(fd.name):
-                out[fd.name.removesuffix("_columns")] = columns_from_proto(value)
+                out[fd.name.removesuffix("_columns")] = column_bytes(value)  # the packed bytes, as on the wire
         elif kind == "pora.v1.StateBlock":
             if msg.HasField(fd.name):
                 out[fd.name] = {
