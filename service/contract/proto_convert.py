@@ -8,8 +8,9 @@ a planner request's thousands of states. The shapes that differ: polylines (`[[x
 vs `repeated Point`) and heatmap data (base64 or nested JSON vs packed floats, copied as
 numpy arrays, never as Python lists, or raw little-endian bytes in `raw_data`: float32 or float16,
 read with one frombuffer), and states as columns (JSON `"track": {"t_s": [...]}`,
-proto `StateColumns` in `track_columns`): packed doubles, read as `numpy.frombuffer` views over the
-message's bytes and written from the arrays' bytes, never a Python object per state; and states as
+proto `StateColumns` in `track_columns`): packed doubles, read from the message's bytes with
+`numpy.frombuffer` (where every set of a kind is packed, all at once into that kind's block) and
+written from the arrays' bytes, never a Python object per state; and states as
 one block (`tracks_block`, `candidates_block`: JSON's base64 `data` or binary-form bytes, proto's
 `raw_data`), whose bytes go to the model as they are and are read with one `frombuffer`.
 """
@@ -111,6 +112,16 @@ def length_delimited(field: int, payload: bytes) -> bytes:
     return encode_varint((field << 3) | 2) + encode_varint(len(payload)) + payload
 
 
+class Packed(bytes):
+    """A StateColumns message's serialised bytes, as `_message_to_dict` hands packed columns on (read when stacked)."""
+
+    __slots__ = ()
+
+
+def _packed(msg: Message) -> Packed:
+    return Packed(msg.SerializeToString())
+
+
 def column_bytes(msg: Message) -> dict[str, bytes]:
     """A StateColumns message -> {column: its packed doubles' bytes}, as they are on the wire.
 
@@ -118,7 +129,11 @@ def column_bytes(msg: Message) -> dict[str, bytes]:
     little-endian doubles behind a tag and a length, so a column is a slice of the message's bytes.
     Serialising re-encodes packed (proto3's rule for repeated doubles) whatever the sender used.
     """
-    raw = msg.SerializeToString()
+    return _scan(msg.SerializeToString())
+
+
+def _scan(raw: bytes) -> dict[str, bytes]:
+    """A serialised StateColumns -> {column: bytes}, in the order the fields come."""
     out: dict[str, bytes] = {}
     pos, end = 0, len(raw)
     while pos < end:
@@ -290,7 +305,7 @@ def _compile_message(desc: Descriptor, plan: _Plan) -> Callable[[Message], dict[
     only when used, so recursive types compile too. Names come from the compiled descriptor.
     """
     lines = ["def to_dict(m):", "    d = {}"]
-    namespace: dict[str, Any] = {"_converter": _converter, "_columns": column_bytes}
+    namespace: dict[str, Any] = {"_converter": _converter, "_columns": _packed}
     for i, f in enumerate(plan.fields):
         n = f.name
         if not n.isidentifier():
@@ -467,13 +482,58 @@ def _block_body(ids: list[str], states: np.ndarray, lengths: list[int]) -> dict[
 
 
 def _stack_packed(sets: list[Any], cls: type[StateColumns]) -> tuple[np.ndarray, list[int]] | None:
-    """Packed column sets ({column: bytes}) -> ([N, 6] float64 in `cls.COLUMNS` order, lengths); None unless
-    every set is packed with its required columns, all of one length (else the sets validate one by one)."""
+    """Packed column sets -> ([N, 6] float64 in `cls.COLUMNS` order, lengths); None unless every set is packed
+    with its required columns, all of one length (else the sets validate one by one)."""
+    if not sets or not all(isinstance(raw, Packed) for raw in sets):
+        return None
+    return _stack_alike(sets, cls) or _stack_each(sets, cls)
+
+
+def _stack_alike(sets: list[Packed], cls: type[StateColumns]) -> tuple[np.ndarray, list[int]] | None:
+    """The common case read at once: sets whose bytes have one layout (the same columns, the same length, so
+    the same headers: a planner's candidates, tracks of one history). The bytes of all sets are then one
+    [sets, columns, header + values] array; None where they are not."""
+    size = len(sets[0])
+    if any(len(raw) != size for raw in sets):
+        return None
+    first = _scan(sets[0])
+    k = len(first)
+    width = len(next(iter(first.values()), b""))
+    if not width or size % k or any(len(b) != width for b in first.values()):
+        return None
+    if not (frozenset(cls.COLUMNS) - cls.OPTIONAL) <= first.keys():
+        return None
+    stride = size // k
+    head = stride - width  # every column's tag and length, the same in every set
+    # The first set is exactly its columns one after another (no field _scan skipped), so the others, whose
+    # headers are checked equal to its own below, are laid out the same.
+    heads = [encode_varint((_COLUMN_NUMBERS[name] << 3) | 2) + encode_varint(width) for name in first]
+    rebuilt = b"".join(h + b for h, b in zip(heads, first.values(), strict=True))
+    if any(len(h) != head for h in heads) or sets[0] != rebuilt:
+        return None
+    wire = np.frombuffer(b"".join(sets), dtype=np.uint8).reshape(len(sets), k, stride)
+    if not (wire[:, :, :head] == wire[0, :, :head]).all():
+        return None
+    n = width // 8
+    values = wire[:, :, head:]  # [sets, columns, 8 n] bytes
+    out = np.empty((len(sets) * n, len(cls.COLUMNS)))
+    order = list(first)
+    for j, name in enumerate(cls.COLUMNS):
+        if name in first:
+            out[:, j] = np.ascontiguousarray(values[:, order.index(name), :]).view("<f8").reshape(-1)
+        else:
+            out[:, j] = math.nan  # an optional column no set gives: absent everywhere
+    return out, [n] * len(sets)
+
+
+def _stack_each(sets: list[Packed], cls: type[StateColumns]) -> tuple[np.ndarray, list[int]] | None:
+    """Sets of different layouts: each set's columns found on its own, then joined column by column."""
+    scanned = [_scan(raw) for raw in sets]
     required = frozenset(cls.COLUMNS) - cls.OPTIONAL
     lengths: list[int] = []
-    for cols in sets:
-        # Every column of a set one size (`column_bytes` keeps only the schema's columns), the required ones there.
-        if not isinstance(cols, dict) or not required <= cols.keys() or len(set(map(len, cols.values()))) != 1:
+    for cols in scanned:
+        # Every column of a set one size (`_scan` keeps only the schema's columns), the required ones there.
+        if not required <= cols.keys() or len(set(map(len, cols.values()))) != 1:
             return None
         size = len(cols["t_s"])
         if not size:
@@ -481,12 +541,12 @@ def _stack_packed(sets: list[Any], cls: type[StateColumns]) -> tuple[np.ndarray,
         lengths.append(size // 8)
     out = np.empty((sum(lengths), len(cls.COLUMNS)))
     for j, name in enumerate(cls.COLUMNS):
-        parts = [cols.get(name) for cols in sets]
-        if name in cls.OPTIONAL and None in parts:  # left out of a set: absent at each of its states, NaN
-            if not any(parts):
-                out[:, j] = math.nan
-                continue
-            parts = [b if b is not None else _nan_bytes(n) for b, n in zip(parts, lengths, strict=True)]
+        given = [cols.get(name) for cols in scanned]
+        if not any(given):  # an optional column no set gives: absent everywhere
+            out[:, j] = math.nan
+            continue
+        # Left out of some sets: absent at each of their states, NaN.
+        parts = [b if b is not None else _nan_bytes(n) for b, n in zip(given, lengths, strict=True)]
         out[:, j] = np.frombuffer(b"".join(parts), dtype="<f8")
     return out, lengths
 
@@ -510,14 +570,22 @@ def _construct_columns(body: dict[str, Any]) -> bool:
     found: list[tuple[dict[str, Any], str, type[StateColumns]]] = []
     scene = body.get("scene")
     if isinstance(scene, dict):
-        found += [(p, "track", TrackColumns) for p in scene.get("participants", ()) if isinstance(p.get("track"), dict)]
-    found += [(c, "states", CandidateColumns) for c in body.get("candidates", ()) if isinstance(c.get("states"), dict)]
+        found += [
+            (p, "track", TrackColumns)
+            for p in scene.get("participants", ())
+            if isinstance(p.get("track"), dict | Packed)
+        ]
+    found += [
+        (c, "states", CandidateColumns)
+        for c in body.get("candidates", ())
+        if isinstance(c.get("states"), dict | Packed)
+    ]
     if not found:
         return False
     for owner, key, _ in found:
         cols = owner[key]
-        if any(isinstance(v, bytes) for v in cols.values()):
-            owner[key] = _arrays(cols)  # packed columns, as the bytes came
+        if isinstance(cols, Packed):
+            owner[key] = _arrays(_scan(cols))  # packed columns, as the bytes came
     required: list[np.ndarray] = []
     optional: list[np.ndarray] = []
     for owner, key, cls in found:

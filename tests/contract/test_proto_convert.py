@@ -15,8 +15,8 @@ from pydantic import BaseModel
 from service.api.model_loader import load_model
 from service.contract.grpc_stubs import pora_pb2 as pb
 from service.contract.proto_convert import (
+    Packed,
     _message_to_dict,
-    column_bytes,
     from_proto,
     request_from_proto,
     to_proto,
@@ -183,7 +183,7 @@ def _walk(msg: Message) -> dict[str, Any]:
         kind = fd.message_type.full_name if fd.message_type is not None else None
         if kind == "pora.v1.StateColumns":
             if msg.HasField(fd.name):
-                out[fd.name.removesuffix("_columns")] = column_bytes(value)  # the packed bytes, as on the wire
+                out[fd.name.removesuffix("_columns")] = Packed(value.SerializeToString())  # read when stacked
         elif kind == "pora.v1.StateBlock":
             if msg.HasField(fd.name):
                 out[fd.name] = {
@@ -248,3 +248,44 @@ def test_compiled_converters_give_what_the_field_by_field_walk_gives() -> None:
     assert msgs[2].scene.HasField("tracks_block") and msgs[2].HasField("candidates_block")
     assert "track" not in _message_to_dict(msgs[2].scene.participants[0])
     assert msgs[0].scene.map.lanes and "vx" not in _message_to_dict(msgs[0].scene.participants[1].track[0])
+
+
+@pytest.mark.parametrize("layouts", ["alike", "lengths differ", "columns differ", "long", "unknown field"])
+def test_packed_sets_stack_as_a_slow_loop_does(layouts: str) -> None:
+    """`_stack_packed` (one reshape when every set has one layout, a join per column otherwise) against a loop
+    over every state of every set; a column a set leaves out is NaN there."""
+    from service.contract.proto_convert import _stack_packed, columns_to_proto, length_delimited
+    from service.contract.state_columns import CandidateColumns
+
+    rng = np.random.default_rng(7)
+    sets: list[dict[str, np.ndarray]] = []
+    for i in range(9):
+        n = {"lengths differ": 5 + 7 * i, "long": 2100 + i}.get(layouts, 36)
+        cols = {name: rng.normal(size=n) for name in ("t_s", "x", "y", "vx", "vy")}
+        if layouts != "columns differ" or i % 3:
+            cols["heading"] = rng.normal(size=n)
+        sets.append(cols)
+    packed = []
+    for cols in sets:
+        msg = pb.StateColumns()
+        columns_to_proto(cols, msg)
+        raw = msg.SerializeToString()
+        if layouts == "unknown field":  # a field this schema does not know (a newer sender's), as long as a column
+            raw = length_delimited(15, bytes(8 * len(cols["t_s"]))) + raw
+        packed.append(Packed(raw))
+    stacked = _stack_packed(packed, CandidateColumns)
+    assert stacked is not None
+    states, lengths = stacked
+    expected = [
+        [cols[c][k] if c in cols else np.nan for c in CandidateColumns.COLUMNS]
+        for cols in sets
+        for k in range(len(cols["t_s"]))
+    ]
+    assert lengths == [len(cols["t_s"]) for cols in sets]
+    assert np.array_equal(states, np.array(expected), equal_nan=True)
+    # A set without a required column, or with columns of two lengths, is left to the per-set validation.
+    broken = pb.StateColumns()
+    columns_to_proto({"t_s": [0.0, 1.0], "x": [0.0, 1.0], "y": [0.0, 0.0], "vx": [1.0, 1.0]}, broken)
+    assert _stack_packed([*packed, Packed(broken.SerializeToString())], CandidateColumns) is None
+    columns_to_proto({"vy": [0.0]}, broken)
+    assert _stack_packed([*packed, Packed(broken.SerializeToString())], CandidateColumns) is None
