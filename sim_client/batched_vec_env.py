@@ -47,7 +47,7 @@ from stable_baselines3.common.vec_env.base_vec_env import (
 )
 
 from service.contract.schemas import EncodeRequest, EncodeResponse
-from sim_client.clients import PoraClient, PoraError, Retry, ScoringClient
+from sim_client.clients import RIDE_OUT_A_RESTART, PoraClient, PoraError, ScoringClient
 
 __all__ = ["BatchedVecEnv", "BrokerClient", "MakeEnv"]
 
@@ -177,9 +177,7 @@ class BatchedVecEnv(VecEnv):
     ):
         # The parent's client makes the calls for every environment; its retries are the ones each
         # environment's own client would have made (PoraDrivingEnv's defaults).
-        self.client = PoraClient(
-            server_url, api_key=api_key, timeout_s=timeout_s, retry=Retry(retries=8, base_s=0.25, max_s=4.0)
-        )
+        self.client = PoraClient(server_url, api_key=api_key, timeout_s=timeout_s, retry=RIDE_OUT_A_RESTART)
         ctx = mp.get_context(start_method)
         self.remotes: list[Connection] = []
         self.processes: list[Any] = []

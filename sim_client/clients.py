@@ -58,6 +58,7 @@ from service.contract.schemas import (
 )
 
 __all__ = [
+    "RIDE_OUT_A_RESTART",
     "AsyncPoraClient",
     "Pending",
     "PendingCall",
@@ -108,6 +109,13 @@ class Retry:
 
     def _step(self, attempt: int) -> float:
         return min(self.max_s, self.base_s * 2**attempt)
+
+
+# The retries of clients that must outlast a server restart (the RL environments, a training's batched calls):
+# at least 23.9 s of them (`min_total_s`). A restart takes 10 s on a 2-core machine at load 3 (imports, the
+# model, the warm-up, a forked process per CPU) and more under CI's load; Retry(8, 0.25, 4.0), at least 9.9 s,
+# gave up before the server was back in a fresh-clone CI run (18 Dec 2026).
+RIDE_OUT_A_RESTART = Retry(retries=10, base_s=0.25, max_s=8.0)
 
 
 def addresses(where: str | Sequence[str]) -> list[str]:

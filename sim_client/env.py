@@ -61,7 +61,7 @@ from service.contract.schemas import (
     SurrogatesResponse,
     TrackState,
 )
-from sim_client.clients import Pending, PoraClient, PoraError, Retry, ScoringClient
+from sim_client.clients import RIDE_OUT_A_RESTART, Pending, PoraClient, PoraError, ScoringClient
 from sim_client.runner import SessionConfig, StepStates, SumoSession, footprint_overlaps
 from sim_client.stress import ROUTE_ERRORS, StressRuntime, StressSpec, write_stressed_level
 from sim_client.sumo_map import NetMap
@@ -452,7 +452,7 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
             config.server_url,
             api_key=config.api_key,
             timeout_s=config.request_timeout_s,
-            retry=Retry(retries=8, base_s=0.25, max_s=4.0),
+            retry=RIDE_OUT_A_RESTART,
         )
         if config.observation not in OBSERVATIONS:
             raise ValueError(f"observation: {config.observation!r}; one of {', '.join(OBSERVATIONS)}")

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -56,13 +58,16 @@ class Server:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            # Its own process group, so `kill` takes the forked server processes with it (see there).
+            start_new_session=True,
         )
         # A limit on a hung start, not a speed check: the warm-ups took over 120 s on this 2-core
         # machine at load 15 (two helpers' reports, 17 Dec), so a loaded CI machine gets 300 s.
         deadline = time.monotonic() + START_LIMIT_S
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"pora serve exited: {self.proc.stderr.read().decode() if self.proc.stderr else ''}")
+                err = self.proc.stderr.read().decode() if self.proc.stderr else ""
+                raise RuntimeError(f"pora serve exited with code {self.proc.returncode}: {err}")
             try:
                 if httpx.get(f"{self.url}/readyz", timeout=1.0).status_code == 200:
                     return self
@@ -72,8 +77,15 @@ class Server:
         raise RuntimeError(f"pora serve did not become ready in {START_LIMIT_S:.0f} s")
 
     def kill(self) -> None:
+        """The whole service down at once, as a crash of its machine or container takes it.
+
+        SIGKILL to the parent alone leaves its forked server processes draining (they get SIGTERM on the
+        parent's death and finish what they hold), still bound to the ports for as long as that takes: on a
+        loaded CI machine a restart 1.5 s later found the REST port taken and exited (code 1).
+        """
         if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait(timeout=30)
 
 
