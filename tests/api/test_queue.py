@@ -136,6 +136,25 @@ def test_concurrent_encodes_are_batched_and_give_each_scene_its_own_latent(make_
             assert bool((np.abs(np.asarray(alone[0]) - want) > tolerance[i % 4]).any())
 
 
+def test_without_batching_concurrent_answers_are_the_lone_answer_to_the_bit(make_server) -> None:
+    """`--max-batch 1` is the batch-invariant mode: every request its own forward pass, so what else is in flight
+    cannot change an answer's rounding (with batching, concurrent latents differ in float32's last bits)."""
+    srv = make_server(model="production", max_batch=1, queue_wait_factor=0)
+    url = srv.ports.http_url
+    scenes = [small_scene(n_others=k) for k in (1, 3)]
+    alone = [httpx.post(f"{url}/encode", json={"scene": sc}, timeout=60).json()["latent"] for sc in scenes]
+
+    async def burst() -> list[httpx.Response]:
+        async with httpx.AsyncClient(base_url=url, timeout=60) as c:
+            return await asyncio.gather(*[c.post("/encode", json={"scene": scenes[i % 2]}) for i in range(16)])
+
+    answers = asyncio.run(burst())
+    assert all(r.status_code == 200 for r in answers)
+    assert all(r.json()["latent"] == alone[i % 2] for i, r in enumerate(answers))
+    one, total = _batch_sizes(url)
+    assert one == total  # no model call held more than one request
+
+
 def _latent_tolerance(scene: dict) -> np.ndarray:  # type: ignore[type-arg]
     """The served encoder's float32 rounding on this scene's latent, as modelled in tests/float_bounds.py
     (the server's batch changes only the order of the encoder's sums)."""
