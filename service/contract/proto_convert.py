@@ -593,6 +593,8 @@ def _construct_columns(body: dict[str, Any]) -> bool:
         t = cols.get("t_s")
         if t is None or not len(t) or cols.keys() - cls.model_fields.keys():
             return False
+        if (frozenset(cls.COLUMNS) - cls.OPTIONAL) - cols.keys():
+            return False  # a required column left out: full validation names it (`trusted` would take the set)
         n = len(t)
         for name, col in cols.items():
             if len(col) != n:

@@ -157,10 +157,12 @@ def test_every_set_packed_is_read_as_the_block_form(request_type: type[PoraReque
         ("track", "heading", float("inf"), "scene.participants[1].track.heading"),  # optional: NaN absent, inf not
         ("track", "x", float("nan"), "scene.participants[1].track.x"),
         ("states", "t_s", 0.0, "candidates[0].states"),  # timestamps no longer increasing
+        ("track", "y", None, "scene.participants[1].track.y"),  # a required column left out
+        ("states", "vx", None, "candidates[0].states.vx"),
     ],
 )
 def test_packed_columns_that_fail_a_check_are_named_by_full_validation(
-    where: str, column: str, value: float, field: str
+    where: str, column: str, value: float | None, field: str
 ) -> None:
     from pydantic import ValidationError
 
@@ -169,7 +171,10 @@ def test_packed_columns_that_fail_a_check_are_named_by_full_validation(
 
     msg = to_proto(PoraRequest.model_validate(as_columns(pora_body(2), every=True)), pb.PoraRequest)
     target = msg.scene.participants[1].track_columns if where == "track" else msg.candidates[0].states_columns
-    getattr(target, column)[-1] = value
+    if value is None:
+        target.ClearField(column)
+    else:
+        getattr(target, column)[-1] = value
     with pytest.raises(ValidationError) as err:
         request_from_proto(msg, PoraRequest)
     assert any(e["field"].startswith(field) for e in field_errors(err.value.errors()))
