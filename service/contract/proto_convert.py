@@ -34,6 +34,7 @@ from service.contract.grpc_stubs import pora_pb2 as pb
 from service.contract.state_columns import CHECKED, CandidateColumns, StateColumns, TrackColumns
 
 __all__ = [
+    "Packed",
     "column_bytes",
     "columns_from_proto",
     "columns_to_proto",
