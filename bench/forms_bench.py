@@ -17,7 +17,6 @@ import argparse
 import gc
 import os
 import time
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -101,13 +100,12 @@ def main(args: argparse.Namespace) -> int:
     gc.collect()
     rng = np.random.default_rng(args.seed)
     stop_at = time.perf_counter() + args.seconds
-    clock: Callable[[], float] = time.thread_time
     while time.perf_counter() < stop_at:
         for form in rng.permutation(names):
             name = str(form)
-            t0, c0 = time.perf_counter(), clock()
+            t0, c0 = time.perf_counter(), time.thread_time()
             to_arrays(name)
-            cpu[name].append((clock() - c0) * 1e3)
+            cpu[name].append((time.thread_time() - c0) * 1e3)
             wall[name].append((time.perf_counter() - t0) * 1e3)
     ref_wall, ref_cpu = float(np.median(wall["json objects"])), float(np.median(cpu["json objects"]))
     rows: list[dict[str, Any]] = []

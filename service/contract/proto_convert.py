@@ -35,7 +35,6 @@ from service.contract.state_columns import CHECKED, CandidateColumns, StateColum
 
 __all__ = [
     "Packed",
-    "column_bytes",
     "columns_from_proto",
     "columns_to_proto",
     "encode_varint",
@@ -123,18 +122,13 @@ def _packed(msg: Message) -> Packed:
     return Packed(msg.SerializeToString())
 
 
-def column_bytes(msg: Message) -> dict[str, bytes]:
-    """A StateColumns message -> {column: its packed doubles' bytes}, as they are on the wire.
+def _scan(raw: bytes) -> dict[str, bytes]:
+    """A serialised StateColumns -> {column: its packed doubles' bytes}, in the order the fields come.
 
     protobuf hands packed doubles out one Python float at a time; its wire format is the raw
     little-endian doubles behind a tag and a length, so a column is a slice of the message's bytes.
     Serialising re-encodes packed (proto3's rule for repeated doubles) whatever the sender used.
     """
-    return _scan(msg.SerializeToString())
-
-
-def _scan(raw: bytes) -> dict[str, bytes]:
-    """A serialised StateColumns -> {column: bytes}, in the order the fields come."""
     out: dict[str, bytes] = {}
     pos, end = 0, len(raw)
     while pos < end:
@@ -167,11 +161,16 @@ def _scan(raw: bytes) -> dict[str, bytes]:
 
 def columns_from_proto(msg: Message) -> dict[str, np.ndarray]:
     """A StateColumns message -> {column: float64 array}, each a `numpy.frombuffer` view over its packed bytes."""
-    return _arrays(column_bytes(msg))
+    return _arrays(_scan(msg.SerializeToString()))
 
 
 def _arrays(columns: dict[str, bytes]) -> dict[str, np.ndarray]:
     return {name: np.frombuffer(b, dtype="<f8") for name, b in columns.items()}
+
+
+def _required(cls: type[StateColumns]) -> frozenset[str]:
+    """The columns every set of `cls` must give."""
+    return frozenset(cls.COLUMNS) - cls.OPTIONAL
 
 
 def columns_to_proto(columns: dict[str, Any], target: Message) -> None:
@@ -502,7 +501,7 @@ def _stack_alike(sets: list[Packed], cls: type[StateColumns]) -> tuple[np.ndarra
     width = len(next(iter(first.values()), b""))
     if not width or size % k or any(len(b) != width for b in first.values()):
         return None
-    if not (frozenset(cls.COLUMNS) - cls.OPTIONAL) <= first.keys():
+    if not _required(cls) <= first.keys():
         return None
     stride = size // k
     head = stride - width  # every column's tag and length, the same in every set
@@ -530,7 +529,7 @@ def _stack_alike(sets: list[Packed], cls: type[StateColumns]) -> tuple[np.ndarra
 def _stack_each(sets: list[Packed], cls: type[StateColumns]) -> tuple[np.ndarray, list[int]] | None:
     """Sets of different layouts: each set's columns found on its own, then joined column by column."""
     scanned = [_scan(raw) for raw in sets]
-    required = frozenset(cls.COLUMNS) - cls.OPTIONAL
+    required = _required(cls)
     lengths: list[int] = []
     for cols in scanned:
         # Every column of a set one size (`_scan` keeps only the schema's columns), the required ones there.
@@ -594,7 +593,7 @@ def _construct_columns(body: dict[str, Any]) -> bool:
         t = cols.get("t_s")
         if t is None or not len(t) or cols.keys() - cls.model_fields.keys():
             return False
-        if (frozenset(cls.COLUMNS) - cls.OPTIONAL) - cols.keys():
+        if _required(cls) - cols.keys():
             return False  # a required column left out: full validation names it (`trusted` would take the set)
         n = len(t)
         for name, col in cols.items():
