@@ -27,8 +27,9 @@ import numpy as np
 from sim_client.env import EPISODE_ENDS
 from sim_client.evaluation import _bootstrap_min, learning_curves_png, mean_ci, wilson
 from sim_client.rl import EpisodeRecord
+from sim_client.seed_bootstrap import crossed_bootstrap
 
-__all__ = ["drives", "reacts", "stats", "write_study_tables"]
+__all__ = ["counting_seeds", "drives", "reacts", "stats", "write_study_tables"]
 
 # A controller "drives" when its check episodes cover at least half of what SUMO's driver covers
 # on the same seeds (the issue's target) at a mean speed above a walk.
@@ -84,6 +85,57 @@ def stats(recs: Sequence[EpisodeRecord]) -> dict[str, Any]:
         out["cars_driven_share"] = sum(r.controlled for r in recs) / cand
         out["cars_decided_per_episode"] = cand / len(recs)
     return out
+
+
+# The figures whose intervals count the seeds (name, per-episode value, scale for the table).
+SEED_FIGURES: tuple[tuple[str, Callable[[EpisodeRecord], float]], ...] = (
+    ("conflicts", lambda r: float(r.conflicts)),
+    ("collisions_per_100", lambda r: 100.0 * r.collision),
+    ("route_completion", lambda r: r.route_completion),
+    ("arrived_share", lambda r: float(r.arrived)),
+)
+
+
+def _task(r: EpisodeRecord) -> tuple[Any, ...]:
+    """What makes two controllers' episodes the same task (the policy aside)."""
+    return (r.scenario, r.level, r.seed, r.family, r.severity, r.penetration)
+
+
+def counting_seeds(recs: Sequence[EpisodeRecord], n_boot: int = 2000) -> tuple[list[dict[str, Any]], int]:
+    """Per metric and per pair of metrics, every SEED_FIGURES figure with its crossed-bootstrap
+    interval over seeds and tasks (sim_client.seed_bootstrap), on the tasks that every seed of
+    every metric drove. Returns (rows, tasks used)."""
+    by_seed: dict[str, dict[tuple[Any, ...], EpisodeRecord]] = {}
+    for r in recs:
+        by_seed.setdefault(r.controller, {})[_task(r)] = r
+    if not by_seed:
+        return [], 0
+    common = sorted(set.intersection(*(set(d) for d in by_seed.values())), key=str)
+    if not common:
+        return [], 0
+    seeds_of: dict[str, list[str]] = {}
+    for c in sorted(by_seed):
+        seeds_of.setdefault(metric_of(c), []).append(c)
+    rows: list[dict[str, Any]] = []
+    for name, value in SEED_FIGURES:
+        vals = {m: np.array([[value(by_seed[c][t]) for t in common] for c in cs]) for m, cs in seeds_of.items()}
+        one, pairs = crossed_bootstrap(vals, n_boot=n_boot)
+        for m, iv in one.items():
+            rows.append(
+                {"figure": name, "controller": m, "seeds": len(seeds_of[m]), "mean": iv.mean, "lo": iv.lo, "hi": iv.hi}
+            )
+        for (a, c), iv in pairs.items():
+            rows.append(
+                {
+                    "figure": name,
+                    "controller": f"{a} - {c}",
+                    "seeds": f"{len(seeds_of[a])} / {len(seeds_of[c])}",
+                    "mean": iv.mean,
+                    "lo": iv.lo,
+                    "hi": iv.hi,
+                }
+            )
+    return rows, len(common)
 
 
 def _finite(x: Any) -> Any:
@@ -148,6 +200,63 @@ def _group(
 def _order(metrics: Sequence[str]) -> Callable[[str], tuple[int, str]]:
     rank = {m: i for i, m in enumerate([*metrics, "sumo"])}
     return lambda c: (rank.get(metric_of(c), len(rank)), c)
+
+
+def _counting_seeds_lines(
+    recs: Sequence[EpisodeRecord],
+    metrics: Sequence[str],
+    order: Callable[[str], tuple[int, str]],
+    tables: dict[str, list[dict[str, Any]]],
+) -> list[str]:
+    """The main table (mixed) again, with intervals over seeds and tasks, and the first metric's
+    differences from the others."""
+    rows, n_tasks = counting_seeds(recs)
+    tables["main_counting_seeds"] = rows
+    if not rows:
+        return []
+    cell = {(r["figure"], r["controller"]): r for r in rows}
+
+    def iv(fig: str, c: str, digits: int) -> str:
+        r = cell[(fig, c)]
+        return f"{r['mean']:.{digits}f} [{r['lo']:.{digits}f}, {r['hi']:.{digits}f}]"
+
+    figs = (("conflicts", 2), ("collisions_per_100", 1), ("route_completion", 2), ("arrived_share", 2))
+    ctrls = sorted({r["controller"] for r in rows if isinstance(r["seeds"], int)}, key=order)
+    lines = [
+        "### Counting the seeds (mixed)",
+        "",
+        f"The {n_tasks} tasks every seed of every controller drove; means with the 2.5-97.5 % range of a crossed "
+        "bootstrap (tasks resampled once for all controllers, each metric's seeds resampled on their own; "
+        "`sim_client/seed_bootstrap.py`), so the spread between seeds is in the interval. With 2-3 seeds it is "
+        "coarse and, if anything, too narrow; a figure with no event in any task (SUMO's collisions) gets a range "
+        "of zero width, where the Wilson interval of the main table is the one to read.",
+        "",
+        "| controller | seeds | conflicts / episode | collisions / 100 | route completion | arrived |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for c in ctrls:
+        seeds = cell[("conflicts", c)]["seeds"]
+        lines.append(f"| {c} | {seeds} | " + " | ".join(iv(f, c, d) for f, d in figs) + " |")
+    first = next((m for m in metrics if m in ctrls), None)
+    others = [c for c in ctrls if c != first]
+    if first and others:
+        lines += [
+            "",
+            f"Differences, {first} minus each other controller, paired on the tasks (below zero: fewer for {first}; "
+            "**bold** where the range excludes zero):",
+            "",
+            "| difference | conflicts / episode | collisions / 100 | route completion | arrived |",
+            "| --- | ---: | ---: | ---: | ---: |",
+        ]
+        for c in others:
+            key = f"{first} - {c}"
+            cells = []
+            for f, d in figs:
+                r = cell[(f, key)]
+                text = f"{r['mean']:+.{d}f} [{r['lo']:+.{d}f}, {r['hi']:+.{d}f}]"
+                cells.append(f"**{text}**" if r["lo"] > 0 or r["hi"] < 0 else text)
+            lines.append(f"| {key} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def write_study_tables(
@@ -282,6 +391,7 @@ def write_study_tables(
             f"{_m(r, 'route_completion', 2)} | {_m(r, 'mean_speed_mps', 1)} |"
         )
     lines.append("")
+    lines += _counting_seeds_lines(sections["main"], list(cfg.metrics), order, tables)
 
     # -- zero-shot
     zs = pooled["zero_shot"]

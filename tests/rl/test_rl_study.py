@@ -91,6 +91,7 @@ def test_tiny_study_end_to_end_then_killed_and_resumed(
         "Main table: mixed",
         "Main table: urban",
         "Each seed",
+        "Counting the seeds",
         "Cross-city zero-shot",
         "Stress families",
         "AV penetration",
@@ -101,7 +102,7 @@ def test_tiny_study_end_to_end_then_killed_and_resumed(
     assert (out / "learning_curves.png").stat().st_size > 1000
     doc = json.loads((out / "results.json").read_text())
     assert doc["missing_episodes"] == 0
-    for name in ("check", "main", "zero_shot", "stress", "penetration"):
+    for name in ("check", "main", "main_counting_seeds", "zero_shot", "stress", "penetration"):
         assert (out / f"{name}.csv").exists() and doc["tables"][name]
 
     # Zero-shot ran on the holdout cities only, split by city; nothing else touched them.
