@@ -6,7 +6,9 @@ minimum return; a metric pools its seeds and each seed is shown as well. The tab
 
 * reading it honestly: per metric, its check episodes' mean speed and route completion beside
   SUMO's driver's on the same seeds, so that a stopped policy cannot pass for a safe one;
-* main: mixed, urban, highway (the paper's table, plus route completion and mean speed);
+* main: mixed, urban, highway (the paper's table, plus route completion and mean speed), each
+  seed, and the mixed table again with intervals that count the seeds (a crossed bootstrap over
+  seeds and tasks, `sim_client.seed_bootstrap`) and the first metric's paired differences;
 * cross-city zero-shot: trained on the training scenarios, evaluated on the holdout cities;
 * stress families: collisions per 100 episodes per family and severity;
 * AV penetration: the same policy in a share of the cars, conflicts and returns per share.
