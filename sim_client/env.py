@@ -549,15 +549,19 @@ class PoraDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        rng = random.Random(int(self.np_random.integers(0, 2**31 - 1)))
+        episode_seed = int(self.np_random.integers(0, 2**31 - 1))
+        rng = random.Random(episode_seed)
         self._close_session()
         sumo_seed = rng.randrange(1 << 30)
         self._stress_runtime = None
         route_file = self.route_file
         if self.cfg.stress is not None:
             # A stressed copy of the level's demand, drawn from the episode's seed (so every driver
-            # on that seed meets the same stressed traffic).
-            spec = dataclasses.replace(self.cfg.stress, seed=rng.randrange(1 << 30))
+            # on that seed meets the same stressed traffic) on a stream of its own: the SUMO seed
+            # and the AV's route stay the plain episode's, so a stressed episode is paired with the
+            # plain one on its seed and differs from it by the family alone.
+            stress_seed = random.Random(f"{episode_seed}:stress").randrange(1 << 30)
+            spec = dataclasses.replace(self.cfg.stress, seed=stress_seed)
             route_file = Path(self._tmp.name) / f"{self.cfg.level}.stressed.rou.xml"
             meta = json.loads((self.cfg.scenario_dir / "scenario.json").read_text())
             plan = write_stressed_level(

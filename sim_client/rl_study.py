@@ -291,6 +291,10 @@ def plan_episodes(
     for fam in cfg.stress:
         for sev in cfg.severities:
             add("stress", every, train_dirs, cfg.stress_episodes, family=fam, severity=sev)
+    if cfg.stress:
+        # The plain traffic on the same seeds: a stressed episode is its plain one but for the
+        # family (sim_client.env), so the stress table reads as the difference, paired on seeds.
+        add("stress", every, train_dirs, cfg.stress_episodes)
     for share in cfg.penetration:
         add(
             "penetration",

@@ -10,7 +10,8 @@ minimum return; a metric pools its seeds and each seed is shown as well. The tab
   seed, and the mixed table again with intervals that count the seeds (a crossed bootstrap over
   seeds and tasks, `sim_client.seed_bootstrap`) and the first metric's paired differences;
 * cross-city zero-shot: trained on the training scenarios, evaluated on the holdout cities;
-* stress families: collisions per 100 episodes per family and severity;
+* stress families: collisions per 100 episodes per family and severity, and what each adds to the
+  plain traffic on the same seeds (paired per seed and task);
 * AV penetration: the same policy in a share of the cars, conflicts and returns per share.
 """
 
@@ -31,7 +32,7 @@ from sim_client.evaluation import _bootstrap_min, learning_curves_png, mean_ci, 
 from sim_client.rl import EpisodeRecord
 from sim_client.seed_bootstrap import crossed_bootstrap
 
-__all__ = ["counting_seeds", "drives", "reacts", "stats", "write_study_tables"]
+__all__ = ["counting_seeds", "drives", "reacts", "stats", "stress_excess", "write_study_tables"]
 
 # A controller "drives" when its check episodes cover at least half of what SUMO's driver covers
 # on the same seeds (the issue's target) at a mean speed above a walk.
@@ -138,6 +139,45 @@ def counting_seeds(recs: Sequence[EpisodeRecord], n_boot: int = 2000) -> tuple[l
                 }
             )
     return rows, len(common)
+
+
+def stress_excess(recs: Sequence[EpisodeRecord], n_boot: int = 2000) -> list[dict[str, Any]]:
+    """Per stress cell (family, severity) and metric: collisions per 100 and conflicts per episode
+    over the plain traffic's (family "none") on the same seeds, paired per seed and task, with the
+    crossed-bootstrap interval over seeds and tasks (sim_client.seed_bootstrap)."""
+    plain: dict[tuple[str, tuple[Any, ...]], EpisodeRecord] = {}
+    cells: dict[tuple[str, float], dict[tuple[str, tuple[Any, ...]], EpisodeRecord]] = {}
+    for r in recs:
+        task = (r.scenario, r.level, r.seed)
+        if r.family == "none":
+            plain[(r.controller, task)] = r
+        else:
+            cells.setdefault((r.family, r.severity), {})[(r.controller, task)] = r
+    rows: list[dict[str, Any]] = []
+    for (fam, sev), got in sorted(cells.items()):
+        both = [k for k in got if k in plain]
+        seeds_of: dict[str, list[str]] = {}
+        for c in sorted({c for c, _ in both}):
+            seeds_of.setdefault(metric_of(c), []).append(c)
+        have = {c: {t for cc, t in both if cc == c} for cs in seeds_of.values() for c in cs}
+        common = sorted(set.intersection(*have.values()), key=str) if have else []
+        if not common:
+            continue
+        for name, value in (
+            ("collisions_per_100", lambda r: 100.0 * r.collision),
+            ("conflicts", lambda r: r.conflicts),
+        ):
+            vals = {
+                m: np.array([[value(got[(c, t)]) - value(plain[(c, t)]) for t in common] for c in cs])
+                for m, cs in seeds_of.items()
+            }
+            one, _ = crossed_bootstrap(vals, n_boot=n_boot)
+            for m, iv in one.items():
+                rows.append(
+                    {"family": fam, "severity": sev, "figure": name, "controller": m, "seeds": len(seeds_of[m]),
+                     "tasks": len(common), "excess": iv.mean, "lo": iv.lo, "hi": iv.hi}
+                )  # fmt: skip
+    return rows
 
 
 def _finite(x: Any) -> Any:
@@ -259,6 +299,41 @@ def _counting_seeds_lines(
                 cells.append(f"**{text}**" if r["lo"] > 0 or r["hi"] < 0 else text)
             lines.append(f"| {key} | " + " | ".join(cells) + " |")
     return [*lines, ""]
+
+
+def _stress_excess_lines(
+    recs: Sequence[EpisodeRecord], order: Callable[[str], tuple[int, str]], tables: dict[str, list[dict[str, Any]]]
+) -> list[str]:
+    rows = stress_excess(recs)
+    tables["stress_excess"] = rows
+    if not rows:
+        return []
+    ctrls = sorted({r["controller"] for r in rows}, key=order)
+    cell = {(r["family"], r["severity"], r["figure"], r["controller"]): r for r in rows}
+    lines = [
+        "### Stress against the plain traffic on the same seeds",
+        "",
+        "What the family adds: each stressed episode minus the plain episode (family `none`) of the same "
+        "controller seed, scenario and episode seed (the same route and SUMO seed), collisions per 100 episodes "
+        "and conflicts per episode, with the 2.5-97.5 % range of the crossed bootstrap over seeds and tasks. "
+        "A controller that fails its route anyway scores zero here, not the family's.",
+        "",
+        "| family | severity | " + " | ".join(ctrls) + " |",
+        "| --- | ---: | " + " | ".join("---:" for _ in ctrls) + " |",
+    ]
+    for fam, sev in sorted({(r["family"], r["severity"]) for r in rows}):
+        cells = []
+        for c in ctrls:
+            col, con = cell.get((fam, sev, "collisions_per_100", c)), cell.get((fam, sev, "conflicts", c))
+            if col is None or con is None:
+                cells.append("-")
+                continue
+            cells.append(
+                f"{col['excess']:+.0f} [{col['lo']:+.0f}, {col['hi']:+.0f}]; "
+                f"{con['excess']:+.2f} [{con['lo']:+.2f}, {con['hi']:+.2f}]"
+            )
+        lines.append(f"| {fam} | {sev:g} | " + " | ".join(cells) + " |")
+    return [*lines, "", "Each cell: collisions per 100; conflicts per episode.", ""]
 
 
 def write_study_tables(
@@ -433,6 +508,7 @@ def write_study_tables(
             f"{_m(r, 'conflicts')} | {_m(r, 'route_completion', 2)} |"
         )
     lines.append("")
+    lines += _stress_excess_lines(sections["stress"], order, tables)
 
     # -- penetration
     prows = table(

@@ -425,3 +425,36 @@ def test_an_av_that_could_not_enter_is_replaced_on_the_next_attempt(server, tmp_
         assert env.session is not None and env.session.time > 20.0  # it waited behind the standing car
     finally:
         env.close()
+
+
+def test_a_stressed_episode_is_the_plain_one_on_its_seed_but_for_the_family(server, catalogue) -> None:
+    """The stress family's draws have a stream of their own: on one seed the stressed episode's AV
+    takes the plain episode's route, in traffic started from the same SUMO seed (the first vehicles
+    in the network are the same ones, at the same places), so a stress table can be read as the
+    difference from the plain table on the same seeds. The violation family changes vehicle types
+    only, not who departs when."""
+    import libsumo
+
+    from sim_client.stress import StressSpec
+
+    def first_state(env: PoraDrivingEnv, seed: int) -> tuple[str, list[tuple[str, tuple[float, float]]]]:
+        info = env.reset(seed=seed)[1]
+        cars = sorted(libsumo.vehicle.getIDList())[:5]
+        return info["route"], [(v, libsumo.vehicle.getPosition(v)) for v in cars]
+
+    scen = catalogue["gen-signalised-4way"]
+    plain = _env(server, scen, metric=None, warmup_s=5.0)
+    try:
+        want = [first_state(plain, s) for s in range(6)]
+    finally:
+        plain.close()
+    stressed = _env(server, scen, metric=None, warmup_s=5.0, stress=StressSpec(("violation",), 0.9, 0.1))
+    try:
+        got = [first_state(stressed, s) for s in range(6)]
+    finally:
+        stressed.close()
+    assert [r for r, _ in got] == [r for r, _ in want]
+    assert len({r for r, _ in want}) > 1  # the seeds draw different routes: the pairing is not a coincidence
+    for (_, g), (_, w) in zip(got, want, strict=True):
+        assert [v for v, _ in g] == [v for v, _ in w]
+        np.testing.assert_allclose([p for _, p in g], [p for _, p in w], atol=1.0)

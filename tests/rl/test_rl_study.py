@@ -82,8 +82,8 @@ def test_tiny_study_end_to_end_then_killed_and_resumed(
     cfg = tiny(tmp_path / "study", server, catalogue, holdout_data)
     first = run_study(cfg, progress=False, log=lambda _m: None)
     assert first.trained == ["ttc2-seed0", "ttc1-seed0"] and first.episodes_kept == 0
-    # check 3 + main 3 + zero-shot 3 x 2 cities + stress 3 + penetration 2 x 2
-    assert first.episodes_run == 3 + 3 + 6 + 3 + 4
+    # check 3 + main 3 + zero-shot 3 x 2 cities + stress 3 and its plain traffic 3 + penetration 2 x 2
+    assert first.episodes_run == 3 + 3 + 6 + 3 + 3 + 4
     out = cfg.out
     text = (out / "results.md").read_text()
     for heading in (
@@ -94,6 +94,7 @@ def test_tiny_study_end_to_end_then_killed_and_resumed(
         "Counting the seeds",
         "Cross-city zero-shot",
         "Stress families",
+        "Stress against the plain traffic",
         "AV penetration",
         "Learning curves",
     ):
@@ -102,7 +103,15 @@ def test_tiny_study_end_to_end_then_killed_and_resumed(
     assert (out / "learning_curves.png").stat().st_size > 1000
     doc = json.loads((out / "results.json").read_text())
     assert doc["missing_episodes"] == 0
-    for name in ("check", "main", "main_counting_seeds", "zero_shot", "stress", "penetration"):
+    for name in (
+        "check",
+        "main",
+        "main_counting_seeds",
+        "zero_shot",
+        "stress",
+        "stress_excess",
+        "penetration",
+    ):
         assert (out / f"{name}.csv").exists() and doc["tables"][name]
 
     # Zero-shot ran on the holdout cities only, split by city; nothing else touched them.

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sim_client.rl import EpisodeRecord
-from sim_client.rl_study_tables import counting_seeds
+from sim_client.rl_study_tables import counting_seeds, stress_excess
 from sim_client.seed_bootstrap import _draws, crossed_bootstrap
 
 
@@ -105,3 +105,25 @@ def test_counting_seeds_uses_the_tasks_every_seed_drove() -> None:
     # The same records under other seeds' names but the same tasks give the same figures.
     renamed = [replace(r, controller=r.controller.replace("seed", "s")) for r in recs]
     assert counting_seeds(renamed, n_boot=200)[0] == rows
+
+
+def test_stress_excess_is_paired_on_the_plain_episode_of_the_same_seed() -> None:
+    # pora/seed0 collides on task 1 whatever the traffic: the family adds nothing there. It collides
+    # on task 2 only under braking: +50 per 100 over two tasks. A stressed episode without its plain
+    # one (task 3) is left out.
+    def rec(seed: int, family: str, collision: bool, conflicts: int = 0) -> EpisodeRecord:
+        r = _rec("pora/seed0", seed, conflicts, collision)
+        return replace(r, family=family, severity=0.0 if family == "none" else 0.9)
+
+    recs = [
+        rec(1, "none", True), rec(1, "braking", True, 2),
+        rec(2, "none", False), rec(2, "braking", True, 4),
+        rec(3, "braking", True),
+    ]  # fmt: skip
+    rows = stress_excess(recs, n_boot=300)
+    cell = {r["figure"]: r for r in rows}
+    assert set(cell) == {"collisions_per_100", "conflicts"}
+    assert cell["collisions_per_100"]["tasks"] == 2 and cell["collisions_per_100"]["family"] == "braking"
+    assert cell["collisions_per_100"]["excess"] == pytest.approx(50.0, abs=1e-9)
+    assert (cell["collisions_per_100"]["lo"], cell["collisions_per_100"]["hi"]) == pytest.approx((0.0, 100.0), abs=1e-9)
+    assert cell["conflicts"]["excess"] == pytest.approx(3.0, abs=1e-9)
