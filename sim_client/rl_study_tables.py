@@ -32,7 +32,7 @@ from sim_client.evaluation import _bootstrap_min, learning_curves_png, mean_ci, 
 from sim_client.rl import EpisodeRecord
 from sim_client.seed_bootstrap import crossed_bootstrap
 
-__all__ = ["counting_seeds", "drives", "reacts", "stats", "stress_excess", "write_study_tables"]
+__all__ = ["counting_seeds", "drives", "reacts", "seeds_png", "stats", "stress_excess", "write_study_tables"]
 
 # A controller "drives" when its check episodes cover at least half of what SUMO's driver covers
 # on the same seeds (the issue's target) at a mean speed above a walk.
@@ -242,6 +242,56 @@ def _group(
 def _order(metrics: Sequence[str]) -> Callable[[str], tuple[int, str]]:
     rank = {m: i for i, m in enumerate([*metrics, "sumo"])}
     return lambda c: (rank.get(metric_of(c), len(rank)), c)
+
+
+def seeds_png(
+    seed_rows: Sequence[Mapping[str, Any]],
+    crossed: Sequence[Mapping[str, Any]],
+    out: Path,
+    order: Callable[[str], Any] = str,
+) -> Path:
+    """A forest plot of the mixed table: per controller, each seed's figure with its own interval
+    (thin: Student's t, Wilson for collisions) and the seeds together with the crossed bootstrap's
+    range (thick), for conflicts per episode, collisions per 100 and route completion."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ctrls = sorted({r["controller"] for r in crossed if isinstance(r["seeds"], int)}, key=order)
+    pooled = {(r["figure"], r["controller"]): r for r in crossed}
+
+    def t95(name: str) -> Callable[[Mapping[str, Any]], tuple[float, float]]:
+        return lambda r: (r[name] - r[name + "_ci95"], r[name] + r[name + "_ci95"])
+
+    panels = (
+        ("conflicts", "conflicts per episode", t95("conflicts")),
+        ("collisions_per_100", "collisions per 100 episodes", lambda r: (r["collisions_lo"], r["collisions_hi"])),
+        ("route_completion", "route completion", t95("route_completion")),
+    )
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 0.6 * len(ctrls) + 1.6), sharey=True)
+    for ax, (fig_name, label, interval) in zip(axes, panels, strict=True):
+        for y, c in enumerate(ctrls):
+            p = pooled[(fig_name, c)]
+            ax.plot([p["lo"], p["hi"]], [y, y], color="C0", lw=5, alpha=0.45, solid_capstyle="butt")
+            ax.plot([p["mean"]], [y], "D", color="C0", ms=6)
+            seeds = [r for r in seed_rows if metric_of(r["controller"]) == c]
+            for j, r in enumerate(seeds):
+                dy = 0.22 * (j - (len(seeds) - 1) / 2) if len(seeds) > 1 else 0.22
+                lo, hi = interval(r)
+                ax.plot([lo, hi], [y + dy, y + dy], color="0.35", lw=1)
+                ax.plot([r[fig_name]], [y + dy], "o", color="0.15", ms=3.5)
+        ax.set_xlabel(label)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(range(len(ctrls)), ctrls)
+    axes[0].invert_yaxis()
+    fig.suptitle(
+        "Mixed table: each seed (dots, own interval) and the seeds together (diamond, crossed bootstrap)", fontsize=10
+    )
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
 
 
 def _counting_seeds_lines(
@@ -469,6 +519,9 @@ def write_study_tables(
         )
     lines.append("")
     lines += _counting_seeds_lines(sections["main"], list(cfg.metrics), order, tables)
+    if tables["main_counting_seeds"]:
+        png = seeds_png(seeds, tables["main_counting_seeds"], out / "seeds.png", order)
+        lines += [f"![each seed and the seeds together]({png.name})", ""]
 
     # -- zero-shot
     zs = pooled["zero_shot"]

@@ -100,7 +100,7 @@ def test_tiny_study_end_to_end_then_killed_and_resumed(
     ):
         assert heading in text
     assert "Incomplete" not in text
-    assert (out / "learning_curves.png").stat().st_size > 1000
+    assert (out / "learning_curves.png").stat().st_size > 1000 and (out / "seeds.png").stat().st_size > 1000
     doc = json.loads((out / "results.json").read_text())
     assert doc["missing_episodes"] == 0
     for name in (
