@@ -125,13 +125,15 @@ def counting_seeds(recs: Sequence[EpisodeRecord], n_boot: int = 2000) -> tuple[l
         one, pairs = crossed_bootstrap(vals, n_boot=n_boot)
         for m, iv in one.items():
             rows.append(
-                {"figure": name, "controller": m, "seeds": len(seeds_of[m]), "mean": iv.mean, "lo": iv.lo, "hi": iv.hi}
-            )
+                {"figure": name, "controller": m, "difference": False, "seeds": str(len(seeds_of[m])),
+                 "mean": iv.mean, "lo": iv.lo, "hi": iv.hi}
+            )  # fmt: skip
         for (a, c), iv in pairs.items():
             rows.append(
                 {
                     "figure": name,
                     "controller": f"{a} - {c}",
+                    "difference": True,
                     "seeds": f"{len(seeds_of[a])} / {len(seeds_of[c])}",
                     "mean": iv.mean,
                     "lo": iv.lo,
@@ -258,7 +260,7 @@ def seeds_png(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ctrls = sorted({r["controller"] for r in crossed if isinstance(r["seeds"], int)}, key=order)
+    ctrls = sorted({r["controller"] for r in crossed if not r["difference"]}, key=order)
     pooled = {(r["figure"], r["controller"]): r for r in crossed}
 
     def t95(name: str) -> Callable[[Mapping[str, Any]], tuple[float, float]]:
@@ -313,7 +315,7 @@ def _counting_seeds_lines(
         return f"{r['mean']:.{digits}f} [{r['lo']:.{digits}f}, {r['hi']:.{digits}f}]"
 
     figs = (("conflicts", 2), ("collisions_per_100", 1), ("route_completion", 2), ("arrived_share", 2))
-    ctrls = sorted({r["controller"] for r in rows if isinstance(r["seeds"], int)}, key=order)
+    ctrls = sorted({r["controller"] for r in rows if not r["difference"]}, key=order)
     lines = [
         "### Counting the seeds (mixed)",
         "",

@@ -98,7 +98,7 @@ def test_counting_seeds_uses_the_tasks_every_seed_drove() -> None:
     assert n_tasks == 3
     cell = {(r["figure"], r["controller"]): r for r in rows}
     pora = cell[("conflicts", "pora")]
-    assert pora["seeds"] == 2
+    assert pora["seeds"] == "2" and not pora["difference"] and cell[("conflicts", "pora - ttc1")]["difference"]
     assert (pora["mean"], pora["lo"], pora["hi"]) == pytest.approx((2.0, 1.0, 3.0), abs=1e-12)
     assert cell[("conflicts", "pora - ttc1")]["mean"] == pytest.approx(0.0, abs=1e-12)
     assert cell[("collisions_per_100", "pora")]["hi"] == 0.0
