@@ -20,7 +20,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -90,35 +90,43 @@ def stats(recs: Sequence[EpisodeRecord]) -> dict[str, Any]:
     return out
 
 
-# The figures whose intervals count the seeds (name, per-episode value, scale for the table).
+# The figures whose intervals count the seeds: (name, its value in one episode).
 SEED_FIGURES: tuple[tuple[str, Callable[[EpisodeRecord], float]], ...] = (
     ("conflicts", lambda r: float(r.conflicts)),
     ("collisions_per_100", lambda r: 100.0 * r.collision),
     ("route_completion", lambda r: r.route_completion),
     ("arrived_share", lambda r: float(r.arrived)),
 )
+# What a stress family adds is read on these two.
+STRESS_FIGURES = tuple((name, dict(SEED_FIGURES)[name]) for name in ("collisions_per_100", "conflicts"))
+
+Task = tuple[Any, ...]
 
 
-def _task(r: EpisodeRecord) -> tuple[Any, ...]:
+def _task(r: EpisodeRecord) -> Task:
     """What makes two controllers' episodes the same task (the policy aside)."""
     return (r.scenario, r.level, r.seed, r.family, r.severity, r.penetration)
+
+
+def _seeds_and_tasks(tasks_of: Mapping[str, Iterable[Task]]) -> tuple[dict[str, list[str]], list[Task]]:
+    """{controller: its tasks} -> ({metric: its seeds' controllers}, the tasks every controller drove)."""
+    seeds_of: dict[str, list[str]] = {}
+    for c in sorted(tasks_of):
+        seeds_of.setdefault(metric_of(c), []).append(c)
+    sets = [set(t) for t in tasks_of.values()]
+    return seeds_of, (sorted(set.intersection(*sets), key=str) if sets else [])
 
 
 def counting_seeds(recs: Sequence[EpisodeRecord], n_boot: int = 2000) -> tuple[list[dict[str, Any]], int]:
     """Per metric and per pair of metrics, every SEED_FIGURES figure with its crossed-bootstrap
     interval over seeds and tasks (sim_client.seed_bootstrap), on the tasks that every seed of
     every metric drove. Returns (rows, tasks used)."""
-    by_seed: dict[str, dict[tuple[Any, ...], EpisodeRecord]] = {}
+    by_seed: dict[str, dict[Task, EpisodeRecord]] = {}
     for r in recs:
         by_seed.setdefault(r.controller, {})[_task(r)] = r
-    if not by_seed:
-        return [], 0
-    common = sorted(set.intersection(*(set(d) for d in by_seed.values())), key=str)
+    seeds_of, common = _seeds_and_tasks(by_seed)
     if not common:
         return [], 0
-    seeds_of: dict[str, list[str]] = {}
-    for c in sorted(by_seed):
-        seeds_of.setdefault(metric_of(c), []).append(c)
     rows: list[dict[str, Any]] = []
     for name, value in SEED_FIGURES:
         vals = {m: np.array([[value(by_seed[c][t]) for t in common] for c in cs]) for m, cs in seeds_of.items()}
@@ -130,16 +138,9 @@ def counting_seeds(recs: Sequence[EpisodeRecord], n_boot: int = 2000) -> tuple[l
             )  # fmt: skip
         for (a, c), iv in pairs.items():
             rows.append(
-                {
-                    "figure": name,
-                    "controller": f"{a} - {c}",
-                    "difference": True,
-                    "seeds": f"{len(seeds_of[a])} / {len(seeds_of[c])}",
-                    "mean": iv.mean,
-                    "lo": iv.lo,
-                    "hi": iv.hi,
-                }
-            )
+                {"figure": name, "controller": f"{a} - {c}", "difference": True,
+                 "seeds": f"{len(seeds_of[a])} / {len(seeds_of[c])}", "mean": iv.mean, "lo": iv.lo, "hi": iv.hi}
+            )  # fmt: skip
     return rows, len(common)
 
 
@@ -147,30 +148,23 @@ def stress_excess(recs: Sequence[EpisodeRecord], n_boot: int = 2000) -> list[dic
     """Per stress cell (family, severity) and metric: collisions per 100 and conflicts per episode
     over the plain traffic's (family "none") on the same seeds, paired per seed and task, with the
     crossed-bootstrap interval over seeds and tasks (sim_client.seed_bootstrap)."""
-    plain: dict[tuple[str, tuple[Any, ...]], EpisodeRecord] = {}
-    cells: dict[tuple[str, float], dict[tuple[str, tuple[Any, ...]], EpisodeRecord]] = {}
+    plain: dict[tuple[str, Task], EpisodeRecord] = {}
+    cells: dict[tuple[str, float], dict[str, dict[Task, EpisodeRecord]]] = {}
     for r in recs:
         task = (r.scenario, r.level, r.seed)
         if r.family == "none":
             plain[(r.controller, task)] = r
         else:
-            cells.setdefault((r.family, r.severity), {})[(r.controller, task)] = r
+            cells.setdefault((r.family, r.severity), {}).setdefault(r.controller, {})[task] = r
     rows: list[dict[str, Any]] = []
-    for (fam, sev), got in sorted(cells.items()):
-        both = [k for k in got if k in plain]
-        seeds_of: dict[str, list[str]] = {}
-        for c in sorted({c for c, _ in both}):
-            seeds_of.setdefault(metric_of(c), []).append(c)
-        have = {c: {t for cc, t in both if cc == c} for cs in seeds_of.values() for c in cs}
-        common = sorted(set.intersection(*have.values()), key=str) if have else []
+    for (fam, sev), by_seed in sorted(cells.items()):
+        paired = {c: [t for t in got if (c, t) in plain] for c, got in by_seed.items()}
+        seeds_of, common = _seeds_and_tasks({c: ts for c, ts in paired.items() if ts})
         if not common:
             continue
-        for name, value in (
-            ("collisions_per_100", lambda r: 100.0 * r.collision),
-            ("conflicts", lambda r: r.conflicts),
-        ):
+        for name, value in STRESS_FIGURES:
             vals = {
-                m: np.array([[value(got[(c, t)]) - value(plain[(c, t)]) for t in common] for c in cs])
+                m: np.array([[value(by_seed[c][t]) - value(plain[(c, t)]) for t in common] for c in cs])
                 for m, cs in seeds_of.items()
             }
             one, _ = crossed_bootstrap(vals, n_boot=n_boot)
